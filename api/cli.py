@@ -1,0 +1,3 @@
+"""The scanrig command line."""
+def main() -> None:
+    raise SystemExit("scanrig: not yet")

@@ -1,0 +1,1 @@
+"""Real drivers: each speaks its device's own protocol."""
