@@ -1,0 +1,186 @@
+"""Topological branches and the collapsed skeleton graph (the preprocessing of Algorithm 1).
+
+A *key node* is a node whose valence is not two: a leaf (valence 1) or a branch node
+(valence > 2). A *topological branch* is the skeleton path between two key nodes through
+nodes of valence two. Collapsing each branch into one edge that remembers the removed path's
+length and node count turns a skeleton of hundreds of nodes into a small graph on which
+matching is cheap (the paper's section 5.2 and Figure 3).
+
+A cycle with no key node at all (a ring) keeps one arbitrary node as its key node, so every
+skeleton collapses to a non-empty graph.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Branch:
+    """One topological branch of the original skeleton.
+
+    Attributes
+    ----------
+    ends : (int, int)
+        Indices into `CollapsedGraph.key_nodes` of the branch's two ends (equal for a loop).
+    path : tuple of int
+        Original node ids from the first end to the second, both included.
+    length : float
+        Length of the path along the skeleton, mm.
+    """
+
+    ends: tuple[int, int]
+    path: tuple[int, ...]
+    length: float
+
+    @property
+    def former_nodes(self) -> int:
+        """Number of valence-two nodes the collapse removed from this branch."""
+        return len(self.path) - 2
+
+
+@dataclass(frozen=True)
+class CollapsedGraph:
+    """A skeleton with every topological branch collapsed into one edge.
+
+    Attributes
+    ----------
+    key_nodes : (K,) int ndarray
+        Original ids of the key nodes.
+    xyz : (K, 3) float ndarray
+        Their positions, mm.
+    branches : list of Branch
+        Edges of the collapsed graph; several may join the same two key nodes.
+    neighbours : list of frozenset of int
+        Key-node indices adjacent to each key node.
+    valence : (K,) int ndarray
+        Valence of each key node in the original skeleton.
+    incident : list of tuple of int
+        Indices into `branches` of the branches touching each key node.
+    """
+
+    key_nodes: np.ndarray
+    xyz: np.ndarray
+    branches: list[Branch]
+    neighbours: list[frozenset[int]]
+    valence: np.ndarray
+    incident: list[tuple[int, ...]]
+
+    @property
+    def total_length(self) -> float:
+        return float(sum(b.length for b in self.branches))
+
+    def index_of(self, node_id: int) -> int:
+        """Key-node index of original node `node_id` (ValueError if it is not a key node)."""
+        hits = np.flatnonzero(self.key_nodes == node_id)
+        if hits.size == 0:
+            raise ValueError(f"node {node_id} is not a key node (its valence is two)")
+        return int(hits[0])
+
+
+def adjacency(n_nodes: int, edges: np.ndarray) -> list[list[int]]:
+    """Neighbour lists of an undirected graph given as an (E, 2) edge array."""
+    adj: list[list[int]] = [[] for _ in range(n_nodes)]
+    for a, b in np.asarray(edges, int).reshape(-1, 2):
+        adj[a].append(b)
+        adj[b].append(a)
+    return adj
+
+
+def collapse(nodes: np.ndarray, edges: np.ndarray) -> CollapsedGraph:
+    """Collapse every topological branch of a skeleton into one edge.
+
+    Parameters
+    ----------
+    nodes : (N, 3) float ndarray
+        Node positions, mm.
+    edges : (E, 2) int ndarray
+        Undirected edges; cycles allowed, self-edges and duplicates are not.
+
+    Returns
+    -------
+    CollapsedGraph
+    """
+    nodes = np.asarray(nodes, float)
+    edges = np.asarray(edges, int).reshape(-1, 2)
+    if len(nodes) == 0:
+        raise ValueError("cannot collapse an empty skeleton")
+    if np.any(edges[:, 0] == edges[:, 1]):
+        raise ValueError("skeleton has a self-edge")
+    adj = adjacency(len(nodes), edges)
+    valence = np.array([len(a) for a in adj])
+    is_key = valence != 2
+    # A ring has no key node: promote one of its nodes per ring-only component.
+    seen = np.zeros(len(nodes), bool)
+    for start in range(len(nodes)):
+        if seen[start]:
+            continue
+        comp, stack = [], [start]
+        seen[start] = True
+        while stack:
+            u = stack.pop()
+            comp.append(u)
+            for w in adj[u]:
+                if not seen[w]:
+                    seen[w] = True
+                    stack.append(w)
+        if not is_key[comp].any():
+            is_key[min(comp)] = True
+    key_nodes = np.flatnonzero(is_key)
+    key_index = {int(k): i for i, k in enumerate(key_nodes)}
+
+    branches: list[Branch] = []
+    used_edges: set[tuple[int, int]] = set()
+    for k in key_nodes:
+        for first in adj[k]:
+            if (min(k, first), max(k, first)) in used_edges:
+                continue
+            path, prev, cur = [int(k)], int(k), int(first)
+            used_edges.add((min(prev, cur), max(prev, cur)))
+            while not is_key[cur]:
+                path.append(cur)
+                nxt = adj[cur][0] if adj[cur][0] != prev else adj[cur][1]
+                prev, cur = cur, nxt
+                used_edges.add((min(prev, cur), max(prev, cur)))
+            path.append(cur)
+            p = nodes[path]
+            length = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+            branches.append(Branch((key_index[int(k)], key_index[cur]), tuple(path), length))
+
+    neighbours: list[set[int]] = [set() for _ in key_nodes]
+    incident: list[list[int]] = [[] for _ in key_nodes]
+    for i, b in enumerate(branches):
+        a, c = b.ends
+        neighbours[a].add(c)
+        neighbours[c].add(a)
+        incident[a].append(i)
+        if c != a:
+            incident[c].append(i)
+    return CollapsedGraph(key_nodes, nodes[key_nodes], branches,
+                          [frozenset(s) for s in neighbours], valence[key_nodes],
+                          [tuple(s) for s in incident])
+
+
+def central_key_node(graph: CollapsedGraph) -> int:
+    """The most central branch node: least eccentricity (longest distance along branches to
+    any key node), ties broken by the smaller sum of distances. Used as the matching root,
+    so that two skeletons of one figure choose corresponding roots. Falls back on all key
+    nodes when there is no branch node (a single path or ring)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    k = len(graph.key_nodes)
+    if k == 1:
+        return 0
+    rows = [b.ends[0] for b in graph.branches] + [b.ends[1] for b in graph.branches]
+    cols = [b.ends[1] for b in graph.branches] + [b.ends[0] for b in graph.branches]
+    w = [max(b.length, 1e-9) for b in graph.branches] * 2
+    dist = shortest_path(coo_matrix((w, (rows, cols)), shape=(k, k)).tocsr(), directed=False)
+    dist[~np.isfinite(dist)] = 0.0  # other components do not decide centrality
+    candidates = np.flatnonzero(graph.valence > 2)
+    if candidates.size == 0:
+        candidates = np.arange(k)
+    ecc, total = dist[candidates].max(axis=1), dist[candidates].sum(axis=1)
+    order = np.lexsort((total, ecc))
+    return int(candidates[order[0]])

@@ -1,0 +1,358 @@
+"""Skeleton matching by branch-node valence and topological-branch lengths (Algorithms 1–4).
+
+Two skeletons are matched without any vertex correspondence: both are collapsed into graphs
+of key nodes (`skeleton.branches.collapse`), then a backtracking search assigns every key
+node of the first graph either to a key node of the second or to nothing (`match_graphs`,
+Algorithm 2) under the two constraints of `can_match` (Algorithm 3). Each complete assignment
+is rated by `evaluate` (Algorithm 4); the assignments within a tolerance of the best are
+re-sorted by the Euclidean distance between matched nodes (`geometry_sort`, step 6 of
+Algorithm 1) and returned best first.
+
+The rating, per branch of the first graph (the paper rates per node, each node carrying the
+branch to its parent; per branch is the same sum on a tree and is also defined on cycles),
+in percent of each skeleton's totals, so that a sparse ground-truth skeleton and a dense
+extracted one can be compared (the paper compares raw node counts, which only works between
+skeletons sampled alike):
+
+- both ends matched and joined in the second graph by an unused branch:
+  ``100 · (w_n |m_A/M_A − m_B/M_B| + w_l |l_A/L_A − l_B/L_B|)``,
+- otherwise ``100 · (w_n m_A/M_A + w_l l_A/L_A) + 1``,
+
+with m a branch's segment count (former nodes + 1), M the skeleton's total, l a branch's
+length, L the skeleton's total length, w_n = 1 − `length_weight`, w_l = `length_weight`. The
+"+1" makes leaving a branch unmatched cost more than an exact match, also for tiny branches.
+
+The search is exponential in the worst case. It is pruned by branch and bound: the error of
+the branches already decided is a lower bound on the final error, and a partial assignment
+whose bound exceeds the best complete one found so far plus the tolerance cannot contribute.
+Key nodes of the first graph are visited breadth first from its root, so that every node
+after the root has an already-matched neighbour and `can_match` leaves it only the
+neighbours of that neighbour's image as candidates. ``exhaustive=True`` turns the bound off
+(the paper's plain search, for benchmarks).
+
+References
+----------
+The paper in ``../shared/paper``, section 5.2 and Algorithms 1–4 of its appendix.
+"""
+from __future__ import annotations
+
+import json
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from skeleton.branches import CollapsedGraph, central_key_node, collapse
+
+UNMATCHED = -1
+
+
+@dataclass(frozen=True)
+class Solution:
+    """One complete assignment of the first graph's key nodes.
+
+    Attributes
+    ----------
+    assignment : tuple of int
+        For each key node of A, the key-node index in B or `UNMATCHED`.
+    branch_pairs : tuple of (int, int)
+        (branch of A, branch of B) index pairs for the matched branches.
+    error : float
+        Topological error (Algorithm 4), percent (see the module docstring).
+    geometry : float
+        Mean distance between matched key nodes after aligning their centroids, mm
+        (``inf`` until `geometry_sort` has run).
+    """
+
+    assignment: tuple[int, ...]
+    branch_pairs: tuple[tuple[int, int], ...]
+    error: float
+    geometry: float = math.inf
+
+
+@dataclass
+class Match:
+    """The result of `match_skeletons`: the best solution and the next-best ones."""
+
+    a: CollapsedGraph
+    b: CollapsedGraph
+    solutions: list[Solution]
+    root_a: int
+    root_b: int
+    searched: int = 0  # partial assignments visited
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def best(self) -> Solution:
+        return self.solutions[0]
+
+    def node_pairs(self, solution: Solution | None = None) -> list[tuple[int, int]]:
+        """Matched key nodes as (original id in A, original id in B)."""
+        s = solution or self.best
+        return [(int(self.a.key_nodes[i]), int(self.b.key_nodes[j]))
+                for i, j in enumerate(s.assignment) if j != UNMATCHED]
+
+    def to_json(self) -> dict:
+        def one(s: Solution) -> dict:
+            return {
+                "error": s.error,
+                "geometry_mm": s.geometry,
+                "node_pairs": [list(p) for p in self.node_pairs(s)],
+                "branch_pairs": [{"a": list(self.a.branches[i].path),
+                                  "b": list(self.b.branches[j].path)}
+                                 for i, j in s.branch_pairs],
+                "unmatched_a": [int(self.a.key_nodes[i])
+                                for i, j in enumerate(s.assignment) if j == UNMATCHED],
+            }
+        best, *rest = self.solutions
+        return {"format": "scanrig.match/v1", "units": "mm",
+                "root_a": int(self.a.key_nodes[self.root_a]),
+                "root_b": int(self.b.key_nodes[self.root_b]),
+                **one(best), "alternatives": [one(s) for s in rest], **self.meta}
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_json(), indent=1))
+
+
+def can_match(b: CollapsedGraph, a: CollapsedGraph, node_a: int, node_b: int,
+              assignment: list[int], used_b: set[int]) -> bool:
+    """Algorithm 3 (CanMatch): may key node `node_a` of A be matched onto `node_b` of B?
+
+    `node_b` must be free, have at least `node_a`'s valence, and be adjacent to the image
+    of every already-matched neighbour of `node_a`."""
+    if node_b in used_b:
+        return False
+    if a.valence[node_a] > b.valence[node_b]:
+        return False
+    for n in a.neighbours[node_a]:
+        m = assignment[n]
+        if n != node_a and m >= 0 and node_b not in b.neighbours[m]:
+            return False
+    return True
+
+
+class _Rater:
+    """Per-branch costs of Algorithm 4, with the B branches available between node pairs."""
+
+    def __init__(self, a: CollapsedGraph, b: CollapsedGraph, length_weight: float) -> None:
+        if not 0.0 <= length_weight <= 1.0:
+            raise ValueError(f"length_weight must lie in [0, 1], got {length_weight}")
+        self.w_l, self.w_n = 100.0 * length_weight, 100.0 * (1.0 - length_weight)
+        self.a, self.b = a, b
+        self.seg_a, self.len_a = self._shares(a)
+        self.seg_b, self.len_b = self._shares(b)
+        self.between: dict[tuple[int, int], list[int]] = {}
+        for j, br in enumerate(b.branches):
+            self.between.setdefault(tuple(sorted(br.ends)), []).append(j)
+
+    @staticmethod
+    def _shares(g: CollapsedGraph) -> tuple[np.ndarray, np.ndarray]:
+        seg = np.array([len(br.path) - 1 for br in g.branches], float)
+        length = np.array([br.length for br in g.branches], float)
+        return seg / max(seg.sum(), 1.0), length / max(length.sum(), 1e-12)
+
+    def unmatched(self, i: int) -> float:
+        return self.w_n * self.seg_a[i] + self.w_l * self.len_a[i] + 1.0
+
+    def pair(self, i: int, j: int) -> float:
+        return (self.w_n * abs(self.seg_a[i] - self.seg_b[j])
+                + self.w_l * abs(self.len_a[i] - self.len_b[j]))
+
+    def decide(self, branches_a: list[int], ends_b: tuple[int, int],
+               used: set[int]) -> tuple[float, list[tuple[int, int]]]:
+        """Best pairing of the A branches that join one pair of matched nodes with the free B
+        branches joining their images (greedy by cost: these groups have one or two members)."""
+        free = [j for j in self.between.get(tuple(sorted(ends_b)), []) if j not in used]
+        options = sorted((self.pair(i, j), i, j) for i in branches_a for j in free)
+        cost, pairs, done_a, done_b = 0.0, [], set(), set()
+        for c, i, j in options:
+            if i not in done_a and j not in done_b:
+                cost += c
+                pairs.append((i, j))
+                done_a.add(i)
+                done_b.add(j)
+        cost += sum(self.unmatched(i) for i in branches_a if i not in done_a)
+        return cost, pairs
+
+
+def evaluate(a: CollapsedGraph, b: CollapsedGraph, assignment: list[int],
+             length_weight: float = 0.5) -> tuple[float, list[tuple[int, int]]]:
+    """Algorithm 4 (Evaluate): topological error of a complete assignment, and the branch
+    pairs it implies. Defined on its own so a reader can hold it against the paper; the
+    search computes the same sum incrementally."""
+    rater = _Rater(a, b, length_weight)
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, br in enumerate(a.branches):
+        groups.setdefault(tuple(sorted(br.ends)), []).append(i)
+    error, pairs, used = 0.0, [], set()
+    for (u, v), members in groups.items():
+        mu, mv = assignment[u], assignment[v]
+        if mu == UNMATCHED or mv == UNMATCHED:
+            error += sum(rater.unmatched(i) for i in members)
+            continue
+        cost, p = rater.decide(members, (mu, mv), used)
+        used.update(j for _, j in p)
+        error += cost
+        pairs += p
+    return error, pairs
+
+
+def _bfs_order(a: CollapsedGraph, root: int) -> list[int]:
+    order, seen = [], set()
+    for start in [root] + list(range(len(a.key_nodes))):
+        if start in seen:
+            continue
+        seen.add(start)
+        queue = deque([start])
+        while queue:
+            u = queue.popleft()
+            order.append(u)
+            # Widest subtrees first: they constrain the search most.
+            for w in sorted(a.neighbours[u], key=lambda n: -a.valence[n]):
+                if w not in seen:
+                    seen.add(w)
+                    queue.append(w)
+    return order
+
+
+def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None,
+                 root_b: int | None = None, *, length_weight: float = 0.5,
+                 tolerance: float = 2.0, exhaustive: bool = False,
+                 max_solutions: int = 64) -> tuple[list[Solution], int]:
+    """Algorithm 2 (MatchGraphs): all assignments of A's key nodes within `tolerance` of the
+    best, sorted by error.
+
+    Parameters
+    ----------
+    a, b : CollapsedGraph
+    root_a : int, optional
+        Key node of A visited first. `root_b`, if given, forces its image.
+    length_weight : float
+        Weight in [0, 1] of the branch-length difference; the segment-count difference gets
+        the rest.
+    tolerance : float
+        Keep solutions whose error is at most best + tolerance (percent, as the error).
+    exhaustive : bool
+        Visit every assignment (no bound), as the paper's plain backtracking does.
+    max_solutions : int
+        At most this many solutions are returned.
+
+    Returns
+    -------
+    solutions, visited
+        Solutions best first, and the number of partial assignments visited.
+    """
+    rater = _Rater(a, b, length_weight)
+    order = _bfs_order(a, central_key_node(a) if root_a is None else root_a)
+    position = {u: k for k, u in enumerate(order)}
+    # The A branches decided when node order[k] is assigned, grouped by their end pair.
+    decided_at: list[dict[tuple[int, int], list[int]]] = [{} for _ in order]
+    for i, br in enumerate(a.branches):
+        u, v = br.ends
+        k = max(position[u], position[v])
+        decided_at[k].setdefault(tuple(sorted((u, v))), []).append(i)
+
+    assignment = [UNMATCHED] * len(order)
+    used_nodes: set[int] = set()
+    used_branches: set[int] = set()
+    pairs: list[tuple[int, int]] = []
+    found: list[tuple[float, tuple[int, ...], tuple[tuple[int, int], ...]]] = []
+    best = [math.inf]
+    visited = [0]
+
+    def step_cost(k: int) -> tuple[float, list[tuple[int, int]]]:
+        cost, new_pairs = 0.0, []
+        for (u, v), members in decided_at[k].items():
+            mu, mv = assignment[u], assignment[v]
+            if mu == UNMATCHED or mv == UNMATCHED:
+                cost += sum(rater.unmatched(i) for i in members)
+            else:
+                c, p = rater.decide(members, (mu, mv), used_branches | {j for _, j in new_pairs})
+                cost += c
+                new_pairs += p
+        return cost, new_pairs
+
+    def recurse(k: int, error: float) -> None:
+        visited[0] += 1
+        if k == len(order):
+            found.append((error, tuple(assignment), tuple(pairs)))
+            best[0] = min(best[0], error)
+            return
+        u = order[k]
+        if k == 0 and root_b is not None:
+            candidates = [root_b]
+        else:
+            matched_nb = [assignment[n] for n in a.neighbours[u] if assignment[n] >= 0]
+            pool = b.neighbours[matched_nb[0]] if matched_nb else range(len(b.key_nodes))
+            candidates = [c for c in pool if can_match(b, a, u, c, assignment, used_nodes)]
+            candidates.sort(key=lambda c: abs(int(b.valence[c]) - int(a.valence[u])))
+            candidates.append(UNMATCHED)
+        for c in candidates:
+            assignment[u] = c
+            cost, new_pairs = step_cost(k)
+            if exhaustive or error + cost <= best[0] + tolerance:
+                if c != UNMATCHED:
+                    used_nodes.add(c)
+                used_branches.update(j for _, j in new_pairs)
+                pairs.extend(new_pairs)
+                recurse(k + 1, error + cost)
+                del pairs[len(pairs) - len(new_pairs):]
+                used_branches.difference_update(j for _, j in new_pairs)
+                used_nodes.discard(c)
+            assignment[u] = UNMATCHED
+
+    recurse(0, 0.0)
+    found.sort(key=lambda s: s[0])
+    keep = [Solution(asg, bp, err) for err, asg, bp in found if err <= best[0] + tolerance]
+    return keep[:max_solutions], visited[0]
+
+
+def geometry_sort(a: CollapsedGraph, b: CollapsedGraph, solutions: list[Solution]) -> list[Solution]:
+    """Step 6 of Algorithm 1 (GeometrySort): order solutions by the mean Euclidean distance
+    between matched key nodes, after moving each skeleton's matched nodes to a common
+    centroid. No rotation is removed: both skeletons are in the rig's world frame, and
+    removing it would let a 180° turn swap left and right limbs."""
+    rated = []
+    for s in solutions:
+        ia = [i for i, j in enumerate(s.assignment) if j != UNMATCHED]
+        ib = [s.assignment[i] for i in ia]
+        if len(ia) < 2:
+            g = 0.0
+        else:
+            pa, pb = a.xyz[ia], b.xyz[ib]
+            g = float(np.linalg.norm((pa - pa.mean(0)) - (pb - pb.mean(0)), axis=1).mean())
+        rated.append(Solution(s.assignment, s.branch_pairs, s.error, g))
+    # Topology decided the shortlist; geometry orders it, topology breaks exact ties.
+    return sorted(rated, key=lambda s: (round(s.geometry, 6), s.error))
+
+
+def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarray,
+                    edges_b: np.ndarray, *, length_weight: float = 0.5, tolerance: float = 2.0,
+                    exhaustive: bool = False) -> Match:
+    """Algorithm 1 (MatchSkeletons): match skeleton A onto skeleton B.
+
+    Parameters
+    ----------
+    nodes_a, nodes_b : (N, 3) float ndarray
+        Node positions, mm, both in the same (world) frame.
+    edges_a, edges_b : (E, 2) int ndarray
+        Undirected edges.
+    length_weight, tolerance, exhaustive
+        See `match_graphs`.
+
+    Returns
+    -------
+    Match
+        Solutions best first; ``match.node_pairs()`` gives the key-node pairs.
+    """
+    a, b = collapse(nodes_a, edges_a), collapse(nodes_b, edges_b)
+    root_a = central_key_node(a)
+    solutions, visited = match_graphs(a, b, root_a, length_weight=length_weight,
+                                      tolerance=tolerance, exhaustive=exhaustive)
+    solutions = geometry_sort(a, b, solutions)
+    root_b = solutions[0].assignment[root_a]
+    if root_b == UNMATCHED:
+        root_b = central_key_node(b)
+    return Match(a, b, solutions, root_a, root_b, visited)

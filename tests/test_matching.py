@@ -1,0 +1,159 @@
+"""Skeleton matching (Algorithms 1–4) on skeletons whose correspondence is known."""
+import time
+
+import numpy as np
+import pytest
+
+from skeleton.branches import collapse, central_key_node
+from skeleton.matching import UNMATCHED, evaluate, match_graphs, match_skeletons
+
+# A stick humanoid, mm: name -> (position, parent). Left is +x.
+HUMANOID = {
+    "pelvis": ((0, 0, 150), None), "chest": ((0, 0, 215), "pelvis"),
+    "head": ((0, 0, 290), "chest"),
+    "l_elbow": ((55, 0, 200), "chest"), "l_hand": ((100, 0, 175), "l_elbow"),
+    "r_elbow": ((-55, 0, 200), "chest"), "r_hand": ((-100, 0, 175), "r_elbow"),
+    "l_knee": ((20, 0, 80), "pelvis"), "l_foot": ((22, 0, 5), "l_knee"),
+    "r_knee": ((-20, 0, 80), "pelvis"), "r_foot": ((-22, 0, 5), "r_knee"),
+}
+
+
+def stick(joints=HUMANOID, step=None, rng=None, noise=0.0, extra=()):
+    """Nodes and edges of a stick figure; `step` (mm) resamples every bone like an extracted
+    skeleton; returns (nodes, edges, name -> node id)."""
+    names = list(joints)
+    nodes, edges, ids = [], [], {}
+    for n in names:
+        ids[n] = len(nodes)
+        nodes.append(np.array(joints[n][0], float))
+    for n in names:
+        parent = joints[n][1]
+        if parent is None:
+            continue
+        a, b = ids[parent], ids[n]
+        if step:
+            k = max(int(np.linalg.norm(nodes[b] - nodes[a]) // step), 1)
+            prev = a
+            for t in np.linspace(0, 1, k + 1)[1:-1]:
+                nodes.append(nodes[a] * (1 - t) + nodes[b] * t)
+                edges.append((prev, len(nodes) - 1))
+                prev = len(nodes) - 1
+            edges.append((prev, b))
+        else:
+            edges.append((a, b))
+    for a, b in extra:
+        edges.append((ids[a], ids[b]))
+    nodes = np.array(nodes)
+    if noise:
+        nodes = nodes + rng.normal(0, noise, nodes.shape)
+    return nodes, np.array(edges), ids
+
+
+def posed(joints, name, angle, axis=(0, 1, 0)):
+    """Rotate the subtree below `name` about its parent joint."""
+    from scipy.spatial.transform import Rotation
+    pivot = np.array(joints[joints[name][1]][0], float)
+    R = Rotation.from_rotvec(np.asarray(axis, float) * angle).as_matrix()
+    out = dict(joints)
+    below = {name}
+    changed = True
+    while changed:
+        changed = False
+        for n, (_, p) in joints.items():
+            if p in below and n not in below:
+                below.add(n)
+                changed = True
+    for n in below:
+        out[n] = (tuple(R @ (np.array(joints[n][0], float) - pivot) + pivot), joints[n][1])
+    return out
+
+
+def test_collapse_keeps_branch_lengths_and_node_counts():
+    nodes, edges, ids = stick(step=5.0)
+    g = collapse(nodes, edges)
+    assert sorted(g.valence.tolist()) == [1] * 5 + [3, 4]
+    assert len(g.branches) == 6
+    arm = next(b for b in g.branches if ids["l_hand"] in (b.path[0], b.path[-1]))
+    true_len = (np.linalg.norm(np.subtract(HUMANOID["l_elbow"][0], HUMANOID["chest"][0]))
+                + np.linalg.norm(np.subtract(HUMANOID["l_hand"][0], HUMANOID["l_elbow"][0])))
+    assert arm.length == pytest.approx(true_len)
+    assert arm.former_nodes == len(arm.path) - 2 > 10
+
+
+def test_central_root_is_the_same_junction_in_two_poses():
+    a = collapse(*stick(step=5.0)[:2])
+    b = collapse(*stick(posed(HUMANOID, "l_elbow", 1.2), step=4.0)[:2])
+    assert a.key_nodes[central_key_node(a)] == 0  # pelvis
+    assert b.key_nodes[central_key_node(b)] == 0
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_limbs_map_onto_the_same_limbs_across_poses_and_samplings(seed):
+    rng = np.random.default_rng(seed)
+    pose = posed(posed(HUMANOID, "l_elbow", rng.uniform(-1.5, 1.5)), "r_knee",
+                 rng.uniform(-1.0, 1.0), axis=(1, 0, 0))
+    na, ea, ida = stick(HUMANOID)                       # ground-truth joints only
+    nb, eb, idb = stick(pose, step=rng.uniform(3, 6), rng=rng, noise=0.8)  # "extracted"
+    m = match_skeletons(na, ea, nb, eb)
+    pairs = dict(m.node_pairs())
+    for limb in ("head", "l_hand", "r_hand", "l_foot", "r_foot", "pelvis", "chest"):
+        assert pairs[ida[limb]] == idb[limb], limb
+
+
+def test_an_extra_limb_is_left_unmapped_and_the_rest_matches():
+    # The figure with the extra limb is the second skeleton: its pelvis has valence 4, and a
+    # node may only map onto one of equal or higher valence (CanMatch).
+    with_tail = dict(HUMANOID, tail_tip=((0, -60, 120), "pelvis"))
+    na, ea, ida = stick(HUMANOID, step=5.0)
+    nb, eb, idb = stick(with_tail, step=4.0)
+    m = match_skeletons(na, ea, nb, eb)
+    pairs = dict(m.node_pairs())
+    assert idb["tail_tip"] not in pairs.values()
+    for limb in ("head", "l_hand", "r_hand", "l_foot", "r_foot", "pelvis", "chest"):
+        assert pairs[ida[limb]] == idb[limb]
+    tail = next(j for j, br in enumerate(m.b.branches) if idb["tail_tip"] in br.path)
+    assert tail not in {j for _, j in m.best.branch_pairs}
+    assert len(m.best.branch_pairs) == len(m.a.branches)
+
+
+def test_the_next_best_solutions_are_the_mirrored_ones():
+    na, ea, ida = stick(step=5.0)
+    m = match_skeletons(na, ea, na, ea)
+    assert m.best.error == 0 and m.best.geometry == 0
+    mirrored = [s for s in m.solutions[1:] if s.error == 0]
+    assert mirrored, "the left/right swap has the same topology and must be a candidate"
+    assert all(s.geometry > 10 for s in mirrored)
+
+
+def test_evaluate_agrees_with_the_incremental_search():
+    na, ea, _ = stick(step=5.0)
+    nb, eb, _ = stick(posed(HUMANOID, "l_knee", 0.7), step=3.0)
+    a, b = collapse(na, ea), collapse(nb, eb)
+    sols, _ = match_graphs(a, b, central_key_node(a))
+    for s in sols:
+        err, pairs = evaluate(a, b, list(s.assignment))
+        assert err == pytest.approx(s.error)
+        assert sorted(pairs) == sorted(s.branch_pairs)
+
+
+def test_a_cycle_matches_a_cycle():
+    # Hand on hip: the left hand joins the pelvis, closing a loop.
+    loop = posed(HUMANOID, "l_elbow", 0.0)
+    na, ea, ida = stick(loop, step=5.0, extra=[("l_hand", "pelvis")])
+    nb, eb, idb = stick(loop, step=4.0, extra=[("l_hand", "pelvis")])
+    m = match_skeletons(na, ea, nb, eb)
+    pairs = dict(m.node_pairs())
+    assert pairs[ida["chest"]] == idb["chest"] and pairs[ida["pelvis"]] == idb["pelvis"]
+    assert len(m.best.branch_pairs) == len(m.a.branches)
+
+
+def test_pruned_search_finds_what_the_exhaustive_one_finds_and_is_fast():
+    na, ea, _ = stick(step=5.0)
+    nb, eb, _ = stick(posed(HUMANOID, "r_elbow", -0.8), step=4.0)
+    t0 = time.perf_counter()
+    fast = match_skeletons(na, ea, nb, eb)
+    t_fast = time.perf_counter() - t0
+    slow = match_skeletons(na, ea, nb, eb, exhaustive=True)
+    assert fast.best.assignment == slow.best.assignment
+    assert fast.searched < slow.searched
+    assert t_fast < 0.05  # the issue's figure is 20 ms; allow slack for a loaded CI machine
