@@ -1,0 +1,301 @@
+"""Decoding of structured-light stacks into camera pixel -> projector pixel correspondences.
+
+Two decoders, both vectorised over pixels:
+
+- `decode` for the scanrig pattern set (`reconstruction.patterns.PatternSet`): Gray code plus
+  N-step phase shift, sub-pixel. The wrapped phase comes from the N-step formula
+  ``phi = atan2(sum I_n sin d_n, sum I_n cos d_n)``; the Gray code counts the periods. At a
+  codeword boundary the Gray bit that changes there is unreliable (blur, noise), and a period
+  count that is off by one there moves the point by a whole period. The complementary Gray code
+  (Zhang et al. 2012) repairs this: ``k1`` is decoded from the ordinary bits, ``k2`` from
+  those plus the extra bit (whose stripes are centred on the codeword boundaries, so it is
+  reliable exactly there), and the wrapped phase picks: ``k2`` for ``phi < pi/2``,
+  ``k1`` for ``pi/2 <= phi < 3 pi/2``, ``k2 - 1`` for ``phi >= 3 pi/2``.
+- `decode_opencv_graycode` for OpenCV ``GrayCodePattern`` stacks, whole pixels, with the
+  thresholds of OpenCV's ``getProjPixel`` and shadow masks.
+
+Thresholds are in grey levels of the stack's dtype (8-bit defaults; scale them for 16-bit).
+
+References
+----------
+Q. Zhang, X. Su, L. Xiang, X. Sun, "3-D shape measurement based on complementary Gray-code
+light", Optics and Lasers in Engineering 50(4), 2012, 574-579.
+C. Zuo, L. Huang, M. Zhang, Q. Chen, A. Asundi, "Temporal phase unwrapping algorithms for
+fringe projection profilometry: a comparative review", Optics and Lasers in Engineering 85,
+2016, 84-103.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from reconstruction.errors import DecodeError
+from reconstruction.patterns import AxisLayout, FrameLayout, PatternSet, opencv_graycode_layout
+
+
+@dataclass
+class Correspondence:
+    """Per camera pixel: the projector pixel it sees.
+
+    Attributes
+    ----------
+    u, v : (H, W) float32
+        Projector column and row in projector pixels (OpenCV convention: pixel centres at
+        integers), NaN where `mask` is False.
+    mask : (H, W) bool
+        True where the pixel was decoded.
+    quality : (H, W) float32
+        Decoder confidence in grey levels: the smaller phase modulation amplitude of the two
+        axes for `decode`, the smallest |pattern - inverse| over the bits for
+        `decode_opencv_graycode`; 0 where `mask` is False.
+    proj_size : (int, int)
+        Projector (width, height) the coordinates refer to.
+    """
+
+    u: np.ndarray
+    v: np.ndarray
+    mask: np.ndarray
+    quality: np.ndarray
+    proj_size: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        shape = np.shape(self.mask)
+        for name in ("u", "v", "quality"):
+            if np.shape(getattr(self, name)) != shape:
+                raise DecodeError(f"Correspondence.{name} has shape {np.shape(getattr(self, name))}, "
+                                  f"mask has {shape}")
+        if len(shape) != 2:
+            raise DecodeError(f"Correspondence arrays must be 2-D (H, W), got shape {shape}")
+        self.u = np.asarray(self.u, np.float32)
+        self.v = np.asarray(self.v, np.float32)
+        self.mask = np.asarray(self.mask, bool)
+        self.quality = np.asarray(self.quality, np.float32)
+        self.proj_size = (int(self.proj_size[0]), int(self.proj_size[1]))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Camera (height, width)."""
+        return self.mask.shape
+
+    def save(self, path: str | Path) -> None:
+        """Write a compressed .npz with arrays u, v, mask, quality, proj_size."""
+        np.savez_compressed(path, u=self.u, v=self.v, mask=self.mask, quality=self.quality,
+                            proj_size=np.array(self.proj_size, np.int64))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Correspondence":
+        path = Path(path)
+        try:
+            with np.load(path) as z:
+                missing = {"u", "v", "mask", "quality", "proj_size"} - set(z.files)
+                if missing:
+                    raise DecodeError(f"{path}: not a correspondence file, missing {sorted(missing)}")
+                return cls(z["u"], z["v"], z["mask"], z["quality"], tuple(z["proj_size"].tolist()))
+        except (OSError, ValueError) as e:
+            if isinstance(e, DecodeError):
+                raise
+            raise DecodeError(f"{path}: cannot read correspondence: {e}") from None
+
+
+def _check_stack(stack: np.ndarray, layout: FrameLayout) -> np.ndarray:
+    stack = np.asarray(stack)
+    if stack.ndim != 3:
+        raise DecodeError(f"stack must be (frames, height, width), got shape {stack.shape}")
+    if stack.shape[0] != layout.n_frames:
+        raise DecodeError(f"stack has {stack.shape[0]} frames, the {layout.kind} layout for a "
+                          f"{layout.col.size}x{layout.row.size} projector has {layout.n_frames}")
+    if not (np.issubdtype(stack.dtype, np.integer) or np.issubdtype(stack.dtype, np.floating)):
+        raise DecodeError(f"stack dtype {stack.dtype} is not numeric")
+    return stack
+
+
+def _signed(frame: np.ndarray) -> np.ndarray:
+    """A frame in a type where differences do not wrap."""
+    if frame.dtype == np.uint8:
+        return frame.astype(np.int16)
+    if np.issubdtype(frame.dtype, np.integer):
+        return frame.astype(np.int32)
+    return frame.astype(np.float32, copy=False)
+
+
+def _gray_decode(stack: np.ndarray, pairs: tuple[tuple[int, int], ...], threshold: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Binary value of a Gray code read from (pattern, inverse) pairs.
+
+    Returns
+    -------
+    code : (H, W) int32
+        Decimal value; bit = 1 where pattern > inverse (as OpenCV).
+    uncertain : (H, W) uint8
+        How many bits had |pattern - inverse| < threshold.
+    min_contrast : (H, W) float32
+        Smallest |pattern - inverse| over the bits.
+    """
+    shape = stack.shape[1:]
+    code = np.zeros(shape, np.int32)
+    binary_bit = np.zeros(shape, np.int32)
+    uncertain = np.zeros(shape, np.uint8)
+    min_contrast = np.full(shape, np.inf, np.float32)
+    for p, q in pairs:
+        d = _signed(stack[p]) - _signed(stack[q])
+        # Binary bits are the running XOR of the Gray bits, most significant first.
+        binary_bit ^= d > 0
+        code = (code << 1) | binary_bit
+        ad = np.abs(d)
+        uncertain += ad < threshold
+        np.minimum(min_contrast, ad, out=min_contrast)
+    return code, uncertain, min_contrast
+
+
+def _wrapped_phase(stack: np.ndarray, indices: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """N-step phase: phi in [0, 2 pi) and modulation amplitude B (grey levels), float32."""
+    n = len(indices)
+    s = np.zeros(stack.shape[1:], np.float32)
+    c = np.zeros(stack.shape[1:], np.float32)
+    for i, index in enumerate(indices):
+        f = stack[index].astype(np.float32)
+        delta = 2.0 * np.pi * i / n
+        s += np.float32(np.sin(delta)) * f
+        c += np.float32(np.cos(delta)) * f
+    phi = np.arctan2(s, c)
+    phi[phi < 0] += np.float32(2.0 * np.pi)
+    return phi, np.float32(2.0 / n) * np.hypot(s, c)
+
+
+def _decode_phase_axis(stack: np.ndarray, ax: AxisLayout, min_contrast: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One axis of the scanrig set: (coordinate float32, valid bool, modulation float32)."""
+    two_pi = np.float32(2.0 * np.pi)
+    phi, modulation = _wrapped_phase(stack, ax.phase)
+    k1, uncertain, _ = _gray_decode(stack, ax.gray, min_contrast)
+    near_boundary = (phi < two_pi / 4) | (phi >= 3 * two_pi / 4)
+    if ax.extra is not None:
+        p, q = ax.extra
+        d = _signed(stack[p]) - _signed(stack[q])
+        extra_bit = (d > 0).astype(np.int32) ^ (k1 & 1)
+        k2 = (((k1 << 1) | extra_bit) + 1) >> 1
+        k = np.where(phi < two_pi / 4, k2, np.where(phi >= 3 * two_pi / 4, k2 - 1, k1))
+        # Near a boundary one ordinary bit may be ambiguous (the one that changes there) but
+        # the extra bit must be clear; mid-codeword the ordinary bits must all be clear.
+        confident = np.where(near_boundary, (uncertain <= 1) & (np.abs(d) >= min_contrast),
+                             uncertain == 0)
+    else:
+        # Without the extra bit, a wrong period count is a one-period spike along the
+        # codeword boundaries; the 5x5 median of the unwrapped phase corrects it.
+        periods = phi / two_pi + k1.astype(np.float32)
+        median = cv2.medianBlur(periods, 5)
+        k = k1 + np.rint(median - periods).astype(np.int32)
+        confident = np.where(near_boundary, uncertain <= 1, uncertain == 0)
+    periods = phi / two_pi + k.astype(np.float32)
+    coord = periods * np.float32(ax.period_px) - np.float32(0.5)
+    # The chosen count may differ from k1 only by the boundary correction: the result must
+    # stay within a quarter period of codeword k1.
+    offset = periods - k1.astype(np.float32)
+    valid = confident & (offset >= -0.25) & (offset < 1.25)
+    valid &= (coord >= -0.5) & (coord < ax.size - 0.5)
+    return coord, valid, modulation
+
+
+def decode(stack: np.ndarray, ps: PatternSet, *, min_contrast: float = 5.0,
+           shadow_thresh: float = 20.0, min_modulation: float = 5.0) -> Correspondence:
+    """Decode a scanrig Gray-code + phase-shift stack to sub-pixel projector coordinates.
+
+    Parameters
+    ----------
+    stack : (M, H, W) uint8, uint16 or float
+        Camera frames in the order of ``ps.layout()``.
+    ps : PatternSet
+    min_contrast : float
+        A Gray bit with |pattern - inverse| below this (grey levels) is ambiguous; a pixel is
+        rejected when a bit its period count depends on is ambiguous (see the module
+        docstring: near a codeword boundary one ordinary bit may be).
+    shadow_thresh : float
+        Pixels with white - black below this (grey levels) are in shadow and rejected.
+    min_modulation : float
+        Pixels whose phase modulation amplitude is below this on either axis are rejected.
+
+    Returns
+    -------
+    Correspondence
+        Sub-pixel u, v; quality = min of the two axes' modulation amplitudes.
+    """
+    if not isinstance(ps, PatternSet):
+        raise DecodeError(f"decode needs a PatternSet, got {type(ps).__name__}")
+    layout = ps.layout()
+    stack = _check_stack(stack, layout)
+    lit = (_signed(stack[layout.white]) - _signed(stack[layout.black])) >= shadow_thresh
+    u, valid_u, mod_u = _decode_phase_axis(stack, layout.col, min_contrast)
+    v, valid_v, mod_v = _decode_phase_axis(stack, layout.row, min_contrast)
+    quality = np.minimum(mod_u, mod_v)
+    mask = lit & valid_u & valid_v & (quality >= min_modulation)
+    return _masked(u, v, mask, quality, (ps.width, ps.height))
+
+
+def decode_opencv_graycode(stack: np.ndarray, proj_w: int, proj_h: int, white_thresh: float = 5,
+                           black_thresh: float = 40) -> Correspondence:
+    """Decode an OpenCV ``GrayCodePattern`` stack (see `opencv_graycode_layout`), whole pixels.
+
+    Same decisions as OpenCV's ``GrayCodePattern::getProjPixel`` plus its shadow mask, for
+    every pixel at once: bit = 1 where pattern > inverse; a pixel is rejected when any bit has
+    |pattern - inverse| < `white_thresh`, when |white - black| <= `black_thresh`, or when the
+    decoded column/row is outside the projector.
+
+    Parameters
+    ----------
+    stack : (2 (ceil(log2 proj_w) + ceil(log2 proj_h)) + 2, H, W) integer or float
+        The pattern/inverse pairs, columns then rows, then white, then black.
+    proj_w, proj_h : int
+        Projector resolution.
+
+    Returns
+    -------
+    Correspondence
+        Integer-valued u, v (float32); quality = smallest |pattern - inverse| over all bits.
+    """
+    layout = opencv_graycode_layout(proj_w, proj_h)
+    stack = _check_stack(stack, layout)
+    x, bad_x, con_x = _gray_decode(stack, layout.col.gray, white_thresh)
+    y, bad_y, con_y = _gray_decode(stack, layout.row.gray, white_thresh)
+    lit = np.abs(_signed(stack[layout.white]) - _signed(stack[layout.black])) > black_thresh
+    mask = lit & (bad_x == 0) & (bad_y == 0) & (x < proj_w) & (y < proj_h)
+    return _masked(x.astype(np.float32), y.astype(np.float32), mask, np.minimum(con_x, con_y),
+                   (proj_w, proj_h))
+
+
+def _masked(u: np.ndarray, v: np.ndarray, mask: np.ndarray, quality: np.ndarray,
+            proj_size: tuple[int, int]) -> Correspondence:
+    u[~mask] = np.nan
+    v[~mask] = np.nan
+    quality = np.where(mask, quality, np.float32(0)).astype(np.float32)
+    return Correspondence(u, v, mask, quality, proj_size)
+
+
+def save_previews(corr: Correspondence, out_dir: str | Path) -> dict[str, Path]:
+    """Write PNG previews of a correspondence: u.png, v.png (turbo colour map over the
+    projector's range, black where invalid), mask.png (white = decoded), quality.png.
+
+    Returns
+    -------
+    dict of name -> path written
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    w, h = corr.proj_size
+    images = {}
+    for name, values, top in (("u", corr.u, w - 1), ("v", corr.v, h - 1),
+                              ("quality", corr.quality, float(np.max(corr.quality, initial=1.0)))):
+        scaled = np.clip(np.nan_to_num(values, nan=0.0) * (255.0 / max(top, 1e-6)), 0, 255)
+        colour = cv2.applyColorMap(scaled.astype(np.uint8), cv2.COLORMAP_TURBO)
+        colour[~corr.mask] = 0
+        images[name] = colour
+    images["mask"] = corr.mask.astype(np.uint8) * 255
+    paths = {}
+    for name, image in images.items():
+        path = out / f"{name}.png"
+        if not cv2.imwrite(str(path), image):
+            raise DecodeError(f"{path}: could not write preview")
+        paths[name] = path
+    return paths
