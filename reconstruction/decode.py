@@ -121,6 +121,16 @@ def _signed(frame: np.ndarray) -> np.ndarray:
     return frame.astype(np.float32, copy=False)
 
 
+_CV_ABSDIFF_TYPES = (np.uint8, np.uint16, np.int16, np.float32)
+
+
+def _absdiff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|a - b| without wrap-around; OpenCV's multithreaded kernel where the dtype allows."""
+    if a.dtype in _CV_ABSDIFF_TYPES and a.flags.c_contiguous and b.flags.c_contiguous:
+        return cv2.absdiff(a, b)
+    return np.abs(_signed(a) - _signed(b))
+
+
 def _gray_decode(stack: np.ndarray, pairs: tuple[tuple[int, int], ...], threshold: float
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Binary value of a Gray code read from (pattern, inverse) pairs.
@@ -132,22 +142,22 @@ def _gray_decode(stack: np.ndarray, pairs: tuple[tuple[int, int], ...], threshol
     uncertain : (H, W) uint8
         How many bits had |pattern - inverse| < threshold.
     min_contrast : (H, W) float32
-        Smallest |pattern - inverse| over the bits.
+        Smallest |pattern - inverse| over the bits, grey levels.
     """
     shape = stack.shape[1:]
     code = np.zeros(shape, np.int32)
-    binary_bit = np.zeros(shape, np.int32)
+    binary_bit = np.zeros(shape, bool)
     uncertain = np.zeros(shape, np.uint8)
-    min_contrast = np.full(shape, np.inf, np.float32)
+    min_contrast = None
     for p, q in pairs:
-        d = _signed(stack[p]) - _signed(stack[q])
         # Binary bits are the running XOR of the Gray bits, most significant first.
-        binary_bit ^= d > 0
-        code = (code << 1) | binary_bit
-        ad = np.abs(d)
+        binary_bit ^= stack[p] > stack[q]
+        np.left_shift(code, 1, out=code)
+        code |= binary_bit
+        ad = _absdiff(stack[p], stack[q])
         uncertain += ad < threshold
-        np.minimum(min_contrast, ad, out=min_contrast)
-    return code, uncertain, min_contrast
+        min_contrast = ad if min_contrast is None else np.minimum(min_contrast, ad)
+    return code, uncertain, min_contrast.astype(np.float32)
 
 
 def _wrapped_phase(stack: np.ndarray, indices: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -158,42 +168,44 @@ def _wrapped_phase(stack: np.ndarray, indices: tuple[int, ...]) -> tuple[np.ndar
     for i, index in enumerate(indices):
         f = stack[index].astype(np.float32)
         delta = 2.0 * np.pi * i / n
-        s += np.float32(np.sin(delta)) * f
-        c += np.float32(np.cos(delta)) * f
-    phi = np.arctan2(s, c)
-    phi[phi < 0] += np.float32(2.0 * np.pi)
-    return phi, np.float32(2.0 / n) * np.hypot(s, c)
+        for acc, weight in ((s, np.sin(delta)), (c, np.cos(delta))):
+            if abs(weight) > 1e-9:  # 4-step: half the weights are exactly 0
+                cv2.scaleAdd(f, float(weight), acc, dst=acc)
+    phi = cv2.phase(c, s)  # atan2(s, c) in [0, 2 pi)
+    modulation = cv2.magnitude(s, c)
+    modulation *= np.float32(2.0 / n)
+    return phi, modulation
 
 
 def _decode_phase_axis(stack: np.ndarray, ax: AxisLayout, min_contrast: float
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One axis of the scanrig set: (coordinate float32, valid bool, modulation float32)."""
-    two_pi = np.float32(2.0 * np.pi)
     phi, modulation = _wrapped_phase(stack, ax.phase)
     k1, uncertain, _ = _gray_decode(stack, ax.gray, min_contrast)
-    near_boundary = (phi < two_pi / 4) | (phi >= 3 * two_pi / 4)
+    low = phi < np.float32(np.pi / 2)
+    high = phi >= np.float32(3 * np.pi / 2)
+    near_boundary = low | high
     if ax.extra is not None:
         p, q = ax.extra
-        d = _signed(stack[p]) - _signed(stack[q])
-        extra_bit = (d > 0).astype(np.int32) ^ (k1 & 1)
-        k2 = (((k1 << 1) | extra_bit) + 1) >> 1
-        k = np.where(phi < two_pi / 4, k2, np.where(phi >= 3 * two_pi / 4, k2 - 1, k1))
+        # k2 = ((k1 << 1 | b) + 1) >> 1 = k1 + b, with b the extra bit in binary.
+        b = (stack[p] > stack[q]) ^ (k1 & 1).astype(bool)
+        correction = b.astype(np.int8)
+        correction[high] -= 1
+        correction[~near_boundary] = 0
         # Near a boundary one ordinary bit may be ambiguous (the one that changes there) but
         # the extra bit must be clear; mid-codeword the ordinary bits must all be clear.
-        confident = np.where(near_boundary, (uncertain <= 1) & (np.abs(d) >= min_contrast),
-                             uncertain == 0)
+        extra_clear = _absdiff(stack[p], stack[q]) >= min_contrast
+        confident = np.where(near_boundary, (uncertain <= 1) & extra_clear, uncertain == 0)
     else:
         # Without the extra bit, a wrong period count is a one-period spike along the
         # codeword boundaries; the 5x5 median of the unwrapped phase corrects it.
-        periods = phi / two_pi + k1.astype(np.float32)
-        median = cv2.medianBlur(periods, 5)
-        k = k1 + np.rint(median - periods).astype(np.int32)
+        periods = phi * np.float32(1 / (2 * np.pi)) + k1.astype(np.float32)
+        correction = np.rint(cv2.medianBlur(periods, 5) - periods).astype(np.int8)
         confident = np.where(near_boundary, uncertain <= 1, uncertain == 0)
-    periods = phi / two_pi + k.astype(np.float32)
-    coord = periods * np.float32(ax.period_px) - np.float32(0.5)
-    # The chosen count may differ from k1 only by the boundary correction: the result must
-    # stay within a quarter period of codeword k1.
-    offset = periods - k1.astype(np.float32)
+    # Position inside codeword k1, in periods; the boundary correction may move it by at
+    # most a quarter period outside [0, 1).
+    offset = phi * np.float32(1 / (2 * np.pi)) + correction
+    coord = (offset + k1) * np.float32(ax.period_px) - np.float32(0.5)
     valid = confident & (offset >= -0.25) & (offset < 1.25)
     valid &= (coord >= -0.5) & (coord < ax.size - 0.5)
     return coord, valid, modulation
@@ -259,7 +271,7 @@ def decode_opencv_graycode(stack: np.ndarray, proj_w: int, proj_h: int, white_th
     stack = _check_stack(stack, layout)
     x, bad_x, con_x = _gray_decode(stack, layout.col.gray, white_thresh)
     y, bad_y, con_y = _gray_decode(stack, layout.row.gray, white_thresh)
-    lit = np.abs(_signed(stack[layout.white]) - _signed(stack[layout.black])) > black_thresh
+    lit = _absdiff(stack[layout.white], stack[layout.black]) > black_thresh
     mask = lit & (bad_x == 0) & (bad_y == 0) & (x < proj_w) & (y < proj_h)
     return _masked(x.astype(np.float32), y.astype(np.float32), mask, np.minimum(con_x, con_y),
                    (proj_w, proj_h))

@@ -215,19 +215,39 @@ def test_decode_scanrig_with_realistic_noise(scanrig_case):
     assert (corr.quality[corr.mask] > 15).all()
 
 
-def test_complementary_bit_repairs_boundary_errors(scanrig_case):
-    """With the extra bit gone, plain k1 unwrapping at a blurred boundary is what the median
-    fallback has to repair; the complementary decode is at least as good everywhere."""
+def naive_column_unwrap(stack: np.ndarray, ps: PatternSet) -> np.ndarray:
+    """u from the wrapped phase plus the plain Gray period count k1, with no correction."""
+    lay = ps.layout()
+    frames = stack.astype(np.float64)
+    k1 = np.zeros(stack.shape[1:], np.int64)
+    bit = np.zeros(stack.shape[1:], bool)
+    for p, q in lay.col.gray:
+        bit ^= frames[p] > frames[q]
+        k1 = 2 * k1 + bit
+    delta = 2 * np.pi * np.arange(ps.phase_steps) / ps.phase_steps
+    shifted = frames[list(lay.col.phase)]
+    phi = np.arctan2(np.tensordot(np.sin(delta), shifted, 1),
+                     np.tensordot(np.cos(delta), shifted, 1)) % (2 * np.pi)
+    return (phi / (2 * np.pi) + k1) * ps.period_px - 0.5
+
+
+@pytest.mark.parametrize("complementary", [True, False])
+def test_boundary_period_errors_are_repaired(scanrig_case, complementary):
+    """Plain Gray unwrapping is off by a whole period along the codeword boundaries of a
+    defocused, noisy view; the complementary bit (or, without it, the median fallback)
+    leaves no such error."""
     ps, frames, u, v = scanrig_case
-    plain = PatternSet(width=ps.width, height=ps.height, period_px=ps.period_px,
-                       complementary=False)
-    rng = np.random.default_rng(3)
-    with_extra = decode(render(frames, u, v, rng, noise=2.0, blur_px=1.5), ps)
-    frames_plain, _ = generate(plain)
-    without = decode(render(frames_plain, u, v, rng, noise=2.0, blur_px=1.5), plain)
-    assert rms_error(with_extra, u, v) < 0.3
-    assert rms_error(without, u, v) < 0.5
-    assert with_extra.mask.mean() >= without.mask.mean() - 0.01
+    if not complementary:
+        ps = PatternSet(width=ps.width, height=ps.height, period_px=ps.period_px,
+                        complementary=False)
+        frames, _ = generate(ps)
+    stack = render(frames, u, v, np.random.default_rng(3), noise=2.0, blur_px=1.5)
+    naive_gross = np.abs(naive_column_unwrap(stack, ps) - u) > ps.period_px / 2
+    assert naive_gross.mean() > 1e-3  # the problem is real in this view
+    corr = decode(stack, ps)
+    assert corr.mask.mean() > 0.99
+    assert np.abs(corr.u - u)[corr.mask].max() < 0.5
+    assert rms_error(corr, u, v) < 0.15
 
 
 def test_correspondence_and_stack_roundtrip(tmp_path, scanrig_case):
