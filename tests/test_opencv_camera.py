@@ -215,18 +215,31 @@ def test_fifo_without_a_writer_times_out_in_connect(tmp_path):
         assert not t.is_alive()
 
 
+def y4m_frame(level: int) -> bytes:
+    return b"FRAME\n" + bytes([level]) * (W * H) + bytes([128]) * (W * H // 2)
+
+
+def limited_to_full(y: int) -> float:
+    """Studio-range luma (16..235) as FFmpeg expands it to 0..255."""
+    return (y - 16) * 255 / 219
+
+
 def test_stream_that_stops_sending_times_out_in_capture(tmp_path):
     """A y4m stream through a FIFO: one frame, then the writer keeps the pipe open and sends
-    nothing. `read` blocks for ever in FFmpeg; `capture` must come back after its timeout."""
+    nothing. `read` blocks for ever in FFmpeg; `capture` must come back after its timeout, a
+    second capture must not queue behind the blocked read, and once frames flow again the
+    late one is dropped and the next one returned."""
     fifo = tmp_path / "stream.y4m"
     os.mkfifo(fifo)
-    release_writer = threading.Event()
+    send_more, release_writer = threading.Event(), threading.Event()
 
     def writer() -> None:
         fd = os.open(fifo, os.O_WRONLY)  # blocks until the camera opens the pipe
         try:
             os.write(fd, f"YUV4MPEG2 W{W} H{H} F10:1 Ip A1:1 C420jpeg\n".encode())
-            os.write(fd, b"FRAME\n" + bytes([200]) * (W * H) + bytes([128]) * (W * H // 2))
+            os.write(fd, y4m_frame(200))
+            if send_more.wait(10.0):
+                os.write(fd, y4m_frame(60) + y4m_frame(120))
             release_writer.wait(10.0)
         finally:
             os.close(fd)
@@ -238,15 +251,23 @@ def test_stream_that_stops_sending_times_out_in_capture(tmp_path):
     try:
         first = cam.capture(timeout_s=1.0)
         assert first.shape == (H, W)
-        # Y = 200 in limited range is (200 - 16) * 255 / 219 = 214 in full range.
-        assert abs(float(first.mean()) - 214.2) < 2.0
+        assert abs(float(first.mean()) - limited_to_full(200)) < 2.0
         t0 = time.monotonic()
         with pytest.raises(DeviceTimeout, match=r"capturing a frame: no answer .*within 0.3 s"):
             cam.capture(timeout_s=0.3)
         assert 0.3 <= time.monotonic() - t0 < 1.5
         assert cam.status().state == "fault"
+        with pytest.raises(DeviceTimeout, match=r"still blocked in an earlier call"):
+            cam.capture(timeout_s=0.2)
+        send_more.set()
+        recovered = cam.capture(timeout_s=5.0)
+        # The frame the abandoned read got (60) is stale and dropped; the next one is returned.
+        assert abs(float(recovered.mean()) - limited_to_full(120)) < 2.0
+        assert cam.status().state == "idle"
+        assert cam.status().detail["frames"] == 2
     finally:
-        release_writer.set()  # EOF ends the blocked read
+        send_more.set()
+        release_writer.set()  # EOF ends any blocked read
         feeder.join(5.0)
         cam.close()
     for t in _capture_threads("fifo-read"):

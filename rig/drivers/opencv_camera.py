@@ -53,6 +53,7 @@ import queue
 import re
 import stat
 import threading
+import time
 from concurrent.futures import Future, TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from pathlib import Path
@@ -369,17 +370,28 @@ class OpenCVCamera(Camera):
                 cv2.CAP_FFMPEG: "FFMPEG"}.get(self._source.api, "CAP_ANY")
 
     def _call(self, fn: Callable[[], Any], timeout_s: float, action: str) -> Any:
-        """Run `fn` in the capture thread; raise `DeviceTimeout` if it does not return in time."""
-        if self._stuck is not None and self._stuck.done():
+        """Run `fn` in the capture thread; raise `DeviceTimeout` if it does not return in time.
+
+        A call abandoned earlier that is still blocked is waited for first (within the same
+        bound) rather than queued behind, so a stalled source never piles up reads; what the
+        abandoned call returns is dropped."""
+        deadline = time.monotonic() + timeout_s
+        source = f"{self._backend or self._api_name()} ({self.device!r})"
+        if self._stuck is not None:
+            try:
+                self._stuck.exception(timeout=timeout_s)
+            except FutureTimeout:
+                raise DeviceTimeout(self.name, action,
+                                    f"{source} is still blocked in an earlier call that timed "
+                                    f"out; waited {timeout_s:g} s more") from None
             self._stuck = None
         fut = self._worker.submit(fn)
         try:
-            return fut.result(timeout=timeout_s)
+            return fut.result(timeout=max(0.0, deadline - time.monotonic()))
         except FutureTimeout:
             self._stuck = fut
             raise DeviceTimeout(self.name, action,
-                                f"no answer from {self._backend or self._api_name()} "
-                                f"({self.device!r}) within {timeout_s:g} s") from None
+                                f"no answer from {source} within {timeout_s:g} s") from None
 
     def _connect(self) -> None:
         self._check_exists()
