@@ -19,7 +19,17 @@ opening a FIFO blocks until a writer appears. Every call on the capture object t
 one daemon worker thread that owns it (OpenCV captures are not thread safe), and the caller waits
 on a future with a time bound. A timed-out read is abandoned: if its frame comes later it is
 dropped, because it is stale by then. While an abandoned call is still blocked the camera reports
-state "fault" and the next call waits behind it (and times out in turn if it never returns).
+state "fault"; the next call first waits for it within its own bound (raising `DeviceTimeout`
+again if it is still blocked) instead of queueing more reads behind it. A V4L2 device that
+stops delivering makes OpenCV's read give up by itself after its select timeout (10 s by
+default); that surfaces as `ConnectionLost`.
+
+Stale frames
+------------
+Structured light needs a frame exposed after the pattern went up. Devices get
+``CAP_PROP_BUFFERSIZE = buffer_size`` (1 by default, so the driver queues as little as it can)
+and `flush_frames` frames grabbed and dropped before each capture (1 by default for devices,
+0 for recordings).
 
 End of a file or sequence
 -------------------------
