@@ -21,8 +21,8 @@ on a future with a time bound. A timed-out read is abandoned: if its frame comes
 dropped, because it is stale by then. While an abandoned call is still blocked the camera reports
 state "fault"; the next call first waits for it within its own bound (raising `DeviceTimeout`
 again if it is still blocked) instead of queueing more reads behind it. A V4L2 device that
-stops delivering makes OpenCV's read give up by itself after its select timeout (10 s by
-default); that surfaces as `ConnectionLost`.
+stops delivering makes OpenCV's read give up by itself after its select timeout
+(``OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT``, 10 s by default); that surfaces as `ConnectionLost`.
 
 Stale frames
 ------------
