@@ -290,3 +290,39 @@ def test_stack_errors_name_the_problem(tmp_path):
     (tmp_path / "stack.json").write_text("{}")
     with pytest.raises(StackError, match="not a scanrig.stack/v1"):
         load_stack(tmp_path)
+
+
+# ----------------------------------------------------------------------------- renderer
+
+@pytest.fixture(scope="module")
+def sim_sphere():
+    """A 70 mm sphere on the table seen by the default head at half resolution (camera
+    960x540, projector 640x400), about 495 mm away."""
+    o3d = pytest.importorskip("open3d")
+    from rig.head import HeadGeometry
+    from sim.render import cast_view
+    from sim.scene import Scene
+
+    head = HeadGeometry.default().scaled(0.5)
+    mesh = o3d.geometry.TriangleMesh.create_sphere(70.0, resolution=120)
+    mesh.translate([0.0, 0.0, 100.0])
+    return head, cast_view(Scene.from_open3d(mesh, constant_albedo=0.7), head, 20.0, 15.0)
+
+
+@pytest.mark.parametrize("noise, bound", [(False, 0.1), (True, 0.3)])
+def test_decode_on_the_renderer_recovers_ground_truth(sim_sphere, noise, bound):
+    from sim.render import RenderSettings, render
+
+    head, view = sim_sphere
+    ps = PatternSet(width=head.projector.width, height=head.projector.height)
+    frames, _ = generate(ps)
+    rng = np.random.default_rng(5)
+    stack = np.stack([render(view, f, RenderSettings(noise=noise), rng) for f in frames])
+    corr = decode(stack, ps)
+    assert not (corr.mask & ~view.mask).any()  # nothing decoded where the projector is not seen
+    assert corr.mask[view.mask].mean() > 0.97
+    truth = view.proj_uv
+    e = np.hypot(corr.u - truth[..., 0], corr.v - truth[..., 1])[corr.mask]
+    rms = float(np.sqrt(np.mean(e ** 2)))
+    assert rms < bound, rms
+    assert e.max() < 1.0  # no period-count error anywhere

@@ -158,3 +158,35 @@ def test_bad_inputs_are_named(sphere_view, tmp_path):
         triangulate_points(np.zeros((3, 2)), np.zeros((3, 2)), h.camera, h.projector, 2 * np.eye(4))
     with pytest.raises(TriangulationError, match="white frame"):
         triangulate(corr, h.camera, h.projector, h.proj_from_cam, white=np.zeros((3, 3), np.uint8))
+
+
+@pytest.mark.parametrize("noise, bound_mm", [(False, 0.05), (True, 0.1)])
+def test_rendered_sphere_surface_distance(noise, bound_mm):
+    """Render -> decode -> triangulate a 70 mm sphere on the table ~495 mm away, and measure
+    the distance of every point to the true mesh. Half-resolution head (camera 960x540,
+    projector 640x400) with an 8-pixel period: the same angular period as the full-resolution
+    default (16 px), so the same depth accuracy in mm."""
+    o3d = pytest.importorskip("open3d")
+    from reconstruction.decode import decode
+    from reconstruction.patterns import PatternSet, generate
+    from sim.render import RenderSettings, cast_view, render
+    from sim.scene import Scene
+
+    h = HeadGeometry.default().scaled(0.5)
+    mesh = o3d.geometry.TriangleMesh.create_sphere(70.0, resolution=120)
+    mesh.translate([0.0, 0.0, 100.0])
+    scene = Scene.from_open3d(mesh, constant_albedo=0.7)
+    view = cast_view(scene, h, 20.0, 15.0)
+    ps = PatternSet(width=h.projector.width, height=h.projector.height, period_px=8)
+    frames, _ = generate(ps)
+    rng = np.random.default_rng(6)
+    stack = np.stack([render(view, f, RenderSettings(noise=noise), rng) for f in frames])
+    corr = decode(stack, ps)
+    cloud = triangulate(corr, h.camera, h.projector, h.proj_from_cam, white=stack[0], normals_knn=None)
+    assert len(cloud) > 0.97 * view.mask.sum()
+    world = to_world(cloud, view.world_from_camera)
+    rs, _, _ = scene.raycaster()
+    dist = rs.compute_distance(o3d.core.Tensor(world.points.astype(np.float32))).numpy()
+    rms = float(np.sqrt(np.mean(dist ** 2)))
+    assert rms < bound_mm, rms
+    assert np.percentile(dist, 99.5) < 6 * bound_mm
