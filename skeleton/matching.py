@@ -219,7 +219,7 @@ def _bfs_order(a: CollapsedGraph, root: int) -> list[int]:
 
 def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None,
                  root_b: int | None = None, *, length_weight: float = 0.5,
-                 tolerance: float = 2.0, exhaustive: bool = False,
+                 tolerance: float = 1.0, exhaustive: bool = False,
                  max_solutions: int = 64) -> tuple[list[Solution], int]:
     """Algorithm 2 (MatchGraphs): all assignments of A's key nodes within `tolerance` of the
     best, sorted by error.
@@ -260,6 +260,7 @@ def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None
     pairs: list[tuple[int, int]] = []
     found: list[tuple[float, tuple[int, ...], tuple[tuple[int, int], ...]]] = []
     best = [math.inf]
+    limit = [math.inf]
     visited = [0]
 
     def step_cost(k: int) -> tuple[float, list[tuple[int, int]]]:
@@ -274,6 +275,13 @@ def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None
                 new_pairs += p
         return cost, new_pairs
 
+    # Admissible bound on what the branches decided from step k on will still cost.
+    floor = [min([rater.unmatched(i)] + [rater.pair(i, j) for j in range(len(b.branches))])
+             for i in range(len(a.branches))]
+    still = np.zeros(len(order) + 1)
+    for k in range(len(order) - 1, -1, -1):
+        still[k] = still[k + 1] + sum(floor[i] for group in decided_at[k].values() for i in group)
+
     def recurse(k: int, error: float) -> None:
         visited[0] += 1
         if k == len(order):
@@ -287,23 +295,49 @@ def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None
             matched_nb = [assignment[n] for n in a.neighbours[u] if assignment[n] >= 0]
             pool = b.neighbours[matched_nb[0]] if matched_nb else range(len(b.key_nodes))
             candidates = [c for c in pool if can_match(b, a, u, c, assignment, used_nodes)]
-            candidates.sort(key=lambda c: abs(int(b.valence[c]) - int(a.valence[u])))
             candidates.append(UNMATCHED)
+        # Cheapest first, so that a good complete solution tightens the bound early.
+        options = []
         for c in candidates:
             assignment[u] = c
             cost, new_pairs = step_cost(k)
-            if exhaustive or error + cost <= best[0] + tolerance:
-                if c != UNMATCHED:
-                    used_nodes.add(c)
-                used_branches.update(j for _, j in new_pairs)
-                pairs.extend(new_pairs)
-                recurse(k + 1, error + cost)
-                del pairs[len(pairs) - len(new_pairs):]
-                used_branches.difference_update(j for _, j in new_pairs)
-                used_nodes.discard(c)
+            options.append((cost, c != UNMATCHED, c, new_pairs))
+        assignment[u] = UNMATCHED
+        options.sort(key=lambda o: (o[0], not o[1]))
+        for cost, _, c, new_pairs in options:
+            if not exhaustive and error + cost + still[k + 1] > min(limit[0], best[0] + tolerance):
+                break  # sorted: every later option is dearer
+            assignment[u] = c
+            if c != UNMATCHED:
+                used_nodes.add(c)
+            used_branches.update(j for _, j in new_pairs)
+            pairs.extend(new_pairs)
+            recurse(k + 1, error + cost)
+            del pairs[len(pairs) - len(new_pairs):]
+            used_branches.difference_update(j for _, j in new_pairs)
+            used_nodes.discard(c)
             assignment[u] = UNMATCHED
 
-    recurse(0, 0.0)
+    def search(bound: float) -> None:
+        found.clear()
+        best[0], limit[0] = math.inf, bound
+        recurse(0, 0.0)
+
+    if exhaustive:
+        search(math.inf)
+        best[0] = min((f[0] for f in found), default=math.inf)
+    else:
+        # Iterative deepening on the error bound: a pass with a tight bound prunes almost
+        # everything; widen it until some assignment fits, then make sure every solution
+        # within the tolerance of the best was inside the last bound.
+        bound = still[0] + tolerance
+        while True:
+            search(bound)
+            if found:
+                break
+            bound = 2.0 * bound + 1.0
+        if best[0] + tolerance > bound:
+            search(best[0] + tolerance)
     found.sort(key=lambda s: s[0])
     keep = [Solution(asg, bp, err) for err, asg, bp in found if err <= best[0] + tolerance]
     return keep[:max_solutions], visited[0]
@@ -329,7 +363,7 @@ def geometry_sort(a: CollapsedGraph, b: CollapsedGraph, solutions: list[Solution
 
 
 def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarray,
-                    edges_b: np.ndarray, *, length_weight: float = 0.5, tolerance: float = 2.0,
+                    edges_b: np.ndarray, *, length_weight: float = 0.5, tolerance: float = 1.0,
                     exhaustive: bool = False) -> Match:
     """Algorithm 1 (MatchSkeletons): match skeleton A onto skeleton B.
 
