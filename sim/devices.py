@@ -65,7 +65,7 @@ class SimWorld:
     """
 
     def __init__(self, scene: Scene, head: HeadGeometry, settings: RenderSettings = RenderSettings(),
-                 *, seed: int = 0, cache_size: int = 4, time_scale: float = 1.0) -> None:
+                 *, seed: int = 0, cache_size: int = 2, time_scale: float = 1.0) -> None:
         if cache_size < 1:
             raise ValueError(f"SimWorld: cache_size = {cache_size} must be >= 1")
         if not time_scale > 0:

@@ -32,6 +32,11 @@ black_level = 0.005, gamma = 1 (linear, so reconstruction can estimate and corre
 response), gain = 1: albedo 1 under full white at the working distance, facing the projector,
 exposed 10 ms reaches 8000 e⁻ = 80 % of full scale; 12.5 ms saturates.
 
+Sampling: `cv2.remap` interpolates bilinearly with weights quantised to 1/32 pixel, so a
+rendered pattern is sampled within 1/64 projector pixel of the exact `proj_uv` (which is kept
+in float64 as the ground truth). The sensor read-out runs in four row bands on a thread pool,
+each with its own child generator spawned from the caller's, so frames depend only on the seed.
+
 References
 ----------
 OpenCV pinhole and distortion model (`cv2.projectPoints`, `cv2.undistortPoints`).
@@ -39,6 +44,8 @@ OpenCV pinhole and distortion model (`cv2.projectPoints`, `cv2.undistortPoints`)
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 from typing import Literal
@@ -415,12 +422,37 @@ def render(view: ViewGeometry, pattern: np.ndarray, settings: RenderSettings = R
         uint8 for 8 bits, else uint16 with values in [0, 2**bit_depth - 1].
     """
     e = expected_electrons(view, pattern, settings)
-    np.minimum(e, np.float32(settings.full_well_e), out=e)
-    if settings.noise:
-        if rng is None:
-            raise ValueError("render: settings.noise is on but no random generator was given")
+    if settings.noise and rng is None:
+        raise ValueError("render: settings.noise is on but no random generator was given")
+    out = np.empty(e.shape, np.uint8 if settings.bit_depth == 8 else np.uint16)
+    bands = np.linspace(0, e.shape[0], _BANDS + 1).astype(int)
+    # One child generator per band: frames depend on the seed only, not on the thread count.
+    gens = rng.spawn(_BANDS) if settings.noise else [None] * _BANDS
+    jobs = [(e[a:b], out[a:b], g, settings) for a, b, g in zip(bands[:-1], bands[1:], gens)]
+    list(_band_pool().map(_expose_band, *zip(*jobs)))
+    return out
+
+
+# Row bands of the sensor read-out, exposed in parallel (numpy releases the GIL on big arrays).
+_BANDS = 4
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _band_pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=min(_BANDS, os.cpu_count() or 1), thread_name_prefix="sim-render")
+    return _POOL
+
+
+def _expose_band(e: np.ndarray, out: np.ndarray, rng: np.random.Generator | None, settings: RenderSettings) -> None:
+    """Full well, noise, gain and ADC for one band of rows: float32 electrons `e` (modified) to
+    digital numbers in `out`."""
+    full = np.float32(settings.full_well_e)
+    np.minimum(e, full, out=e)
+    if rng is not None:
         if settings.shot_noise == "poisson":
-            e = rng.poisson(e).astype(np.float32)
+            e[...] = rng.poisson(e)
             if settings.read_noise_e:
                 e += rng.standard_normal(e.shape, dtype=np.float32) * np.float32(settings.read_noise_e)
         else:
@@ -429,8 +461,8 @@ def render(view: ViewGeometry, pattern: np.ndarray, settings: RenderSettings = R
             sd *= rng.standard_normal(e.shape, dtype=np.float32)
             e += sd
         # A full pixel stays full whatever the noise says.
-        np.minimum(e, np.float32(settings.full_well_e), out=e)
+        np.minimum(e, full, out=e)
     e *= np.float32(settings.dn_per_electron)
     np.clip(e, 0.0, settings.max_dn, out=e)
-    np.rint(e, out=e)
-    return e.astype(np.uint8 if settings.bit_depth == 8 else np.uint16)
+    e += np.float32(0.5)          # e >= 0 now, so truncation after +0.5 rounds to nearest
+    out[...] = e

@@ -219,3 +219,13 @@ def test_bad_fault_plans_and_scene_configurations_are_named(box_ply):
         SimWorld.from_description(RigDescription.simulated(mesh=box_ply, figure="humanoid:rest"))
     with pytest.raises(ConfigError, match=r"\[sim\] mesh = '/nonexistent.ply'"):
         SimWorld.from_description(RigDescription.simulated(mesh="/nonexistent.ply"))
+
+
+def test_a_procedural_figure_stands_in_the_simulated_world():
+    figures = pytest.importorskip("sim.figures")
+    world = SimWorld.from_description(RigDescription.simulated(figure="humanoid:rest"))
+    fig = figures.make_figure("humanoid", "rest")
+    assert np.array_equal(world.scene.faces, fig.faces)
+    assert np.allclose(world.scene.albedo, fig.albedo)
+    with pytest.raises(ConfigError, match=r"\[sim\] figure = 'dragon:rest'"):
+        SimWorld.from_description(RigDescription.simulated(figure="dragon:rest"))
