@@ -81,8 +81,8 @@ class TriangulatedCloud:
         if T.shape != (4, 4):
             raise TriangulationError(f"transform must be 4x4, got shape {T.shape}")
         R, t = T[:3, :3], T[:3, 3]
-        return TriangulatedCloud(self.points @ R.T + t, self.normals @ R.T, self.colours,
-                                 self.quality, self.reproj_px, self.pixels, frame,
+        return TriangulatedCloud(_rows_times(self.points, R) + t, _rows_times(self.normals, R),
+                                 self.colours, self.quality, self.reproj_px, self.pixels, frame,
                                  R @ self.sensor_mm + t)
 
     def to_open3d(self):
@@ -114,6 +114,15 @@ def to_world(cloud: TriangulatedCloud, world_from_camera: np.ndarray) -> Triangu
     if cloud.frame != "camera":
         raise TriangulationError(f"to_world needs a camera-frame cloud, this one is in {cloud.frame!r}")
     return cloud.transformed(world_from_camera, "world")
+
+
+def _rows_times(X: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """(N, 3) rows each multiplied by the 3x3 matrix `M`: ``X @ M.T``.
+
+    cv2.transform rather than `@`: numpy's matmul over many 3-vectors goes through BLAS and
+    is tens of times slower on a loaded two-core machine."""
+    return cv2.transform(np.ascontiguousarray(X, np.float64).reshape(-1, 1, 3),
+                         np.asarray(M, np.float64)).reshape(-1, 3)
 
 
 def _normalised(pixels: np.ndarray, model: PinholeModel) -> np.ndarray:
@@ -165,18 +174,19 @@ def triangulate_points(cam_px: np.ndarray, proj_px: np.ndarray, camera: PinholeM
     q = np.ones((n, 3))
     q[:, :2] = _normalised(proj_px, projector)
 
-    Rd = d @ R.T                                  # ray direction in the projector frame
+    Rd = _rows_times(d, R)                        # ray direction in the projector frame
     line = np.cross(t, Rd)                        # epipolar line, normalised coordinates
     # In projector pixels (fx != fy changes which foot point is nearest): l_pix = K^-T l.
     Kp = projector.K
-    line_px = line @ np.linalg.inv(Kp)            # rows: (K^-T l)^T = l^T K^-1
-    q_px = q @ Kp.T
+    Kp_inv = np.linalg.inv(Kp)
+    line_px = _rows_times(line, Kp_inv.T)         # K^-T l
+    q_px = _rows_times(q, Kp)
     norm2 = line_px[:, 0] ** 2 + line_px[:, 1] ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
         signed = np.einsum("ij,ij->i", line_px, q_px) / np.sqrt(norm2)
         foot_px = q_px.copy()
         foot_px[:, :2] -= (signed / np.sqrt(norm2))[:, None] * line_px[:, :2]
-        m = foot_px @ np.linalg.inv(Kp).T         # foot point, normalised coordinates
+        m = _rows_times(foot_px, Kp_inv)          # foot point, normalised coordinates
         # Projector planes through m: (R_i - m_i R_3) . X = m_i t_3 - t_i with X = lam d.
         a = Rd[:, :2] - m[:, :2] * Rd[:, 2:3]
         b = m[:, :2] * t[2] - t[:2]
