@@ -33,7 +33,9 @@ import cv2
 import numpy as np
 
 from reconstruction.errors import DecodeError
-from reconstruction.patterns import AxisLayout, FrameLayout, PatternSet, opencv_graycode_layout
+from reconstruction.patterns import (AxisLayout, FrameLayout, OpenCVGrayCodeSet, PatternSet,
+                                     opencv_graycode_layout)
+from reconstruction.stack import CaptureStack
 
 
 @dataclass
@@ -203,7 +205,8 @@ def _decode_phase_axis(stack: np.ndarray, ax: AxisLayout, min_contrast: float
         correction = np.rint(cv2.medianBlur(periods, 5) - periods).astype(np.int8)
         confident = np.where(near_boundary, uncertain <= 1, uncertain == 0)
     # Position inside codeword k1, in periods; the boundary correction may move it by at
-    # most a quarter period outside [0, 1).
+    # most a quarter period outside [0, 1) (always so for the complementary rule, a real
+    # check on the median fallback).
     offset = phi * np.float32(1 / (2 * np.pi)) + correction
     coord = (offset + k1) * np.float32(ax.period_px) - np.float32(0.5)
     valid = confident & (offset >= -0.25) & (offset < 1.25)
@@ -275,6 +278,30 @@ def decode_opencv_graycode(stack: np.ndarray, proj_w: int, proj_h: int, white_th
     mask = lit & (bad_x == 0) & (bad_y == 0) & (x < proj_w) & (y < proj_h)
     return _masked(x.astype(np.float32), y.astype(np.float32), mask, np.minimum(con_x, con_y),
                    (proj_w, proj_h))
+
+
+def decode_capture(capture: CaptureStack) -> Correspondence:
+    """Decode a loaded stack with the decoder its patterns call for, default thresholds.
+
+    The 8-bit default thresholds are scaled to the frames' range: ``meta["bit_depth"]`` when
+    the stack records it (a 12-bit camera in uint16 frames), else the dtype's full range.
+    """
+    frames = capture.frames
+    if "bit_depth" in capture.meta:
+        bits = int(capture.meta["bit_depth"])
+    elif np.issubdtype(frames.dtype, np.integer):
+        bits = np.iinfo(frames.dtype).bits
+    else:
+        raise DecodeError(f"stack frames of dtype {frames.dtype} need meta['bit_depth']")
+    scale = ((1 << bits) - 1) / 255.0
+    pat = capture.patterns
+    if isinstance(pat, PatternSet):
+        return decode(frames, pat, min_contrast=5.0 * scale, shadow_thresh=20.0 * scale,
+                      min_modulation=5.0 * scale)
+    if isinstance(pat, OpenCVGrayCodeSet):
+        return decode_opencv_graycode(frames, pat.width, pat.height, white_thresh=5 * scale,
+                                      black_thresh=40 * scale)
+    raise DecodeError(f"no decoder for patterns of type {type(pat).__name__}")
 
 
 def _masked(u: np.ndarray, v: np.ndarray, mask: np.ndarray, quality: np.ndarray,

@@ -326,3 +326,22 @@ def test_decode_on_the_renderer_recovers_ground_truth(sim_sphere, noise, bound):
     rms = float(np.sqrt(np.mean(e ** 2)))
     assert rms < bound, rms
     assert e.max() < 1.0  # no period-count error anywhere
+
+
+def test_decode_capture_scales_thresholds_to_the_bit_depth(tmp_path, scanrig_case):
+    from reconstruction.decode import decode_capture
+    from reconstruction.stack import CaptureStack
+
+    ps, frames, u, v = scanrig_case
+    stack8 = render(frames, u, v, np.random.default_rng(7), noise=1.0)
+    # A 12-bit camera delivering uint16 frames.
+    stack12 = (stack8.astype(np.uint16) * 16)
+    ref = decode(stack8, ps)
+    corr = decode_capture(CaptureStack(stack12, ps, {"bit_depth": 12}))
+    assert abs(corr.mask.mean() - ref.mask.mean()) < 0.01
+    assert rms_error(corr, u, v) < 0.1
+    ocv, _ = generate_opencv_graycode(64, 32)
+    corr = decode_capture(CaptureStack(ocv, OpenCVGrayCodeSet(width=64, height=32)))
+    assert corr.mask.all() and corr.proj_size == (64, 32)
+    with pytest.raises(DecodeError, match="bit_depth"):
+        decode_capture(CaptureStack(ocv.astype(np.float32), OpenCVGrayCodeSet(width=64, height=32)))
