@@ -23,6 +23,7 @@ import open3d as o3d
 
 from reconstruction.decode import Correspondence, decode, decode_opencv_graycode
 from reconstruction.patterns import PatternSet, generate, generate_opencv_graycode
+from reconstruction.triangulate import to_world, triangulate
 from rig.head import HeadGeometry
 from sim.render import RenderSettings, cast_view, render
 from sim.scene import Scene
@@ -53,6 +54,15 @@ def rms_px(u: np.ndarray, v: np.ndarray, truth: np.ndarray) -> float:
     return float(np.sqrt(np.mean((u - truth[:, 0]) ** 2 + (v - truth[:, 1]) ** 2)))
 
 
+def surface_rms_mm(corr: Correspondence, head: HeadGeometry, view, scene: Scene) -> float:
+    """RMS distance (mm) of the triangulated cloud to the scene's true surfaces."""
+    cloud = triangulate(corr, head.camera, head.projector, head.proj_from_cam, normals_knn=None)
+    world = to_world(cloud, view.world_from_camera)
+    rs, _, _ = scene.raycaster()
+    d = rs.compute_distance(o3d.core.Tensor(world.points.astype(np.float32))).numpy()
+    return round(float(np.sqrt(np.mean(d ** 2))), 4)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--subset", type=int, default=40_000, help="pixels for the OpenCV loop")
@@ -63,7 +73,8 @@ def main() -> None:
     head = HeadGeometry.default()
     mesh = o3d.geometry.TriangleMesh.create_sphere(70.0, resolution=160)
     mesh.translate([0.0, 0.0, 100.0])
-    view = cast_view(Scene.from_open3d(mesh, constant_albedo=0.7), head, 20.0, 15.0)
+    scene = Scene.from_open3d(mesh, constant_albedo=0.7)
+    view = cast_view(scene, head, 20.0, 15.0)
     pw, ph = head.projector.size
     settings = RenderSettings()
     lit = view.mask
@@ -122,6 +133,8 @@ def main() -> None:
     emit("error_rms_scanrig", round(float(np.sqrt(np.mean(e ** 2))), 4), "projector px",
          "opencv getProjPixel", round(rms_px(ocv_uv[sub, 0], ocv_uv[sub, 1], truth[ys[sub], xs[sub]]), 4))
     emit("error_p99_scanrig", round(float(np.percentile(e, 99)), 4), "projector px")
+    emit("surface_rms_mm_scanrig", surface_rms_mm(corr, head, view, scene), "mm",
+         note="triangulated points' distance to the true mesh, ~495 mm away")
     emit("decoded_outside_lit_scanrig", int((corr.mask & ~lit).sum()), "pixels",
          note="decoded where the projector does not reach (false positives)")
     settings_quiet = RenderSettings(noise=False)
@@ -129,6 +142,8 @@ def main() -> None:
     corr = decode(stack, ps)
     m = corr.mask & lit
     emit("error_rms_scanrig_noiseless", round(rms_px(corr.u[m], corr.v[m], truth[m]), 4), "projector px",
+         note="8-bit quantised, no sensor noise")
+    emit("surface_rms_mm_scanrig_noiseless", surface_rms_mm(corr, head, view, scene), "mm",
          note="8-bit quantised, no sensor noise")
 
 

@@ -60,6 +60,8 @@ class TriangulatedCloud:
         Camera pixel (x, y) each point came from.
     frame : str
         Name of the frame of `points` and `normals`.
+    sensor_mm : (3,) float64
+        The camera centre in that frame (the origin for camera-frame clouds); normals face it.
     """
 
     points: np.ndarray
