@@ -300,6 +300,9 @@ class SimAxis(Axis):
         Trapezoidal profile bounds (simulated time).
     home_deg : float
         Where homing ends.
+    reply_timeout_s : float
+        How long a connect, position read or stop waits before a scripted timeout or hang
+        gives up (real seconds).
     poll_s : float
         Real-time interval at which a waiting move checks the motion.
     """
@@ -308,7 +311,7 @@ class SimAxis(Axis):
 
     def __init__(self, name: str, world: SimWorld, attribute: str, *, limits_deg=None,
                  move_timeout_s: float = 60.0, speed_deg_s: float = 360.0, accel_deg_s2: float = 3600.0,
-                 home_deg: float = 0.0, poll_s: float = 0.002) -> None:
+                 home_deg: float = 0.0, reply_timeout_s: float = 1.0, poll_s: float = 0.002) -> None:
         super().__init__(name, limits_deg, move_timeout_s)
         if attribute not in ("turntable_deg", "elevation_deg"):
             raise ValueError(f"{name}: attribute {attribute!r} is not a SimWorld axis position")
@@ -319,6 +322,7 @@ class SimAxis(Axis):
         self.speed_deg_s = float(speed_deg_s)
         self.accel_deg_s2 = float(accel_deg_s2)
         self.home_deg = float(home_deg)
+        self.reply_timeout_s = reply_timeout_s
         self.poll_s = poll_s
         self._motion: _Motion | None = None
         self._target: float | None = None
@@ -334,7 +338,7 @@ class SimAxis(Axis):
     # -- life cycle ---------------------------------------------------------------------------
 
     def _connect(self) -> None:
-        self.world.faults.check(self.name, "connect", "connecting", self.move_timeout_s)
+        self.world.faults.check(self.name, "connect", "connecting", self.reply_timeout_s)
         self.world.attach(self)
 
     def _close(self) -> None:
@@ -365,7 +369,7 @@ class SimAxis(Axis):
     @property
     def position(self) -> float:
         self._require("reading its position")
-        self.world.faults.check(self.name, "position", "reading its position", self.move_timeout_s)
+        self.world.faults.check(self.name, "position", "reading its position", self.reply_timeout_s)
         self.sync()
         return float(getattr(self.world, self.attribute))
 
@@ -409,6 +413,7 @@ class SimAxis(Axis):
             time.sleep(min(self.poll_s, deadline - now))
 
     def _stop(self) -> None:
+        self.world.faults.check(self.name, "stop", "stopping", self.reply_timeout_s)
         with self._lock:
             self.sync()
             m = self._motion

@@ -36,8 +36,8 @@ FaultKind = Literal["error", "timeout", "hang", "stall"]
 OPERATIONS: dict[str, frozenset[str]] = {
     "projector": frozenset({"connect", "show", "blank"}),
     "camera": frozenset({"connect", "capture"}),
-    "turntable": frozenset({"connect", "move", "home", "position"}),
-    "arm": frozenset({"connect", "move", "home", "position"}),
+    "turntable": frozenset({"connect", "move", "home", "position", "stop"}),
+    "arm": frozenset({"connect", "move", "home", "position", "stop"}),
 }
 _AXIS_MOTIONS = frozenset({"move", "home"})
 _KINDS = ("error", "timeout", "hang", "stall")

@@ -64,7 +64,7 @@ NOTHING, OBJECT, TABLE = 0, 1, 2
 _SHADOW_OFFSET_MM = 1e-2
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ViewGeometry:
     """Per-pixel geometry of one viewpoint: the ground truth a decoder should recover.
 

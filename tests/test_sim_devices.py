@@ -229,3 +229,42 @@ def test_a_procedural_figure_stands_in_the_simulated_world():
     assert np.allclose(world.scene.albedo, fig.albedo)
     with pytest.raises(ConfigError, match=r"\[sim\] figure = 'dragon:rest'"):
         SimWorld.from_description(RigDescription.simulated(figure="dragon:rest"))
+
+
+def test_a_real_driver_over_emulated_firmware_turns_the_simulated_world(box_ply):
+    """The GRBL driver talks to the GRBL emulator; the emulator's position drives the world."""
+    from rig.drivers.grbl import GrblTurntable
+    from sim.firmware.grbl import GrblEmulator
+
+    world = SimWorld.from_description(describe(box_ply, noise=False))
+    fast = {110: 60000.0, 120: 20000.0}
+    with GrblEmulator("tcp", settings=fast, on_position=lambda deg: setattr(world, "turntable_deg", deg)) as emu:
+        table = GrblTurntable(port=emu.port, feed_deg_per_min=36000.0, banner_timeout_s=1.0,
+                              reply_timeout_s=0.5, poll_interval_s=0.01, move_timeout_s=5.0)
+        rig = Rig(SimProjector("projector", world), SimCamera("camera", world), table,
+                  SimArm("arm", world, speed_deg_s=120.0))
+        with rig:
+            rig.move_to(turntable_deg=60.0, elevation_deg=15.0)
+            deadline = time.monotonic() + 1.0
+            while world.turntable_deg != pytest.approx(60.0, abs=1e-6) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert world.turntable_deg == pytest.approx(60.0, abs=1e-6)
+            w, h = rig.projector.resolution
+            white = np.full((h, w), 255, np.uint8)
+            expected = render(cast_view(world.scene, world.head, 60.0, 15.0), white, world.settings)
+            assert np.array_equal(rig.project_and_capture(white), expected)
+
+
+def test_an_axis_that_will_not_stop_is_reported_and_the_others_are_still_made_safe(box_ply):
+    with Rig.from_description(describe(box_ply)) as rig:
+        world = rig.camera.world
+        world.faults.add("turntable", "stop", at=1, kind="error", reason="drive not answering")
+        w, h = rig.projector.resolution
+        rig.projector.show(np.full((h, w), 255, np.uint8))
+        mover = threading.Thread(target=lambda: pytest.raises(DeviceError, rig.arm.move_to, 60.0))
+        mover.start()
+        time.sleep(0.2)
+        assert rig.make_safe() == ["turntable"]
+        mover.join(timeout=5)
+        time.sleep(0.1)                                      # 60 °/s brakes in 17 ms
+        assert not world.projector_image.any() and not rig.arm.moving
