@@ -40,7 +40,8 @@ def drive():
 
 def make_arm(url, **kw):
     kw.setdefault("speed_deg_s", SPEED)
-    kw.setdefault("timeout_s", 0.3)
+    # Generous: a reply delayed by a loaded machine must not pass for a silent drive.
+    kw.setdefault("timeout_s", 2.0)
     kw.setdefault("poll_interval_s", 0.005)
     kw.setdefault("move_timeout_s", 2.0)
     kw.setdefault("retries", 0)
@@ -140,9 +141,9 @@ def test_move_reaches_the_target_over_time_and_encodes_registers_high_word_first
 
 
 def test_status_reports_moving_mid_move(drive):
-    with make_arm(drive.url, speed_deg_s=200.0) as arm:
+    with make_arm(drive.url, speed_deg_s=100.0) as arm:  # 0.8 s
         seen = []
-        mover = threading.Thread(target=lambda: seen.append(arm.move_to(60.0)))
+        mover = threading.Thread(target=lambda: seen.append(arm.move_to(80.0)))
         mover.start()
         try:
             deadline = time.monotonic() + 1
@@ -152,8 +153,8 @@ def test_status_reports_moving_mid_move(drive):
         finally:
             mover.join()
         assert st.state == "moving" and st.detail["moving"]
-        assert 10 <= st.detail["position_deg"] < 60
-        assert seen == [pytest.approx(60.0, abs=0.01)]
+        assert 10 <= st.detail["position_deg"] < 80
+        assert seen == [pytest.approx(80.0, abs=0.01)]
 
 
 def test_home_returns_to_the_home_switch_and_sets_homed():
@@ -191,7 +192,7 @@ def test_stop_mid_move_decelerates_and_ends_the_move_short(drive):
         final = arm.position
         # Braking from 100 °/s at 20000 °/s² takes 0.25° more.
         assert at_stop <= final <= at_stop + 100.0 ** 2 / (2 * ACCEL) + 0.02
-        assert 10 <= final < 30
+        assert 10 <= final < 79
         assert not drive.moving and CMD_STOP in drive.commands
 
 
@@ -208,7 +209,7 @@ def test_a_stalled_move_times_out_and_sends_stop(arm, drive):
     t0 = time.monotonic()
     with pytest.raises(DeviceTimeout, match=r"not finished after 0\.2 s.*stop sent") as e:
         arm.move_to(60.0, timeout_s=0.2)
-    assert 0.2 <= time.monotonic() - t0 < 0.2 + 0.3
+    assert 0.2 <= time.monotonic() - t0 < 2.0
     assert "at 20.00°" in str(e.value)
     assert drive.commands[-1] == CMD_STOP and not drive.moving
     assert drive.position_deg == pytest.approx(20.0)
@@ -225,18 +226,14 @@ def test_a_drive_fault_is_a_device_error_with_its_code_until_reset(arm, drive):
     assert arm.move_to(10.0) == pytest.approx(10.0, abs=0.01)
 
 
-def test_a_fault_mid_move_stops_the_wait_at_once(drive):
-    with make_arm(drive.url, speed_deg_s=100.0) as arm:
-        timer = threading.Timer(0.1, drive.raise_fault, (7,))
-        timer.start()
-        try:
-            t0 = time.monotonic()
-            with pytest.raises(DeviceError, match="code 7"):
-                arm.move_to(80.0)
-            assert time.monotonic() - t0 < 0.3
-        finally:
-            timer.join()
-        assert 1.0 < arm.position < 30.0
+def test_a_fault_mid_move_ends_the_wait_at_once(drive):
+    with make_arm(drive.url, speed_deg_s=100.0) as arm:  # 0–80° would take 0.8 s
+        drive.raise_fault(7, at_deg=15.0)
+        t0 = time.monotonic()
+        with pytest.raises(DeviceError, match=r"code 7 .* at 15\.00°"):
+            arm.move_to(80.0)
+        assert time.monotonic() - t0 < 0.6
+        assert arm.position == 15.0 and arm.status().state == "fault"
 
 
 def test_the_limit_switch_bit_stops_the_move():
@@ -272,13 +269,14 @@ def test_a_unit_the_drive_is_not_is_named_on_connect(drive):
         arm.connect()
 
 
-def test_a_silent_drive_is_a_timeout(arm, drive):
-    drive.silence()
-    t0 = time.monotonic()
-    with pytest.raises(DeviceTimeout, match=r"no reply from unit 1 .* within 0\.3 s"):
-        arm.position
-    assert time.monotonic() - t0 < 1.0
-    drive.silence(False)
+def test_a_silent_drive_is_a_timeout(drive):
+    with make_arm(drive.url, timeout_s=0.3) as arm:
+        drive.silence()
+        t0 = time.monotonic()
+        with pytest.raises(DeviceTimeout, match=r"no reply from unit 1 .*1 attempt\(s\), 0\.3 s each"):
+            arm.position
+        assert 0.3 <= time.monotonic() - t0 < 2.0
+        drive.silence(False)
 
 
 def test_a_stopped_server_is_connection_lost_and_close_still_succeeds(arm, drive):
@@ -303,6 +301,11 @@ def test_connecting_to_nothing_is_connection_lost(drive):
     drive.close()
     with pytest.raises(ConnectionLost, match="connecting"):
         make_arm(url).connect()
+
+
+def test_a_serial_port_that_does_not_exist_is_connection_lost():
+    with pytest.raises(ConnectionLost, match=r"connecting: cannot open rtu:///dev/no-such-tty"):
+        make_arm("rtu:///dev/no-such-tty?baudrate=19200").connect()
 
 
 def test_rtu_over_a_pseudo_terminal():

@@ -14,8 +14,8 @@ as `LimitSwitchTripped`.
 """
 from __future__ import annotations
 
+import enum
 import logging
-import math
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -32,8 +32,17 @@ from rig.interfaces import Arm, DeviceStatus
 log = logging.getLogger(__name__)
 
 CMD_MOVE, CMD_HOME, CMD_STOP, CMD_RESET = 1, 2, 3, 4
-_BITS = ("ready", "moving", "homed", "fault", "limit")
 _INT32 = ModbusTcpClient.DATATYPE.INT32
+
+
+class StatusBits(enum.IntFlag):
+    """The drive's status register."""
+
+    READY = 1 << 0
+    MOVING = 1 << 1
+    HOMED = 1 << 2
+    FAULT = 1 << 3
+    LIMIT = 1 << 4
 
 
 class LimitSwitchTripped(DeviceError):
@@ -223,8 +232,9 @@ class ModbusArm(Arm):
         except ModbusIOException as e:
             if "no response" in str(e).lower():
                 raise DeviceTimeout(self.name, action,
-                                    f"no reply from unit {self.unit} at {self.url} within "
-                                    f"{self.timeout_s} s") from None
+                                    f"no reply from unit {self.unit} at {self.url} "
+                                    f"({self.retries + 1} attempt(s), {self.timeout_s} s each)"
+                                    ) from None
             raise DeviceError(self.name, action, f"Modbus I/O error: {e}") from None
         except ModbusException as e:
             raise DeviceError(self.name, action, f"Modbus error: {e}") from None
@@ -264,7 +274,7 @@ class ModbusArm(Arm):
             status = self._read(action, r.status, 1)[0]
             fault = self._read(action, r.fault, 1)[0]
         position = ModbusTcpClient.convert_from_registers(actual, _INT32) / 100.0
-        return _DriveState(position, status, fault)
+        return _DriveState(position, StatusBits(status), fault)
 
     def _check_faults(self, state: "_DriveState", action: str) -> None:
         if state.fault:
@@ -355,27 +365,25 @@ class ModbusArm(Arm):
         state = ("fault" if s.fault else "limit" if s.limit else "moving" if s.moving
                  else "idle" if s.ready else "not ready")
         detail = {"url": self.url, "unit": self.unit, "position_deg": s.position,
-                  "fault_code": s.fault_code, **{b: getattr(s, b) for b in _BITS}}
+                  "fault_code": s.fault_code,
+                  **{b.name.lower(): b in s.bits for b in StatusBits}}
         return DeviceStatus(self.name, self.driver, True, state, detail)
 
 
 @dataclass(frozen=True)
 class _DriveState:
-    """One read of the drive's actual position, status bits and fault code."""
+    """One read of the drive's actual position (degrees), status bits and fault code."""
 
     position: float
-    bits: int
+    bits: StatusBits
     fault_code: int
 
-    def bit(self, i: int) -> bool:
-        return bool(self.bits >> i & 1)
-
-    ready = property(lambda self: self.bit(0))
-    moving = property(lambda self: self.bit(1))
-    homed = property(lambda self: self.bit(2))
-    fault = property(lambda self: self.bit(3))
-    limit = property(lambda self: self.bit(4))
+    ready = property(lambda self: StatusBits.READY in self.bits)
+    moving = property(lambda self: StatusBits.MOVING in self.bits)
+    homed = property(lambda self: StatusBits.HOMED in self.bits)
+    fault = property(lambda self: StatusBits.FAULT in self.bits)
+    limit = property(lambda self: StatusBits.LIMIT in self.bits)
 
     def describe(self) -> str:
-        names = [b for i, b in enumerate(_BITS) if self.bit(i)]
-        return f"0x{self.bits:04X} ({', '.join(names) or 'no bits set'})"
+        names = [b.name.lower() for b in StatusBits if b in self.bits]
+        return f"0x{int(self.bits):04X} ({', '.join(names) or 'no bits set'})"

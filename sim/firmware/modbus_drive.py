@@ -186,13 +186,16 @@ class _PtyLink:
 
     def __init__(self) -> None:
         self._masters: list[int] = []
+        # Held open (never read) so that a pty is never hung up between a user's close and
+        # the next open: a hung-up master reads EIO and its wake-ups become unreliable.
+        self._slaves: list[int] = []
         self.ports: list[str] = []
         for _ in range(2):
             master, slave = os.openpty()
             tty.setraw(slave)  # no echo or line discipline: Modbus RTU is binary
             self.ports.append(os.ttyname(slave))
-            os.close(slave)  # reopened by path; the pair lives while the master is open
             self._masters.append(master)
+            self._slaves.append(slave)
         self.server_port, self.client_port = self.ports
         self._wake_r, self._wake_w = os.pipe()
         self._thread = threading.Thread(target=self._pump, name="modbus-pty-link", daemon=True)
@@ -206,20 +209,12 @@ class _PtyLink:
             if self._wake_r in ready:
                 return
             for fd in ready:
-                try:
-                    data = os.read(fd, 4096)
-                except OSError:  # EIO: nobody has the slave end open at the moment
-                    time.sleep(0.005)
-                    continue
-                try:
-                    os.write(peer[fd], data)
-                except OSError:
-                    pass  # the other side is not open: bytes on a dead line are lost
+                os.write(peer[fd], os.read(fd, 4096))
 
     def close(self) -> None:
         os.write(self._wake_w, b"x")
         self._thread.join(timeout=2)
-        for fd in (*self._masters, self._wake_r, self._wake_w):
+        for fd in (*self._masters, *self._slaves, self._wake_r, self._wake_w):
             os.close(fd)
 
 
@@ -278,7 +273,7 @@ class ModbusDriveEmulator:
         self._lock = threading.RLock()
         self._pos = float(start_deg)
         self._motion: _Motion | None = None
-        self._events: list[tuple[float, str, float]] = []  # (time, kind, position)
+        self._events: list[tuple[float, str, float]] = []  # (time, kind, position), sorted
         self._homing = False
         self._homed = homed
         self._stalled = False
@@ -286,6 +281,7 @@ class ModbusDriveEmulator:
         self._stall_at: float | None = None  # ... at this position (None: at once)
         self._limit = False
         self._fault_code = 0
+        self._fault_pending: tuple[int, float] | None = None  # (code, at_deg)
         self._fail_remaining = 0
         self._fail_code = ExcCodes.DEVICE_FAILURE
         self._silent = False
@@ -442,15 +438,27 @@ class ModbusDriveEmulator:
                 if at_deg is None:
                     self._advance(now)
 
-    def raise_fault(self, code: int) -> None:
-        """Trip a drive fault: the axis stops dead, fault bit and fault `code` are set."""
+    def raise_fault(self, code: int, at_deg: float | None = None) -> None:
+        """Trip a drive fault now (or when the axis reaches `at_deg`): the axis stops dead,
+        the fault bit and fault `code` are set, motion commands are ignored until a reset."""
         if not 0 < code <= 0xFFFF:
             raise ValueError(f"fault code {code} must lie in 1..65535")
         with self._lock:
-            self._advance(time.monotonic())
-            self._halt()
-            self._homing = False
-            self._fault_code = code
+            now = time.monotonic()
+            self._advance(now)
+            if at_deg is None:
+                self._trip(code)
+                return
+            self._fault_pending = (code, at_deg)
+            if self._motion is not None:
+                self._replan_events(now)
+                self._advance(now)
+
+    def _trip(self, code: int) -> None:
+        self._halt()
+        self._homing = False
+        self._fault_code = code
+        self._fault_pending = None
 
     def silence(self, silent: bool = True) -> None:
         """Stop answering (requests are neither served nor replied to), or answer again."""
@@ -565,6 +573,10 @@ class ModbusDriveEmulator:
                 t = m.first_crossing(self._stall_at, 0)
                 if t is not None:
                     events.append((max(t, now), "stall", self._stall_at))
+        if self._fault_pending is not None:
+            t = m.first_crossing(self._fault_pending[1], 0)
+            if t is not None:
+                events.append((max(t, now), "fault", self._fault_pending[1]))
         self._events = sorted(events)
 
     def _advance(self, now: float) -> None:
@@ -579,6 +591,8 @@ class ModbusDriveEmulator:
             if kind == "limit":
                 self._limit = True
                 self._homing = False
+            elif kind == "fault":
+                self._trip(self._fault_pending[0])
             else:
                 self._stall_pending = False
                 self._stalled = True
