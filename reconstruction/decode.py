@@ -26,6 +26,7 @@ fringe projection profilometry: a comparative review", Optics and Lasers in Engi
 """
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,15 +92,18 @@ class Correspondence:
     def load(cls, path: str | Path) -> "Correspondence":
         path = Path(path)
         try:
-            with np.load(path) as z:
-                missing = {"u", "v", "mask", "quality", "proj_size"} - set(z.files)
-                if missing:
-                    raise DecodeError(f"{path}: not a correspondence file, missing {sorted(missing)}")
-                return cls(z["u"], z["v"], z["mask"], z["quality"], tuple(z["proj_size"].tolist()))
-        except (OSError, ValueError) as e:
-            if isinstance(e, DecodeError):
-                raise
+            z = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, zipfile.BadZipFile) as e:
             raise DecodeError(f"{path}: cannot read correspondence: {e}") from None
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise DecodeError(f"{path}: not a correspondence file (a single array, not an .npz)")
+        with z:
+            arrays = {k: z[k] for k in z.files}
+        missing = {"u", "v", "mask", "quality", "proj_size"} - set(arrays)
+        if missing:
+            raise DecodeError(f"{path}: not a correspondence file, missing {sorted(missing)}")
+        return cls(arrays["u"], arrays["v"], arrays["mask"], arrays["quality"],
+                   tuple(arrays["proj_size"].tolist()))
 
 
 def _check_stack(stack: np.ndarray, layout: FrameLayout) -> np.ndarray:

@@ -112,6 +112,21 @@ def test_pattern_set_structure_and_roundtrip(tmp_path):
     assert PatternSet.from_json(ps.to_json()) == ps
 
 
+@pytest.mark.parametrize("W, H, period, steps, complementary", [
+    (100, 60, 6, 5, True), (333, 211, 10, 7, False), (64, 64, 4, 4, True), (1000, 37, 12, 4, True),
+    (1280, 800, 16, 4, True)])
+def test_patterns_seen_directly_decode_to_their_own_pixels(W, H, period, steps, complementary):
+    """A camera that is the projector: every pixel decodes to itself, for periods that are not
+    powers of two, step counts other than 4, sizes that are not multiples of the period."""
+    ps = PatternSet(width=W, height=H, period_px=period, phase_steps=steps, complementary=complementary)
+    frames, _ = generate(ps)
+    corr = decode(frames, ps)
+    assert corr.mask.all()
+    y, x = np.mgrid[:H, :W]
+    # Only the projector's own 8-bit rounding of the sinusoids remains.
+    assert np.abs(corr.u - x).max() < 0.01 * period and np.abs(corr.v - y).max() < 0.01 * period
+
+
 @pytest.mark.parametrize("kwargs, word", [
     (dict(width=640, height=400, period_px=15), "even"),
     (dict(width=640, height=400, phase_steps=3), "phase_steps"),
@@ -262,6 +277,9 @@ def test_correspondence_and_stack_roundtrip(tmp_path, scanrig_case):
     back = Correspondence.load(tmp_path / "corr.npz")
     assert np.array_equal(back.mask, corr.mask) and back.proj_size == (640, 400)
     assert np.array_equal(back.u[back.mask], corr.u[corr.mask])
+    (tmp_path / "junk.npz").write_bytes(b"not an npz")
+    with pytest.raises(DecodeError, match="junk.npz"):
+        Correspondence.load(tmp_path / "junk.npz")
     paths = save_previews(corr, tmp_path / "preview")
     mask_png = cv2.imread(str(paths["mask"]), cv2.IMREAD_UNCHANGED)
     assert np.array_equal(mask_png > 0, corr.mask)
