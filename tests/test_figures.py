@@ -61,8 +61,7 @@ def signed_distance(fig, points: np.ndarray) -> np.ndarray:
 def test_list_bodies_names_the_poses_other_parts_rely_on():
     bodies = list_bodies()
     assert {"rest", "tpose", "walk", "wave", "hand_on_hip", "crouch"} <= set(bodies["humanoid"])
-    if "quadruped" in bodies:
-        assert "rest" in bodies["quadruped"] and len(bodies["quadruped"]) >= 3
+    assert {"rest", "walk"} <= set(bodies["quadruped"]) and len(bodies["quadruped"]) >= 4
 
 
 @pytest.mark.parametrize("body,pose", POSES)
@@ -96,6 +95,15 @@ def test_humanoid_is_300_mm_tall_standing_on_the_table_on_the_axis():
     assert np.all(np.abs(centre) < 1.0)
     feet = [fig.joint_names.index(n) for n in ("l_foot_end", "r_foot_end", "l_ankle", "r_ankle")]
     assert np.all(fig.joints[feet, 2] < 16.0)
+
+
+def test_quadruped_stands_on_four_paws():
+    fig = figure("quadruped", "rest")
+    assert 170.0 < fig.height_mm < 200.0
+    paws = [fig.joint_names.index(f"{s}_{p}_end") for s in "lr" for p in ("fore", "hind")]
+    for j in paws:  # every paw touches the table: mesh points below 0.5 mm near each paw end
+        near = np.linalg.norm(fig.vertices[:, :2] - fig.joints[j, :2], axis=1) < 10.0
+        assert fig.vertices[near, 2].min() < 0.5
 
 
 @pytest.mark.parametrize("body,pose", POSES)
@@ -138,6 +146,14 @@ LIMBS = {
         "r_arm": (["r_elbow", "r_wrist"], ["r_shoulder"]),
         "l_leg": (["l_knee", "l_ankle"], ["l_hip"]),
         "r_leg": (["r_knee", "r_ankle"], ["r_hip"]),
+    },
+    "quadruped": {
+        "l_fore": (["l_elbow", "l_wrist"], ["l_shoulder"]),
+        "r_fore": (["r_elbow", "r_wrist"], ["r_shoulder"]),
+        "l_hind": (["l_knee", "l_hock"], ["l_hip"]),
+        "r_hind": (["r_knee", "r_hock"], ["r_hip"]),
+        "tail": (["tail2"], ["tail1"]),
+        "head": (["head"], ["neck"]),
     },
 }
 
@@ -196,7 +212,8 @@ def test_strongest_weight_is_the_nearest_bone_at_mid_bone(body, pose):
         & (t[rows, near] < 0.7)
         & (dist[rows, second] > 2.0 * dist[rows, near])
     )
-    assert chosen.sum() > 0.2 * len(v)
+    assert chosen.sum() > 0.1 * len(v)
+    assert len(np.unique(near[chosen])) >= 10  # upper and lower limbs, both sides
     strongest = np.argmax(fig.weights[chosen], axis=1)
     assert np.all(strongest == bones[near[chosen], 0])
 

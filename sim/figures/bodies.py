@@ -301,4 +301,109 @@ HUMANOID = BodyPlan(
     },
 )
 
-BODIES: dict[str, BodyPlan] = {"humanoid": HUMANOID}
+# --- quadruped (a dog) ------------------------------------------------------------------
+
+_QUADRUPED_LEFT = [
+    ("l_shoulder", "chest", (19.0, -58.0, 108.0)),
+    ("l_elbow", "l_shoulder", (19.0, -52.0, 68.0)),
+    ("l_wrist", "l_elbow", (19.0, -56.0, 26.0)),
+    ("l_fore_end", "l_wrist", (19.0, -70.0, 7.0)),
+    ("l_hip", "hips", (19.0, 62.0, 108.0)),
+    ("l_knee", "l_hip", (19.0, 46.0, 70.0)),
+    ("l_hock", "l_knee", (19.0, 68.0, 34.0)),
+    ("l_hind_end", "l_hock", (19.0, 56.0, 7.0)),
+]
+_QUADRUPED_JOINTS = tuple(
+    [
+        ("hips", None, (0.0, 60.0, 120.0)),
+        ("spine", "hips", (0.0, 5.0, 124.0)),
+        ("chest", "spine", (0.0, -50.0, 126.0)),
+        ("neck", "chest", (0.0, -78.0, 142.0)),
+        ("head", "neck", (0.0, -96.0, 172.0)),
+        ("head_end", "head", (0.0, -128.0, 166.0)),
+        ("tail1", "hips", (0.0, 88.0, 128.0)),
+        ("tail2", "tail1", (0.0, 112.0, 146.0)),
+        ("tail_end", "tail2", (0.0, 132.0, 168.0)),
+    ]
+    + _mirror(_QUADRUPED_LEFT)
+)
+_QUADRUPED_CONES = tuple(
+    [
+        ConeSpec("chest", "neck", 16.0, 12.0),
+        ConeSpec("neck", "head", 12.0, 10.0),
+        ConeSpec("head", "head_end", 10.0, 6.5),
+        ConeSpec("hips", "tail1", 7.0, 6.0),
+        ConeSpec("tail1", "tail2", 5.5, 4.5),
+        ConeSpec("tail2", "tail_end", 4.5, 3.5),
+    ]
+    + _mirror_cones(
+        [
+            ConeSpec("chest", "l_shoulder", 11.0, 10.0),
+            ConeSpec("l_shoulder", "l_elbow", 9.0, 7.0),
+            ConeSpec("l_elbow", "l_wrist", 6.5, 5.0),
+            ConeSpec("l_wrist", "l_fore_end", 5.5, 6.0),
+            ConeSpec("hips", "l_hip", 12.0, 11.0),
+            ConeSpec("l_hip", "l_knee", 11.0, 7.5),
+            ConeSpec("l_knee", "l_hock", 7.0, 5.0),
+            ConeSpec("l_hock", "l_hind_end", 5.0, 6.0),
+        ]
+    )
+)
+_QUADRUPED_ELLIPSOIDS = (
+    EllipsoidSpec("chest", (0.0, -42.0, 124.0), (25.0, 38.0, 30.0)),
+    EllipsoidSpec("spine", (0.0, 10.0, 120.0), (21.0, 38.0, 25.0)),
+    EllipsoidSpec("hips", (0.0, 58.0, 124.0), (22.0, 28.0, 25.0)),
+    EllipsoidSpec("head", (0.0, -102.0, 172.0), (14.0, 20.0, 14.0)),
+)
+_QUADRUPED_POSES: dict[str, dict[str, tuple[float, float, float]]] = {
+    "rest": {},
+    # diagonal pairs: left fore and right hind reach forward, the others push back
+    "walk": {
+        "l_shoulder": (-0.35, 0.0, 0.0),
+        "l_elbow": (0.25, 0.0, 0.0),
+        "l_wrist": (0.1, 0.0, 0.0),
+        "r_shoulder": (0.3, 0.0, 0.0),
+        "r_elbow": (-0.1, 0.0, 0.0),
+        "r_wrist": (-0.6, 0.0, 0.0),
+        "r_hip": (-0.35, 0.0, 0.0),
+        "r_knee": (0.2, 0.0, 0.0),
+        "r_hock": (0.15, 0.0, 0.0),
+        "l_hip": (0.3, 0.0, 0.0),
+        "l_knee": (0.35, 0.0, 0.0),
+        "l_hock": (-0.5, 0.0, 0.0),
+        "neck": (0.1, 0.0, 0.0),
+        "tail1": (0.0, 0.0, 0.3),
+    },
+    "head_down": {"neck": (0.8, 0.0, 0.0), "head": (0.1, 0.0, 0.0)},
+    "head_turn": {"neck": (0.0, 0.0, 0.7), "head": (0.0, 0.0, 0.3)},
+    "tail_up": {"tail1": (0.6, 0.0, 0.0), "tail2": (0.4, 0.0, 0.0)},
+    "paw_raise": {
+        "l_shoulder": (-0.9, 0.0, 0.0),
+        "l_elbow": (1.3, 0.0, 0.0),
+        "l_wrist": (0.4, 0.0, 0.0),
+    },
+}
+
+QUADRUPED = BodyPlan(
+    name="quadruped",
+    joints=_QUADRUPED_JOINTS,
+    cones=_QUADRUPED_CONES,
+    ellipsoids=_QUADRUPED_ELLIPSOIDS,
+    blend_mm=3.0,
+    poses=_QUADRUPED_POSES,
+    proportions={
+        "leg_length": ProportionSpec(
+            joints=("l_elbow", "l_wrist", "r_elbow", "r_wrist", "l_knee", "l_hock", "r_knee", "r_hock")
+        ),
+        "body_length": ProportionSpec(
+            joints=("spine", "chest"), axes=(1,), ellipsoids=("chest", "spine", "hips")
+        ),
+        "neck_length": ProportionSpec(joints=("neck", "head")),
+        "tail_length": ProportionSpec(joints=("tail2", "tail_end")),
+        "girth": ProportionSpec(
+            joints=("l_shoulder", "r_shoulder", "l_hip", "r_hip"), axes=(0,), radii=True
+        ),
+    },
+)
+
+BODIES: dict[str, BodyPlan] = {"humanoid": HUMANOID, "quadruped": QUADRUPED}
