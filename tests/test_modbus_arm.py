@@ -133,11 +133,21 @@ def test_move_reaches_the_target_over_time_and_encodes_registers_high_word_first
         # 40° at 500 °/s cannot take less than 0.08 s + the acceleration ramp.
         assert elapsed >= 40.0 / SPEED + SPEED / ACCEL - 0.005
         assert arm.move_to(-3.5) == pytest.approx(-3.5, abs=0.01)
-    writes = drive.writes
-    assert (2, (5000,)) in writes                     # 500 °/s in 0.1 °/s
-    assert (0, (0, 4000)) in writes                   # +40.00° = 4000 = 0x0000 0x0FA0
-    assert (0, (0xFFFF, 0xFEA2)) in writes            # -3.50° = -350 = 0xFFFF 0xFEA2
-    assert drive.commands == [CMD_MOVE, CMD_MOVE, CMD_STOP]  # the last stop is close()
+    # Target (+40.00° = 4000 = 0x0000 0x0FA0; -3.50° = -350 = 0xFFFF 0xFEA2), speed
+    # (500 °/s in 0.1 °/s) and the move command go in one request to contiguous registers.
+    assert drive.writes == [(0, (0, 4000, 5000, CMD_MOVE)), (0, (0xFFFF, 0xFEA2, 5000, CMD_MOVE)),
+                            (3, (CMD_STOP,))]  # the stop is close() making the arm safe
+
+
+def test_a_scattered_register_map_is_written_and_read_register_by_register():
+    regs = ModbusRegisters(target=100, speed=110, command=120, actual=200, status=210, fault=220)
+    with ModbusDriveEmulator(registers=regs, accel_deg_s2=ACCEL) as drive:
+        with make_arm(drive.url, registers=regs) as arm:
+            assert arm.move_to(12.34) == pytest.approx(12.34, abs=0.01)
+            assert arm.home() == pytest.approx(0.0, abs=0.01)
+            assert arm.status().detail["homed"]
+        assert drive.writes == [(110, (5000,)), (100, (0, 1234)), (120, (CMD_MOVE,)),
+                                (110, (5000,)), (120, (2,)), (120, (CMD_STOP,))]
 
 
 def test_status_reports_moving_mid_move(drive):
@@ -252,7 +262,7 @@ def test_a_modbus_exception_response_is_a_device_error_naming_it(arm, drive, cod
     drive.fail_next(1, code)
     with pytest.raises(DeviceError, match=rf"moving to 10\.000°.*exception {int(code)} \({code.name}\)"):
         arm.move_to(10.0)
-    assert drive.writes == []  # the first request (the speed) was refused
+    assert drive.writes == []  # the first request (target, speed and command) was refused
     assert arm.move_to(10.0) == pytest.approx(10.0, abs=0.01)
 
 

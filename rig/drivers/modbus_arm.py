@@ -325,10 +325,16 @@ class ModbusArm(Arm):
         target = round(deg * 100)
         if not -2**31 <= target < 2**31:
             raise DeviceError(self.name, action, "target does not fit the int32 register")
-        self._send_speed(action)
-        self._write(action, self.registers.target,
-                    ModbusTcpClient.convert_to_registers(target, _INT32))
-        self._command(action, CMD_MOVE)
+        r = self.registers
+        target_regs = ModbusTcpClient.convert_to_registers(target, _INT32)
+        speed = round(self.speed_deg_s * 10)
+        if r.speed == r.target + 2 and r.command == r.target + 3:
+            # One request, so the drive never acts on a target without its speed.
+            self._write(action, r.target, [*target_regs, speed, CMD_MOVE])
+        else:
+            self._write(action, r.speed, [speed])
+            self._write(action, r.target, target_regs)
+            self._command(action, CMD_MOVE)
         return self._wait(
             action, timeout_s,
             lambda s, _: not s.moving and abs(s.position - deg) <= self.tolerance_deg,

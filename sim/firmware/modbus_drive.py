@@ -193,6 +193,7 @@ class _PtyLink:
         for _ in range(2):
             master, slave = os.openpty()
             tty.setraw(slave)  # no echo or line discipline: Modbus RTU is binary
+            os.set_blocking(master, False)
             self.ports.append(os.ttyname(slave))
             self._masters.append(master)
             self._slaves.append(slave)
@@ -209,7 +210,10 @@ class _PtyLink:
             if self._wake_r in ready:
                 return
             for fd in ready:
-                os.write(peer[fd], os.read(fd, 4096))
+                try:
+                    os.write(peer[fd], os.read(fd, 4096))
+                except BlockingIOError:
+                    pass  # nothing to read after all, or nobody drains the other end: lost
 
     def close(self) -> None:
         os.write(self._wake_w, b"x")
@@ -396,6 +400,7 @@ class ModbusDriveEmulator:
 
     @property
     def moving(self) -> bool:
+        """Whether the drive reports "moving" (in motion, or stalled), thread-safe."""
         with self._lock:
             self._advance(time.monotonic())
             return self._motion is not None or self._stalled
