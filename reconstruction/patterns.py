@@ -206,12 +206,13 @@ def _phase_profile(size: int, period: int, steps: int) -> np.ndarray:
     return np.clip(np.rint(values), 0, 255).astype(np.uint8)
 
 
-def generate(ps: PatternSet) -> tuple[np.ndarray, list[str]]:
+def generate(ps: "PatternSet | OpenCVGrayCodeSet") -> tuple[np.ndarray, list[str]]:
     """Render every frame of a pattern set.
 
     Parameters
     ----------
-    ps : PatternSet
+    ps : PatternSet or OpenCVGrayCodeSet
+        (the latter is `generate_opencv_graycode`)
 
     Returns
     -------
@@ -220,6 +221,10 @@ def generate(ps: PatternSet) -> tuple[np.ndarray, list[str]]:
     names : list of str
         ``ps.layout().names``: one name per frame.
     """
+    if isinstance(ps, OpenCVGrayCodeSet):
+        return generate_opencv_graycode(ps.width, ps.height)
+    if not isinstance(ps, PatternSet):
+        raise PatternError(f"generate needs a PatternSet or OpenCVGrayCodeSet, got {type(ps).__name__}")
     lay = ps.layout()
     W, H = ps.width, ps.height
     frames = np.empty((lay.n_frames, H, W), np.uint8)

@@ -72,6 +72,7 @@ def test_opencv_layout_is_bit_exact_with_opencv(size):
     assert ok
     black, white = gc.getImagesForShadowMasks(np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8))
     frames, names = generate_opencv_graycode(w, h)
+    assert np.array_equal(generate(OpenCVGrayCodeSet(width=w, height=h))[0], frames)
     layout = opencv_graycode_layout(w, h)
     assert frames.shape == (len(patterns) + 2, h, w) == (layout.n_frames, h, w)
     for i, p in enumerate(patterns):
