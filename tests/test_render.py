@@ -354,3 +354,22 @@ def test_bad_inputs_are_named():
         Scene.from_arrays(*quad(CENTRE, [1, 0, 0]), albedo=1.5)
     with pytest.raises(ValueError, match="faces index"):
         Scene.from_arrays(np.zeros((3, 3)), np.array([[0, 1, 3]]))
+
+
+def test_the_projects_decoder_recovers_the_ground_truth_from_rendered_frames():
+    """Rendered Gray + phase frames, decoded by reconstruction.decode, give back proj_uv."""
+    from reconstruction.decode import decode
+    from reconstruction.patterns import PatternSet, generate
+
+    v, f = icosphere(60.0, CENTRE - np.array([0.0, 0.0, 40.0]), 4)
+    view = cast_view(Scene.from_arrays(v, f, 0.7, table_radius_mm=200.0), HEAD, 30.0, 25.0)
+    w, h = HEAD.projector.size
+    ps = PatternSet(width=w, height=h, period_px=16)
+    frames, _ = generate(ps)
+    rng = np.random.default_rng(5)
+    stack = np.stack([render(view, p, RenderSettings(), rng) for p in frames])
+    corr = decode(stack, ps)
+    assert not (corr.mask & ~view.mask).any()          # nothing decoded where no light falls
+    assert corr.mask.sum() > 0.9 * view.mask.sum()
+    err = np.hypot(corr.u - view.proj_uv[..., 0], corr.v - view.proj_uv[..., 1])[corr.mask]
+    assert np.median(err) < 0.1 and np.percentile(err, 99) < 0.5
