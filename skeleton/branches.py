@@ -58,6 +58,8 @@ class CollapsedGraph:
         Valence of each key node in the original skeleton.
     incident : list of tuple of int
         Indices into `branches` of the branches touching each key node.
+    nodes : (N, 3) float ndarray
+        Positions of all the original skeleton's nodes (branch paths index into it), mm.
     """
 
     key_nodes: np.ndarray
@@ -66,6 +68,18 @@ class CollapsedGraph:
     neighbours: list[frozenset[int]]
     valence: np.ndarray
     incident: list[tuple[int, ...]]
+    nodes: np.ndarray
+
+    def branch_points(self, i: int, t: np.ndarray, reverse: bool = False) -> np.ndarray:
+        """Points at normalised arc positions `t` along branch `i` (from its second end
+        when `reverse`), mm."""
+        p = self.nodes[list(self.branches[i].path)]
+        if reverse:
+            p = p[::-1]
+        seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        s = s / s[-1] if s[-1] > 0 else np.linspace(0.0, 1.0, len(p))
+        return np.stack([np.interp(t, s, p[:, c]) for c in range(3)], axis=-1)
 
     @property
     def total_length(self) -> float:
@@ -159,7 +173,7 @@ def collapse(nodes: np.ndarray, edges: np.ndarray) -> CollapsedGraph:
             incident[c].append(i)
     return CollapsedGraph(key_nodes, nodes[key_nodes], branches,
                           [frozenset(s) for s in neighbours], valence[key_nodes],
-                          [tuple(s) for s in incident])
+                          [tuple(s) for s in incident], nodes)
 
 
 def central_key_node(graph: CollapsedGraph) -> int:

@@ -343,20 +343,30 @@ def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None
     return keep[:max_solutions], visited[0]
 
 
-def geometry_sort(a: CollapsedGraph, b: CollapsedGraph, solutions: list[Solution]) -> list[Solution]:
+def geometry_sort(a: CollapsedGraph, b: CollapsedGraph, solutions: list[Solution],
+                  samples: int = 9) -> list[Solution]:
     """Step 6 of Algorithm 1 (GeometrySort): order solutions by the mean Euclidean distance
-    between matched key nodes, after moving each skeleton's matched nodes to a common
-    centroid. No rotation is removed: both skeletons are in the rig's world frame, and
-    removing it would let a 180° turn swap left and right limbs."""
+    between matched parts, after moving both skeletons' matched parts to a common centroid.
+
+    The paper compares matched nodes; key nodes alone cannot tell left from right when the
+    two scans bend opposite knees (the feet end up nearer their mirror images), so every
+    matched branch is compared at `samples` points of equal normalised arc length. No
+    rotation is removed: both skeletons are in the rig's world frame, and removing it would
+    let a 180° turn about the vertical swap left and right limbs."""
+    t = np.linspace(0.0, 1.0, samples)
     rated = []
     for s in solutions:
+        pa, pb = [], []
+        for i, j in s.branch_pairs:
+            start_image = s.assignment[a.branches[i].ends[0]]
+            pa.append(a.branch_points(i, t))
+            pb.append(b.branch_points(j, t, reverse=b.branches[j].ends[0] != start_image))
         ia = [i for i, j in enumerate(s.assignment) if j != UNMATCHED]
-        ib = [s.assignment[i] for i in ia]
-        if len(ia) < 2:
-            g = 0.0
-        else:
-            pa, pb = a.xyz[ia], b.xyz[ib]
-            g = float(np.linalg.norm((pa - pa.mean(0)) - (pb - pb.mean(0)), axis=1).mean())
+        pa.append(a.xyz[ia])
+        pb.append(b.xyz[[s.assignment[i] for i in ia]])
+        pa, pb = np.concatenate(pa), np.concatenate(pb)
+        g = 0.0 if len(pa) < 2 else float(
+            np.linalg.norm((pa - pa.mean(0)) - (pb - pb.mean(0)), axis=1).mean())
         rated.append(Solution(s.assignment, s.branch_pairs, s.error, g))
     # Topology decided the shortlist; geometry orders it, topology breaks exact ties.
     return sorted(rated, key=lambda s: (round(s.geometry, 6), s.error))

@@ -1,0 +1,231 @@
+"""Joint detection from how the union skeleton bends between poses (the paper's section 6.1).
+
+Every root-to-leaf path of the union skeleton is followed in every pose. At each union node
+the bone before it and the bone after it are taken at a fixed scale along the path (the
+directions from the node to the points `scale` mm back and ahead, so that a densely sampled,
+noisy skeleton gives the same answer as a sparse one). The change of rotation at the node
+between two poses is the angle between the outgoing bones once the incoming bones are brought
+onto each other by the smallest rotation; a node's score is the largest change over all pose
+pairs. Joints are the nodes whose score exceeds `threshold_deg` and is the largest within
+`scale` along the path.
+
+A figure seldom moves every joint in the poses it was scanned in. Symmetric limbs (sibling
+leaf branches of one branch node whose lengths agree within `symmetry_tolerance`) share their
+joints: a joint found at a normalised position on one limb is added to its twin when the twin
+has none near the same position.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from skeleton.branches import adjacency
+from skeleton.union import UnionSkeleton
+
+
+@dataclass
+class Joints:
+    """Detected joints on a union skeleton.
+
+    Attributes
+    ----------
+    nodes : (J,) int ndarray
+        Union node ids of the joints.
+    score_deg : (J,) float ndarray
+        Largest change of bone rotation between poses at each joint (0 for joints placed by
+        symmetry).
+    by_symmetry : (J,) bool ndarray
+        Joints placed on a twin limb rather than detected.
+    union : UnionSkeleton
+    """
+
+    nodes: np.ndarray
+    score_deg: np.ndarray
+    by_symmetry: np.ndarray
+    union: UnionSkeleton
+
+    def xyz(self, pose: int | None = None) -> np.ndarray:
+        """(J, 3) joint positions in `pose` (default the reference), mm."""
+        p = self.union.positions[self.union.reference if pose is None else pose]
+        return p[self.nodes]
+
+    def to_json(self) -> dict:
+        return {"format": "scanrig.joints/v1", "units": "mm",
+                "joints": [{"node": int(n), "xyz": [float(c) for c in x], "score_deg": float(s),
+                            "by_symmetry": bool(b)}
+                           for n, x, s, b in zip(self.nodes, self.xyz(), self.score_deg, self.by_symmetry)],
+                "union_skeleton": self.union.to_json()}
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_json(), indent=1))
+
+
+def _paths_to_leaves(n: int, edges: np.ndarray, root: int, keep: np.ndarray) -> list[list[int]]:
+    """Root-to-leaf node paths over the nodes in `keep` (a tree walk; a cycle is cut where the
+    walk meets a node it has already seen, as the tree view's duplicated node does)."""
+    adj = adjacency(n, edges)
+    paths, stack, seen = [], [(root, [root])], {root}
+    while stack:
+        u, path = stack.pop()
+        nxt = [w for w in adj[u] if keep[w] and w not in seen]
+        if not nxt:
+            if len(path) > 1:
+                paths.append(path)
+            continue
+        for w in nxt:
+            seen.add(w)
+            stack.append((w, path + [w]))
+    return paths
+
+
+def _points_at(poly: np.ndarray, s: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(targets, s, poly[:, c]) for c in range(3)], axis=-1)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def _minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(…, 3, 3) smallest rotations taking unit vectors `a` onto `b` (Rodrigues)."""
+    v = np.cross(a, b)
+    c = np.einsum("...i,...i->...", a, b)
+    K = np.zeros(v.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    factor = 1.0 / np.maximum(1.0 + c, 1e-9)
+    return np.eye(3) + K + K @ K * factor[..., None, None]
+
+
+def _smooth(poly: np.ndarray, s: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing of a polyline's vertices along its arc length `s` (mm)."""
+    w = np.exp(-0.5 * ((s[:, None] - s[None, :]) / sigma) ** 2)
+    return (w @ poly) / w.sum(axis=1, keepdims=True)
+
+
+def bend_change(union: UnionSkeleton, path: list[int], scale: float) -> np.ndarray:
+    """Per node of `path`: the largest change of its bend between any two poses, degrees.
+
+    Each pose's path is first smoothed along its arc length (σ = `scale` / 4), so that the
+    sampling noise of an extracted skeleton does not read as bending. Nodes closer than
+    `scale` to either end of the path score 0 (no bone on one side)."""
+    P = union.n_poses
+    poly = union.positions[:, path]                                # (P, L, 3)
+    s = np.concatenate([np.zeros((P, 1)),
+                        np.cumsum(np.linalg.norm(np.diff(poly, axis=1), axis=2), axis=1)], axis=1)
+    poly = np.stack([_smooth(poly[p], s[p], scale / 4.0) for p in range(P)])
+    before, after = [], []
+    for p in range(P):
+        back = _points_at(poly[p], s[p], s[p] - scale)
+        ahead = _points_at(poly[p], s[p], s[p] + scale)
+        before.append(_unit(poly[p] - back))
+        after.append(_unit(ahead - poly[p]))
+    before, after = np.array(before), np.array(after)               # (P, L, 3)
+    valid = (s >= scale - 1e-9) & (s <= s[:, -1:] - scale + 1e-9)
+    change = np.zeros(len(path))
+    for p in range(P):
+        for q in range(p + 1, P):
+            R = _minimal_rotation(before[p], before[q])
+            moved = np.einsum("lij,lj->li", R, after[p])
+            ang = np.degrees(np.arccos(np.clip(np.einsum("li,li->l", moved, after[q]), -1, 1)))
+            change = np.maximum(change, np.where(valid[p] & valid[q], ang, 0.0))
+    return change
+
+
+def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
+                  scale: float | None = None, symmetric: bool = True,
+                  symmetry_tolerance: float = 0.15) -> Joints:
+    """Joints of a union skeleton from the change of its bones' rotations between poses.
+
+    Parameters
+    ----------
+    union : UnionSkeleton
+        At least two poses.
+    threshold_deg : float
+        A node whose bend changes by more than this between some pair of poses is a joint.
+    scale : float, optional
+        Bone length used to measure bends, mm; default 4 % of the reference's largest extent.
+    symmetric : bool
+        Copy joints onto twin limbs (see the module docstring).
+    symmetry_tolerance : float
+        Relative length difference under which two sibling limbs are twins.
+
+    Returns
+    -------
+    Joints
+    """
+    if union.n_poses < 2:
+        raise ValueError("joint detection needs skeletons of at least two poses")
+    shared = union.shared()
+    ref = union.positions[union.reference]
+    if scale is None:
+        extent = np.ptp(ref[shared], axis=0).max()
+        scale = 0.04 * float(extent)
+    n = ref.shape[0]
+    score = np.zeros(n)
+    peak = np.zeros(n, bool)
+    paths = _paths_to_leaves(n, union.edges, union.root, shared)
+    for path in paths:
+        change = bend_change(union, path, scale)
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref[path], axis=0), axis=1))])
+        for k, node in enumerate(path):
+            score[node] = max(score[node], change[k])
+            near = np.abs(s - s[k]) <= scale
+            if change[k] > threshold_deg and change[k] >= change[near].max():
+                peak[node] = True
+    nodes = list(np.flatnonzero(peak))
+    # Two paths sharing a trunk can each report a peak a node apart: keep the stronger.
+    nodes.sort(key=lambda u: -score[u])
+    kept: list[int] = []
+    for u in nodes:
+        if all(np.linalg.norm(ref[u] - ref[v]) > scale for v in kept):
+            kept.append(u)
+    by_symmetry = [False] * len(kept)
+    if symmetric:
+        added = _mirror_joints(union, kept, symmetry_tolerance, scale)
+        kept += added
+        by_symmetry += [True] * len(added)
+    kept_arr = np.array(kept, int)
+    return Joints(kept_arr, score[kept_arr], np.array(by_symmetry, bool), union)
+
+
+def _mirror_joints(union: UnionSkeleton, joints: list[int], tolerance: float,
+                   scale: float) -> list[int]:
+    """Joints to add on twin limbs: for each pair of sibling leaf paths (from one branch node
+    to two leaves, through the same number of branch nodes) of similar length, each joint at
+    normalised position t on one gets a twin at t on the other unless one is within
+    `scale` there."""
+    ref = union.positions[union.reference]
+    shared = union.shared()
+    adj = adjacency(len(ref), union.edges)
+    valence = np.array([sum(shared[w] for w in a) for a in adj])
+    limbs: dict[int, list[list[int]]] = {}
+    for path in _paths_to_leaves(len(ref), union.edges, union.root, shared):
+        # The limb starts at the last branch node on the path.
+        starts = [k for k, u in enumerate(path[:-1]) if valence[u] > 2]
+        if starts:
+            k = starts[-1]
+            limbs.setdefault(path[k], []).append(path[k:])
+    added: list[int] = []
+    have = set(joints)
+    for limbs_here in limbs.values():
+        lengths = [np.linalg.norm(np.diff(ref[p], axis=0), axis=1).sum() for p in limbs_here]
+        for i, (pi, li) in enumerate(zip(limbs_here, lengths)):
+            for j, (pj, lj) in enumerate(zip(limbs_here, lengths)):
+                if i == j or abs(li - lj) > tolerance * max(li, lj):
+                    continue
+                si = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(ref[pi], axis=0), axis=1))]) / li
+                sj = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(ref[pj], axis=0), axis=1))]) / lj
+                for k, u in enumerate(pi):
+                    if u not in have or k == 0:
+                        continue
+                    target = int(np.argmin(np.abs(sj - si[k])))
+                    v = pj[target]
+                    if all(np.linalg.norm(ref[v] - ref[w]) > scale for w in have if w in pj):
+                        added.append(v)
+                        have.add(v)
+    return added

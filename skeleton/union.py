@@ -1,0 +1,250 @@
+"""Topological mapping and the union skeleton (the paper's section 5.3 and Algorithm 5).
+
+The skeletons of one figure scanned in several poses are brought to one topology: the input
+with the fewest nodes is the reference; it is matched with every other input
+(`skeleton.matching.match_skeletons`); then every input is added into the union
+(`add_skeleton`), walking each matched pair of topological branches from the end nearer the
+root by distance along the branch and inserting a union node wherever an input has a node
+that no union node covers within a threshold. Branches of an input that match nothing in the
+reference (an extra limb) are added as new union branches.
+
+Algorithm 5 walks the two trees node by node with absolute distances along the branches. Here
+each branch is parametrised by its normalised arc length (0 at the end nearer the root, 1 at
+the other), which is the same walk with the two branches' lengths made equal; it keeps the
+union's nodes in step when a limb is longer in one scan (a straightened knee) than in
+another. The threshold is then a fraction of the branch (`merge_threshold`).
+
+After the union, every input has a position for every union node of the branches it shares
+with the reference, so the rotations of the union's bones can be compared between poses
+(`skeleton.joints`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from skeleton.branches import CollapsedGraph, central_key_node, collapse
+from skeleton.matching import UNMATCHED, Match, match_skeletons
+
+
+@dataclass
+class UnionSkeleton:
+    """One topology for several skeletons of the same figure.
+
+    Attributes
+    ----------
+    positions : (P, N, 3) float ndarray
+        Position of every union node in every input pose, mm; NaN where the input lacks the
+        branch the node lies on.
+    edges : (E, 2) int ndarray
+        Union edges.
+    root : int
+        Union node of the reference's central branch node.
+    reference : int
+        Index of the reference input (the one with the fewest nodes).
+    branch : (N,) int ndarray
+        Union branch each node lies on (key nodes: -1).
+    arc : (N,) float ndarray
+        Normalised arc position of the node on its branch (key nodes: 0).
+    matches : list of Match or None
+        The reference's match with each input (None for the reference itself).
+    """
+
+    positions: np.ndarray
+    edges: np.ndarray
+    root: int
+    reference: int
+    branch: np.ndarray
+    arc: np.ndarray
+    matches: list[Match | None] = field(default_factory=list)
+
+    @property
+    def n_poses(self) -> int:
+        return self.positions.shape[0]
+
+    def shared(self) -> np.ndarray:
+        """(N,) bool: nodes present in every pose (the intersection skeleton)."""
+        return np.isfinite(self.positions).all(axis=(0, 2))
+
+    def to_json(self, pose: int | None = None) -> dict:
+        """scanrig.skeleton/v1 of the union, embedded in `pose` (default the reference)."""
+        p = self.positions[self.reference if pose is None else pose]
+        shared = self.shared()
+        return {"format": "scanrig.skeleton/v1", "units": "mm", "root": int(self.root),
+                "nodes": [{"id": i, "xyz": [float(c) for c in p[i]] if np.isfinite(p[i]).all() else None,
+                           "shared": bool(shared[i])} for i in range(len(p))],
+                "edges": self.edges.tolist()}
+
+
+@dataclass
+class _UnionBranch:
+    """A branch of the union: its key-node ends and the interior nodes' arc positions."""
+
+    ends: tuple[int, int]              # union node ids
+    arcs: list[float]                  # interior arc positions, sorted
+    # For each input: that input's branch path oriented from ends[0], or None.
+    paths: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+def _arc_params(xyz: np.ndarray) -> np.ndarray:
+    """Normalised cumulative arc length of a polyline's vertices (0 … 1)."""
+    seg = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    return s / s[-1] if s[-1] > 0 else np.linspace(0.0, 1.0, len(xyz))
+
+
+def _at(xyz: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Points at normalised arc positions `t` along polyline `xyz`."""
+    s = _arc_params(xyz)
+    return np.stack([np.interp(t, s, xyz[:, c]) for c in range(3)], axis=-1)
+
+
+def _merge(arcs: list[float], new: np.ndarray, threshold: float) -> list[float]:
+    """Insert each of `new` into sorted `arcs` unless an existing position is within
+    `threshold` (the node-merging test of Algorithm 5)."""
+    out = list(arcs)
+    for t in new:
+        if 0.0 < t < 1.0 and (not out or np.min(np.abs(np.asarray(out) - t)) >= threshold):
+            out.append(float(t))
+    return sorted(out)
+
+
+def add_skeleton(branches: list[_UnionBranch], key_images: dict[int, int], index: int,
+                 graph: CollapsedGraph, nodes: np.ndarray, match: Match | None,
+                 key_of_ref: dict[int, int], threshold: float,
+                 extra: list[tuple[int, np.ndarray]]) -> None:
+    """Algorithm 5 (AddSkeleton), in branch-parametrised form: add input `index` into the
+    union branches (see the module docstring).
+
+    Parameters
+    ----------
+    branches : list of _UnionBranch
+        The union's branches, indexed like the reference's branches; updated in place.
+    key_images : dict
+        Unused for the reference; for another input, reference key index → its key index.
+    graph, nodes : CollapsedGraph, (N, 3) ndarray
+        The input's collapsed graph and node positions.
+    match : Match or None
+        The reference's match onto this input (None when adding the reference itself).
+    key_of_ref : dict
+        Reference key-node index → union node id.
+    threshold : float
+        Merge threshold on the normalised arc.
+    extra : list
+        Receives (union node id it hangs from, path positions) for this input's unmatched
+        branches.
+    """
+    if match is None:
+        pairs = [(j, j) for j in range(len(graph.branches))]
+    else:
+        pairs = list(match.best.branch_pairs)
+    used = set()
+    for j, k in pairs:
+        ub = branches[j]
+        br = graph.branches[k]
+        path = nodes[list(br.path)]
+        start_ref = match.a.branches[j].ends[0] if match is not None else br.ends[0]
+        # Orient the input's path so that it starts at the image of the union branch's start.
+        image = key_images.get(start_ref, start_ref)
+        if br.ends[0] != image:
+            path = path[::-1]
+        ub.paths[index] = path
+        ub.arcs = _merge(ub.arcs, _arc_params(path)[1:-1], threshold)
+        used.add(k)
+    if match is None:
+        return
+    inverse = {v: u for u, v in key_images.items()}
+    for k, br in enumerate(graph.branches):
+        if k in used:
+            continue
+        for end, other in ((br.ends[0], False), (br.ends[1], True)):
+            if end in inverse:
+                path = nodes[list(br.path)]
+                extra.append((key_of_ref[inverse[end]], path[::-1] if other else path))
+                break
+
+
+def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
+                   merge_threshold: float = 0.02, **match_options) -> UnionSkeleton:
+    """Bring several skeletons of one figure to one topology (section 5.3).
+
+    Parameters
+    ----------
+    skeletons : list of (nodes (N, 3) mm, edges (E, 2))
+        The same figure in different poses, in a common world frame.
+    merge_threshold : float
+        Two nodes closer than this fraction of their branch's length are one union node.
+    match_options
+        Passed to `match_skeletons`.
+
+    Returns
+    -------
+    UnionSkeleton
+    """
+    if len(skeletons) < 1:
+        raise ValueError("union_skeleton needs at least one skeleton")
+    ref = int(np.argmin([len(n) for n, _ in skeletons]))
+    ref_nodes, ref_edges = (np.asarray(x) for x in skeletons[ref])
+    ref_graph = collapse(ref_nodes, ref_edges)
+    matches: list[Match | None] = []
+    graphs: list[CollapsedGraph] = []
+    for i, (n, e) in enumerate(skeletons):
+        if i == ref:
+            matches.append(None)
+            graphs.append(ref_graph)
+        else:
+            m = match_skeletons(ref_nodes, ref_edges, np.asarray(n), np.asarray(e), **match_options)
+            matches.append(m)
+            graphs.append(m.b)
+
+    # Union key nodes: the reference's key nodes, numbered first.
+    key_of_ref = {u: u for u in range(len(ref_graph.key_nodes))}
+    branches = [_UnionBranch(br.ends, []) for br in ref_graph.branches]
+    extras: list[tuple[int, int, np.ndarray]] = []
+    for i, (n, _) in enumerate(skeletons):
+        m = matches[i]
+        images = {} if m is None else {u: v for u, v in enumerate(m.best.assignment) if v != UNMATCHED}
+        found: list[tuple[int, np.ndarray]] = []
+        add_skeleton(branches, images, i, graphs[i], np.asarray(n, float), m, key_of_ref,
+                     merge_threshold, found)
+        extras += [(i, hang, path) for hang, path in found]
+
+    n_key = len(ref_graph.key_nodes)
+    P = len(skeletons)
+    pos: list[np.ndarray] = [np.full((P, 3), np.nan) for _ in range(n_key)]
+    branch_of, arc_of = [-1] * n_key, [0.0] * n_key
+    for i in range(P):
+        m = matches[i]
+        for u in range(n_key):
+            v = u if m is None else m.best.assignment[u]
+            if v != UNMATCHED:
+                pos[u][i] = graphs[i].xyz[v]
+    edges: list[tuple[int, int]] = []
+    for j, ub in enumerate(branches):
+        t = np.asarray(ub.arcs)
+        ids = []
+        for tk in t:
+            ids.append(len(pos))
+            p = np.full((P, 3), np.nan)
+            for i, path in ub.paths.items():
+                p[i] = _at(path, np.array([tk]))[0]
+            pos.append(p)
+            branch_of.append(j)
+            arc_of.append(float(tk))
+        chain = [ub.ends[0]] + ids + [ub.ends[1]]
+        edges += list(zip(chain[:-1], chain[1:]))
+    for i, hang, path in extras:
+        prev = hang
+        for q in path[1:]:
+            p = np.full((P, 3), np.nan)
+            p[i] = q
+            pos.append(p)
+            branch_of.append(len(branches))
+            arc_of.append(0.0)
+            edges.append((prev, len(pos) - 1))
+            prev = len(pos) - 1
+    positions = np.stack(pos, axis=1)
+    return UnionSkeleton(positions, np.array(edges, int).reshape(-1, 2),
+                         central_key_node(ref_graph), ref, np.array(branch_of), np.array(arc_of),
+                         matches)

@@ -1,0 +1,85 @@
+"""Union skeleton (Algorithm 5) and joint detection on stick figures with known joints."""
+import numpy as np
+import pytest
+
+from skeleton.joints import detect_joints
+from skeleton.union import union_skeleton
+from sticks import JOINTED, posed, stick
+
+TRUE_JOINTS = ["neck", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow",
+               "l_hip", "r_hip", "l_knee", "r_knee"]
+
+
+def bend(joints, child, angle, axis=(0, 1, 0)):
+    """Rotate `child`'s subtree about its parent joint."""
+    return posed(joints, child, angle, axis)
+
+
+def poses():
+    p1 = bend(bend(bend(JOINTED, "l_hand", 1.0), "r_foot", -0.9, (1, 0, 0)), "head", 0.5, (1, 0, 0))
+    p2 = bend(bend(JOINTED, "l_elbow", -0.9), "l_knee", 0.7, (1, 0, 0))
+    p3 = bend(bend(bend(JOINTED, "r_elbow", 0.8), "r_hand", -1.1), "l_foot", -0.8, (1, 0, 0))
+    return [JOINTED, p1, p2, p3]
+
+
+def scans(seed, noise=0.4):
+    rng = np.random.default_rng(seed)
+    out = []
+    for p in poses():
+        nodes, edges, ids = stick(p, step=rng.uniform(3.0, 5.0), rng=rng, noise=noise)
+        out.append((nodes, edges, ids, p))
+    return out
+
+
+def test_union_gives_every_pose_a_position_for_every_shared_node():
+    data = scans(0)
+    u = union_skeleton([(n, e) for n, e, _, _ in data])
+    shared = u.shared()
+    assert shared.all()  # same topology in every pose: nothing is left out
+    # Union key nodes sit on each pose's own key nodes: the hands are where the hands are.
+    for i, (nodes, _, ids, _) in enumerate(data):
+        m = u.matches[i]
+        for limb in ("l_hand", "r_foot", "head"):
+            ref_ids = data[u.reference][2]
+            key = m.a.index_of(ref_ids[limb]) if m is not None else None
+            if key is not None:
+                assert np.allclose(u.positions[i, key], nodes[ids[limb]])
+    # Interior union nodes lie on the pose's skeleton polyline (within the sampling noise).
+    for i, (nodes, *_rest) in enumerate(data):
+        d = np.min(np.linalg.norm(u.positions[i][:, None] - nodes[None], axis=2), axis=1)
+        assert np.median(d) < 3.0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_joints_found_within_3_percent_of_height(seed):
+    data = scans(seed)
+    u = union_skeleton([(n, e) for n, e, _, _ in data])
+    j = detect_joints(u)
+    height = 295.0
+    ref_pose = data[u.reference][3]
+    truth = np.array([ref_pose[name][0] for name in TRUE_JOINTS], float)
+    found = j.xyz()
+    d = np.linalg.norm(truth[:, None] - found[None], axis=2)
+    hit = d.min(axis=1) < 0.03 * height
+    assert hit.mean() >= 0.9, dict(zip(TRUE_JOINTS, d.min(axis=1).round(1)))
+    false = (d.min(axis=0) >= 0.03 * height).sum()
+    assert false <= 1
+
+
+def test_a_joint_that_never_moved_is_placed_by_symmetry():
+    # r_hip never moves in these poses; only its twin l_hip does.
+    data = scans(1)
+    u = union_skeleton([(n, e) for n, e, _, _ in data])
+    with_sym = detect_joints(u)
+    without = detect_joints(u, symmetric=False)
+    r_hip = np.array(JOINTED["r_hip"][0], float)
+    near = lambda j: np.linalg.norm(j.xyz() - r_hip, axis=1).min()
+    assert near(without) > 0.03 * 295
+    assert near(with_sym) < 0.03 * 295
+    assert with_sym.by_symmetry.any()
+
+
+def test_one_pose_is_not_enough():
+    n, e, _, _ = scans(0)[0]
+    with pytest.raises(ValueError, match="at least two poses"):
+        detect_joints(union_skeleton([(n, e)]))
