@@ -373,3 +373,22 @@ def test_the_projects_decoder_recovers_the_ground_truth_from_rendered_frames():
     assert corr.mask.sum() > 0.9 * view.mask.sum()
     err = np.hypot(corr.u - view.proj_uv[..., 0], corr.v - view.proj_uv[..., 1])[corr.mask]
     assert np.median(err) < 0.1 and np.percentile(err, 99) < 0.5
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj"])
+def test_scene_from_mesh_file_takes_grey_albedo_from_vertex_colours(tmp_path, suffix):
+    m = o3d.geometry.TriangleMesh.create_box(10.0, 20.0, 30.0)
+    colours = np.random.default_rng(0).random((len(m.vertices), 3))
+    m.vertex_colors = o3d.utility.Vector3dVector(colours)
+    path = tmp_path / f"box{suffix}"
+    assert o3d.io.write_triangle_mesh(str(path), m)
+    scene = Scene.from_mesh_file(path, table_radius_mm=120.0)
+    assert scene.faces.shape == (12, 3) and scene.table_radius_mm == 120.0
+    # Vertices may be reordered by the writer: compare albedo per position.
+    order = np.lexsort(np.asarray(m.vertices).T)
+    got = np.lexsort(scene.vertices.T)
+    assert np.allclose(scene.albedo[got], colours[order].mean(axis=1), atol=1 / 255)
+    plain = o3d.geometry.TriangleMesh.create_box(1.0, 1.0, 1.0)
+    assert np.all(Scene.from_open3d(plain, constant_albedo=0.4).albedo == 0.4)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        Scene.from_mesh_file(tmp_path / "missing.ply")
