@@ -160,19 +160,21 @@ def test_bad_inputs_are_named(sphere_view, tmp_path):
         triangulate(corr, h.camera, h.projector, h.proj_from_cam, white=np.zeros((3, 3), np.uint8))
 
 
-@pytest.mark.parametrize("noise, bound_mm", [(False, 0.05), (True, 0.1)])
-def test_rendered_sphere_surface_distance(noise, bound_mm):
+@pytest.mark.parametrize("noise, distorted, bound_mm", [(False, False, 0.05), (True, False, 0.1),
+                                                       (False, True, 0.05)])
+def test_rendered_sphere_surface_distance(noise, distorted, bound_mm):
     """Render -> decode -> triangulate a 70 mm sphere on the table ~495 mm away, and measure
     the distance of every point to the true mesh. Half-resolution head (camera 960x540,
     projector 640x400) with an 8-pixel period: the same angular period as the full-resolution
-    default (16 px), so the same depth accuracy in mm."""
+    default (16 px), so the same depth accuracy in mm. `distorted` gives both lenses
+    distortion, which the renderer applies and triangulation must undo."""
     o3d = pytest.importorskip("open3d")
     from reconstruction.decode import decode
     from reconstruction.patterns import PatternSet, generate
     from sim.render import RenderSettings, cast_view, render
     from sim.scene import Scene
 
-    h = HeadGeometry.default().scaled(0.5)
+    h = head(0.5) if distorted else HeadGeometry.default().scaled(0.5)
     mesh = o3d.geometry.TriangleMesh.create_sphere(70.0, resolution=120)
     mesh.translate([0.0, 0.0, 100.0])
     scene = Scene.from_open3d(mesh, constant_albedo=0.7)
