@@ -340,22 +340,38 @@ def test_on_position_follows_the_move():
     assert seen == sorted(seen)
 
 
-def test_built_from_a_rig_description_through_the_registry(drive):
-    description = RigDescription.from_toml(f"""
+def test_built_from_a_rig_description_through_the_registry():
+    regs = ModbusRegisters(target=40, speed=42, command=43, actual=50, status=52, fault=53)
+    with ModbusDriveEmulator(unit=3, registers=regs, accel_deg_s2=ACCEL) as drive:
+        description = RigDescription.from_toml(f"""
 [arm]
 driver = "modbus"
 url = "{drive.url}"
-unit = 1
+unit = 3
 limits_deg = [0, 70]
 speed_deg_s = {SPEED}
-timeout_s = 0.5
+timeout_s = 2
 poll_interval_s = 0.01
 move_timeout_s = 2
+[arm.registers]
+target = 40
+speed = 42
+command = 43
+actual = 50
+status = 52
+fault = 53
 """)
-    arm = build_device("arm", description.arm, description, {})
-    assert isinstance(arm, ModbusArm) and arm.name == "arm" and arm.limits_deg == (0.0, 70.0)
-    with arm:
-        assert arm.move_to(35.0) == pytest.approx(35.0, abs=0.01)
-        with pytest.raises(LimitError):
-            arm.move_to(75.0)
-    assert drive.position_deg == pytest.approx(35.0)
+        arm = build_device("arm", description.arm, description, {})
+        assert isinstance(arm, ModbusArm) and arm.name == "arm" and arm.limits_deg == (0.0, 70.0)
+        with arm:
+            assert arm.move_to(35.0) == pytest.approx(35.0, abs=0.01)
+            with pytest.raises(LimitError):
+                arm.move_to(75.0)
+        assert drive.position_deg == pytest.approx(35.0)
+        assert drive.writes[0] == (40, (0, 3500, 5000, CMD_MOVE))
+
+
+def test_a_bad_url_in_a_rig_description_fails_when_the_driver_is_built():
+    description = RigDescription.from_toml('[arm]\ndriver = "modbus"\nurl = "tcp://:502"\n')
+    with pytest.raises(ConfigError, match=r"\[arm\] url = 'tcp://:502': the host is missing"):
+        build_device("arm", description.arm, description, {})
