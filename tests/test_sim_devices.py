@@ -268,3 +268,14 @@ def test_an_axis_that_will_not_stop_is_reported_and_the_others_are_still_made_sa
         mover.join(timeout=5)
         time.sleep(0.1)                                      # 60 °/s brakes in 17 ms
         assert not world.projector_image.any() and not rig.arm.moving
+
+
+def test_time_scale_runs_motion_faster_than_real_time(box_ply):
+    with Rig.from_description(describe(box_ply)) as rig:
+        rig.turntable.world.time_scale = 10.0
+        t0 = time.monotonic()
+        rig.move_to(turntable_deg=180.0)
+        took = time.monotonic() - t0
+        full = TrapezoidProfile(0.0, 180.0, 360.0, 3600.0).duration_s     # 0.6 s simulated
+        assert full / 10 - 0.005 <= took < full / 2
+        assert rig.turntable.position == 180.0
