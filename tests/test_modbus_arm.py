@@ -4,6 +4,7 @@ Every test talks real Modbus TCP (or RTU over a pseudo-terminal pair) on loopbac
 `sim.firmware.modbus_drive.ModbusDriveEmulator`; speeds are high so moves take well under
 0.3 s.
 """
+import os
 import threading
 import time
 
@@ -22,14 +23,26 @@ SPEED = 500.0    # deg/s: 80° in about 0.17 s
 ACCEL = 20000.0  # deg/s²
 
 
+def open_fds():
+    fds = {}
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            fds[fd] = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:  # the descriptor listdir itself used
+            pass
+    return set(fds.items())
+
+
 @pytest.fixture(autouse=True)
-def no_stray_threads():
-    before = set(threading.enumerate())
+def no_stray_threads_or_descriptors():
+    threads, fds = set(threading.enumerate()), open_fds()
     yield
     deadline = time.monotonic() + 2
-    while (extra := set(threading.enumerate()) - before) and time.monotonic() < deadline:
+    while ((extra := set(threading.enumerate()) - threads) or open_fds() - fds) \
+            and time.monotonic() < deadline:
         time.sleep(0.01)
     assert not extra, f"threads left running: {extra}"
+    assert not open_fds() - fds, f"sockets, ptys or pipes left open: {open_fds() - fds}"
 
 
 @pytest.fixture
