@@ -163,12 +163,18 @@ class GrblEmulator:
             tty.setraw(self._slave)
             os.set_blocking(self._master, False)
             self.port = os.ttyname(self._slave)
+            # The power-up banner is in the line before anyone opens it, as on a serial cable.
+            with self._lock:
+                out, self._out = bytes(self._out), bytearray()
+            self._send(out, None)
         else:
             self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             self._listener.bind(("127.0.0.1", 0))
             self._listener.listen(1)
             self.port = f"socket://127.0.0.1:{self._listener.getsockname()[1]}"
+            with self._lock:
+                self._out.clear()  # the power-up banner went out before anyone was listening
         self._thread = threading.Thread(target=self._serve, name=f"grbl-emulator-{self.port}",
                                         daemon=True)
         self._thread.start()
