@@ -134,9 +134,9 @@ def _transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=4)
-def _pixel_rays_camera(camera: PinholeModel) -> np.ndarray:
-    """(H*W, 3) float64 camera-frame ray directions with z = 1 through every pixel centre,
-    row-major; cached per camera model (read-only).
+def _pixel_rays_camera(camera: PinholeModel) -> tuple[np.ndarray, np.ndarray]:
+    """(H*W, 3) camera-frame ray directions with z = 1 through every pixel centre, row-major,
+    in float64 and float32; cached per camera model (read-only).
 
     With lens distortion the ray of pixel (x, y) is the undistorted direction of that
     distorted pixel, so the rendered image comes out distorted like a real one."""
@@ -150,8 +150,9 @@ def _pixel_rays_camera(camera: PinholeModel) -> np.ndarray:
     else:
         xn, yn = ((xs - camera.cx) / camera.fx).ravel(), ((ys - camera.cy) / camera.fy).ravel()
     rays = np.stack([xn, yn, np.ones_like(xn)], axis=-1)
-    rays.flags.writeable = False
-    return rays
+    rays32 = rays.astype(np.float32)
+    rays.flags.writeable = rays32.flags.writeable = False
+    return rays, rays32
 
 
 def working_distance_mm(head: HeadGeometry) -> float:
@@ -183,16 +184,16 @@ def cast_view(scene: Scene, head: HeadGeometry, turntable_deg: float, elevation_
     cam, proj = head.camera, head.projector
     W_c = head.world_from_camera(turntable_deg, elevation_deg)
     W_p = head.world_from_projector(turntable_deg, elevation_deg)
-    dirs_cam = _pixel_rays_camera(cam)                  # z_cam = 1, so t_hit is the depth
+    dirs_cam, dirs_cam32 = _pixel_rays_camera(cam)      # z_cam = 1, so t_hit is the depth
     R = W_c[:3, :3]
     origin = W_c[:3, 3]
     h, w = cam.height, cam.width
     n = h * w
     rays = np.empty((n, 6), np.float32)
     rays[:, :3] = origin
-    rays[:, 3:] = _transform(dirs_cam.astype(np.float32), R)
+    rays[:, 3:] = _transform(dirs_cam32, R)
 
-    rs, obj_id, table_id = scene.raycaster()
+    rs, obj_id, _ = scene.raycaster()
     res = rs.cast_rays(o3d.core.Tensor(rays))
     t = res["t_hit"].numpy().astype(np.float64)
     hit = np.isfinite(t)
