@@ -1,0 +1,323 @@
+"""Projector-camera calibration: board strings, local homographies, closed-form synthetic
+views with known models, file round trips, and the real procam-chessboard captures."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from reconstruction.board import BoardError, Chessboard, parse_board
+from reconstruction.calibration import (Calibration, CalibrationError, ProcamView, calibrate_from_dirs,
+                                        calibrate_procam, load_view, project_corners)
+from reconstruction.decode import Correspondence
+from reconstruction.response import ProjectorResponse
+from rig.head import PinholeModel
+
+DATA = Path("/work/shared/data/procam-chessboard")
+
+
+# -- board descriptions ---------------------------------------------------------------------
+
+def test_board_string_parses_and_prints_back():
+    b = parse_board("chessboard:9x7:75")
+    assert (b.cols, b.rows, b.square_mm) == (9, 7, 75.0)
+    assert str(b) == "chessboard:9x7:75"
+    assert Chessboard.parse(" Chessboard:4x3:12.5 ").square_mm == 12.5
+    pts = b.object_points()
+    assert pts.shape == (63, 3) and pts.dtype == np.float32
+    assert np.allclose(pts[1], [75, 0, 0]) and np.allclose(pts[9], [0, 75, 0]) and np.all(pts[:, 2] == 0)
+
+
+@pytest.mark.parametrize("text", ["chessboard:9x7", "charuco:9x7:75", "chessboard:9x7:-3",
+                                  "chessboard:1x7:75", "chessboard:9by7:75", ""])
+def test_bad_board_string_is_named(text):
+    with pytest.raises(BoardError, match="chessboard"):
+        parse_board(text)
+
+
+# -- closed-form synthetic views ------------------------------------------------------------
+
+CAM = PinholeModel(800, 600, 900.0, 905.0, 405.0, 296.0, (-0.12, 0.09, 0.0008, -0.0005, 0.0))
+PROJ = PinholeModel(640, 400, 780.0, 782.0, 322.0, 260.0, (0.03, -0.04, 0.0, 0.0, 0.0))
+BOARD = Chessboard(9, 7, 25.0)
+
+
+def _rot(rx: float, ry: float, rz: float) -> np.ndarray:
+    return cv2.Rodrigues(np.array([rx, ry, rz], float))[0]
+
+
+# Projector 180 mm right of the camera, toed in by 12° about y: X_p = R X_c + T.
+R_TRUE = _rot(0.0, math.radians(12.0), 0.0)
+T_TRUE = -R_TRUE @ np.array([180.0, 0.0, 0.0])
+
+
+def _board_coords(board_R: np.ndarray, board_t: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Camera pixels (any shape) → board-plane (x, y) in mm, through the camera's distortion."""
+    pix = np.stack([xs.ravel(), ys.ravel()], 1).reshape(-1, 1, 2).astype(np.float64)
+    # OpenCV's default 5 iterations invert this distortion to ~1e-6 px.
+    rays = cv2.undistortPoints(pix, CAM.K, np.array(CAM.dist)).reshape(-1, 2)
+    # Board plane z = 0 → normalised camera coordinates is the homography [r1 r2 t].
+    Hinv = np.linalg.inv(np.column_stack([board_R[:, 0], board_R[:, 1], board_t]))
+    q = rays @ Hinv[:, :2].T + Hinv[:, 2]
+    return (q[:, :2] / q[:, 2:]).reshape(*xs.shape, 2)
+
+
+def _synthetic_view(board_R: np.ndarray, board_t: np.ndarray, ss: int = 2) -> ProcamView:
+    """The board under white light (supersampled ss×ss) and its exact-then-rounded projector
+    coordinates, as a whole-pixel Gray code would decode them."""
+    w, h = CAM.size
+    sq = BOARD.square_mm
+
+    def squares(bxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        i, j = np.floor(bxy[..., 0] / sq), np.floor(bxy[..., 1] / sq)
+        on_checks = (i >= -1) & (i < BOARD.cols) & (j >= -1) & (j < BOARD.rows)
+        on_paper = (i >= -2) & (i < BOARD.cols + 1) & (j >= -2) & (j < BOARD.rows + 1)
+        return on_checks & ((i + j) % 2 == 0), on_paper
+
+    sub = (np.arange(ss) + 0.5) / ss - 0.5
+    xs = (np.arange(w)[:, None] + sub[None, :]).ravel()
+    ys = (np.arange(h)[:, None] + sub[None, :]).ravel()
+    black, paper = squares(_board_coords(board_R, board_t, *np.meshgrid(xs, ys)))
+    value = np.where(black, 35.0, np.where(paper, 215.0, 70.0))
+    image = value.reshape(h, ss, w, ss).mean(axis=(1, 3)).round().astype(np.uint8)
+
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    bxy = _board_coords(board_R, board_t, xx, yy)
+    pts = np.column_stack([bxy.reshape(-1, 2), np.zeros(h * w)]) @ board_R.T + board_t
+    rvec = cv2.Rodrigues(R_TRUE)[0]
+    uv, _ = cv2.projectPoints(pts, rvec, T_TRUE, PROJ.K, np.array(PROJ.dist))
+    uv = np.rint(uv.reshape(h, w, 2))
+    _, paper = squares(bxy)
+    mask = paper & (uv[..., 0] >= 0) & (uv[..., 0] < PROJ.width) & (uv[..., 1] >= 0) & (uv[..., 1] < PROJ.height)
+    u = np.where(mask, uv[..., 0], np.nan).astype(np.float32)
+    v = np.where(mask, uv[..., 1], np.nan).astype(np.float32)
+    corr = Correspondence(u, v, mask, mask.astype(np.float32) * 100, PROJ.size)
+    return ProcamView(image, corr, f"synthetic {np.round(board_t).tolist()}")
+
+
+# Board poses: 450–560 mm away, tilted up to ~30°, spread across both fields of view.
+POSES = [((0.35, -0.30, 0.05), (-100, -80, 480)), ((-0.40, 0.25, -0.10), (-90, -70, 520)),
+         ((0.10, 0.45, 0.15), (-60, -80, 470)), ((-0.15, -0.50, 0.0), (-110, -60, 540)),
+         ((0.50, 0.10, -0.20), (-70, -90, 500)), ((-0.30, -0.10, 0.30), (-130, -50, 560)),
+         ((0.20, -0.20, -0.35), (-40, -60, 450)), ((0.0, 0.35, 0.0), (-90, -75, 510))]
+
+
+@pytest.fixture(scope="module")
+def synthetic_views() -> list[ProcamView]:
+    board_offset = -np.array([BOARD.cols - 1, BOARD.rows - 1, 0]) * BOARD.square_mm / 2
+    views = []
+    for rv, t in POSES:
+        R = _rot(*rv)
+        # Pose given for the board centre; the board frame starts at its first corner.
+        views.append(_synthetic_view(R, np.array(t, float) + np.array([90.0, 75.0, 0.0]) + R @ board_offset))
+    return views
+
+
+def test_local_homography_maps_corner_with_subpixel_accuracy():
+    rng = np.random.default_rng(0)
+    H = np.array([[0.93, 0.08, 41.0], [-0.05, 1.1, 17.0], [2e-4, -1e-4, 1.0]])
+    h, w = 120, 160
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    q = H @ np.stack([xx.ravel(), yy.ravel(), np.ones(xx.size)])
+    u, v = (q[0] / q[2]).reshape(h, w), (q[1] / q[2]).reshape(h, w)
+    u, v = np.rint(u), np.rint(v)                     # whole projector pixels, as Gray code gives
+    bad = rng.random((h, w)) < 0.03                   # a few wildly wrong decodes
+    u[bad] += rng.integers(-40, 40, bad.sum())
+    mask = rng.random((h, w)) > 0.2                   # and some undecoded pixels
+    corr = Correspondence(np.where(mask, u, np.nan), np.where(mask, v, np.nan), mask,
+                          mask.astype(np.float32), (300, 300))
+    corners = np.array([[40.3, 50.7], [100.55, 60.1], [80.9, 90.25]])
+    truth = H @ np.column_stack([corners, np.ones(3)]).T
+    truth = (truth[:2] / truth[2]).T
+    proj, ok = project_corners(corners, corr, half_window=15)
+    assert ok.all()
+    assert np.max(np.linalg.norm(proj - truth, axis=1)) < 0.05
+    # Without RANSAC the wrong decodes pull the estimate off by far more.
+    plain, _ = project_corners(corners, corr, half_window=15, ransac_px=None)
+    assert np.max(np.linalg.norm(plain - truth, axis=1)) > 0.2
+    # A corner next to the image edge or on undecoded pixels is rejected, not guessed.
+    empty = Correspondence(np.full((h, w), np.nan), np.full((h, w), np.nan), np.zeros((h, w), bool),
+                           np.zeros((h, w), np.float32), (300, 300))
+    _, ok = project_corners(corners, empty)
+    assert not ok.any()
+
+
+@pytest.fixture(scope="module")
+def synthetic_calibration(synthetic_views) -> Calibration:
+    return calibrate_procam(synthetic_views, BOARD, PROJ.size)
+
+
+def test_synthetic_views_recover_the_true_models(synthetic_calibration):
+    calib = synthetic_calibration
+    cam, proj, proj_from_cam = calib.to_head_models()
+    for est, true in ((cam, CAM), (proj, PROJ)):
+        assert est.fx == pytest.approx(true.fx, rel=1e-3)
+        assert est.fy == pytest.approx(true.fy, rel=1e-3)
+        assert abs(est.cx - true.cx) < 0.5 and abs(est.cy - true.cy) < 0.5
+        assert abs(est.dist[0] - true.dist[0]) < 0.01 and abs(est.dist[1] - true.dist[1]) < 0.05
+    assert (cam.width, cam.height, proj.width, proj.height) == (*CAM.size, *PROJ.size)
+    assert np.linalg.norm(calib.T) == pytest.approx(np.linalg.norm(T_TRUE), rel=1e-3)
+    angle = np.degrees(np.linalg.norm(cv2.Rodrigues(calib.R @ R_TRUE.T)[0]))
+    assert angle < 0.05
+    assert np.allclose(proj_from_cam[:3, :3], calib.R) and np.allclose(proj_from_cam[:3, 3], calib.T)
+    # Rendered corners and whole-pixel decodes: what is left is a few hundredths of a pixel.
+    assert calib.camera_rms < 0.1 and calib.projector_rms < 0.1 and calib.stereo_rms < 0.1
+    assert calib.stereo_view_rms.shape == (len(POSES), 2)
+    assert calib.points_per_view.min() >= 50
+
+
+def test_fixing_intrinsics_fits_pose_only(synthetic_views, synthetic_calibration):
+    fixed = calibrate_procam(synthetic_views, BOARD, PROJ.size, refine_intrinsics=False)
+    joint = synthetic_calibration
+    assert np.allclose(fixed.camera_K[:2, :2].diagonal(), [CAM.fx, CAM.fy], rtol=2e-3)
+    # The joint maximum-likelihood fit can only lower the error of the same data.
+    assert joint.stereo_rms <= fixed.stereo_rms + 1e-9
+    assert np.linalg.norm(fixed.T) == pytest.approx(np.linalg.norm(T_TRUE), rel=5e-3)
+
+
+def test_calibration_inputs_are_checked(synthetic_views):
+    with pytest.raises(CalibrationError, match="at least 3"):
+        calibrate_procam(synthetic_views[:2], BOARD, PROJ.size)
+    with pytest.raises(CalibrationError, match="projector"):
+        calibrate_procam(synthetic_views, BOARD, (1024, 768))
+    blank = ProcamView(np.full((600, 800), 128, np.uint8), synthetic_views[0].correspondence, "blank")
+    with pytest.raises(CalibrationError, match="blank: chessboard:9x7:25 not found"):
+        calibrate_procam([blank, *synthetic_views[1:]], BOARD, PROJ.size)
+
+
+# -- files ----------------------------------------------------------------------------------
+
+def _some_calibration() -> Calibration:
+    levels = np.linspace(0, 1, 5)
+    return Calibration(
+        camera_K=CAM.K, camera_dist=np.array(CAM.dist), camera_size=CAM.size,
+        projector_K=PROJ.K, projector_dist=np.array(PROJ.dist), projector_size=PROJ.size,
+        R=R_TRUE, T=T_TRUE, camera_rms=0.11, projector_rms=0.22, stereo_rms=0.33,
+        camera_view_rms=[0.1, 0.12, 0.11], projector_view_rms=[0.2, 0.25, 0.21],
+        stereo_view_rms=[[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]], camera_std=[1, 2, 3, 4],
+        projector_std=[5, 6, 7, 8], view_names=["a", "b", "c"], points_per_view=[63, 60, 58],
+        board="chessboard:9x7:25", response=ProjectorResponse(levels, levels ** 2.2, 2.2))
+
+
+@pytest.mark.parametrize("suffix", [".yml", ".xml"])
+def test_save_load_round_trip(tmp_path, suffix):
+    c = _some_calibration()
+    path = tmp_path / f"calib{suffix}"
+    c.save(path)
+    d = Calibration.load(path)
+    for name in ("camera_K", "camera_dist", "projector_K", "projector_dist", "R", "T", "camera_view_rms",
+                 "projector_view_rms", "stereo_view_rms", "camera_std", "projector_std", "points_per_view"):
+        assert np.allclose(getattr(d, name), getattr(c, name)), name
+    assert (d.camera_size, d.projector_size) == (c.camera_size, c.projector_size)
+    assert (d.camera_rms, d.projector_rms, d.stereo_rms) == (0.11, 0.22, 0.33)
+    assert d.view_names == ["a", "b", "c"] and d.board == "chessboard:9x7:25"
+    assert d.response.gamma == 2.2 and np.allclose(d.response.output, c.response.output)
+    # OpenCV users read it with plain FileStorage under procam-calibration's key names.
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    assert np.allclose(fs.getNode("cam_int").mat(), CAM.K)
+    assert np.allclose(fs.getNode("roration").mat(), R_TRUE)
+    assert fs.getNode("rms").real() == 0.33
+    fs.release()
+
+
+def test_yaml_is_opencv_yaml(tmp_path):
+    _some_calibration().save(tmp_path / "c.yml")
+    assert (tmp_path / "c.yml").read_text().startswith("%YAML")
+
+
+def test_reference_file_loads():
+    ref = Calibration.load(DATA / "calibration_result.xml", projector_size=(1024, 768))
+    assert ref.camera_size == (1280, 1024)
+    assert ref.camera_K[0, 0] == pytest.approx(3452.39, abs=0.01)
+    assert ref.stereo_rms == pytest.approx(0.8566, abs=1e-4)
+    assert ref.T[1] == pytest.approx(-630.457, abs=1e-3)
+    with pytest.raises(CalibrationError, match="pass projector_size"):
+        Calibration.load(DATA / "calibration_result.xml")
+
+
+def test_bad_files_are_named(tmp_path):
+    with pytest.raises(CalibrationError, match="no such calibration file"):
+        Calibration.load(tmp_path / "nope.yml")
+    (tmp_path / "junk.yml").write_text("%YAML:1.0\n---\nfoo: 1\n")
+    with pytest.raises(CalibrationError, match="missing img_shape"):
+        Calibration.load(tmp_path / "junk.yml")
+
+
+# -- the real captures ----------------------------------------------------------------------
+
+needs_data = pytest.mark.skipif(not (DATA / "capture_0").is_dir(), reason="procam-chessboard data absent")
+
+
+@pytest.fixture(scope="module")
+def real_calibration() -> Calibration:
+    dirs = [DATA / f"capture_{i}" for i in range(5)]
+    return calibrate_from_dirs(dirs, "opencv-graycode", (1024, 768), "chessboard:9x7:75")
+
+
+@needs_data
+def test_real_captures_beat_the_reference(real_calibration):
+    c = real_calibration
+    ref = Calibration.load(DATA / "calibration_result.xml", projector_size=(1024, 768))
+    # The reference's 0.857 px counts projector errors in pixels twice our size (its projector
+    # intrinsics are those of a 2048×1536 device); ours is lower even counted that way.
+    assert c.stereo_rms < 0.3
+    cam_sq = c.stereo_view_rms[:, 0] ** 2 @ c.points_per_view
+    proj_sq = c.stereo_view_rms[:, 1] ** 2 @ c.points_per_view
+    in_ref_units = math.sqrt((cam_sq + 4 * proj_sq) / (2 * c.points_per_view.sum()))
+    assert in_ref_units < 0.5 < ref.stereo_rms
+    # Camera intrinsics agree with the reference within their own uncertainty.
+    assert c.camera_K[0, 0] == pytest.approx(ref.camera_K[0, 0], rel=3e-3)
+    assert c.camera_K[1, 1] == pytest.approx(ref.camera_K[1, 1], rel=3e-3)
+    assert np.all(np.abs(c.camera_K[:2, 2] - ref.camera_K[:2, 2]) < 2.5 * c.camera_std[2:])
+    # Projector intrinsics are the reference's at half scale (fx ≈ 3954 / 2).
+    assert c.projector_K[0, 0] == pytest.approx(ref.projector_K[0, 0] / 2, rel=0.05)
+    assert c.view_names == [f"capture_{i}" for i in range(5)]
+    assert c.points_per_view.sum() >= 290
+
+
+@needs_data
+def test_real_calibration_triangulates_the_board_to_scale(real_calibration):
+    """Corners triangulated from camera + projector lie 75 mm apart on a plane."""
+    c = real_calibration
+    view = load_view(DATA / "capture_2", "opencv-graycode", (1024, 768))
+    board = parse_board(c.board)
+    corners = board.find_corners(view.image)
+    proj, ok = project_corners(corners, view.correspondence)
+    assert ok.all()
+    a = cv2.undistortPoints(corners.reshape(-1, 1, 2), c.camera_K, c.camera_dist).reshape(-1, 2)
+    b = cv2.undistortPoints(proj.reshape(-1, 1, 2), c.projector_K, c.projector_dist).reshape(-1, 2)
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([c.R, c.T.reshape(3, 1)])
+    X = cv2.triangulatePoints(P1, P2, a.T, b.T)
+    X = (X[:3] / X[3]).T.reshape(board.rows, board.cols, 3)
+    steps = np.concatenate([np.linalg.norm(np.diff(X, axis=0), axis=2).ravel(),
+                            np.linalg.norm(np.diff(X, axis=1), axis=2).ravel()])
+    assert abs(np.mean(steps) - 75.0) < 0.3   # scale
+    assert np.std(steps) < 0.6                # shape
+    centred = X.reshape(-1, 3) - X.reshape(-1, 3).mean(0)
+    assert np.linalg.svd(centred, compute_uv=False)[2] / math.sqrt(len(centred)) < 0.5  # flat, mm
+
+
+@needs_data
+def test_real_calibration_round_trips_and_summarises(real_calibration, tmp_path):
+    real_calibration.save(tmp_path / "calib.yml")
+    back = Calibration.load(tmp_path / "calib.yml")
+    assert np.allclose(back.camera_K, real_calibration.camera_K)
+    s = json.loads(json.dumps(real_calibration.summary()))
+    assert s["stereo_rms"] == pytest.approx(real_calibration.stereo_rms)
+    assert {"camera_rms", "projector_rms", "stereo_rms"} <= s.keys()
+
+
+def test_capture_dir_errors_are_named(tmp_path):
+    with pytest.raises(CalibrationError, match="not a directory"):
+        load_view(tmp_path / "missing", "opencv-graycode", (1024, 768))
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"graycode_{i:02d}.png"), np.zeros((8, 8), np.uint8))
+    with pytest.raises(CalibrationError, match="3 PNG files, the OpenCV Gray-code layout for a 1024x768 projector has 42"):
+        load_view(tmp_path, "opencv-graycode", (1024, 768))
+    with pytest.raises(CalibrationError, match="layout 'phase'"):
+        load_view(tmp_path, "phase", (1024, 768))
