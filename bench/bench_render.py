@@ -8,7 +8,8 @@ Prints one JSON object per line:
 - ``view_42_patterns_s``: a whole viewpoint of 42 patterns (a Gray + phase set), cast once,
   against the naive peer (42 casts; extrapolated from `--naive-frames` measured frames).
 
-Each figure also carries the 1-minute load average, since the numbers depend on it.
+Each figure also carries the 1-minute load average, since the wall-clock numbers depend on
+it; `cpu_s` / `cpu_ms` are the process CPU time (all threads), steadier on a shared machine.
 
 Run: ``.venv/bin/python bench/bench_render.py [--repeat 5] [--naive-frames 3]``.
 """
@@ -75,13 +76,14 @@ def main() -> None:
          cpu_s=round(float(np.median(cast_cpu)), 4), bvh_build_s=round(bvh_s, 3))
 
     render(view, patterns[0], settings, rng)
-    frame_wall = []
+    frame_wall, frame_cpu = [], []
     for p in patterns[1:]:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         render(view, p, settings, rng)
         frame_wall.append(time.perf_counter() - t)
+        frame_cpu.append(time.process_time() - c)
     frame_ms = 1000 * float(np.median(frame_wall))
-    emit("render_frame_ms", frame_ms, "ms", "target", 40.0)
+    emit("render_frame_ms", frame_ms, "ms", "target", 40.0, cpu_ms=round(1000 * float(np.median(frame_cpu)), 2))
 
     naive = []
     for k in range(args.naive_frames):
