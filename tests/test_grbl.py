@@ -89,6 +89,14 @@ def test_no_banner_is_connection_lost(emulator):
     assert not table.connected
 
 
+def test_other_grbl_versions_are_refused():
+    with GrblEmulator("pty", version="0.9j") as emu:
+        table = driver_for(emu)
+        with pytest.raises(DeviceError, match="controller is Grbl 0.9j; this driver speaks GRBL 1.1"):
+            table.connect()
+        assert not table.connected
+
+
 def test_unopenable_port_is_connection_lost():
     table = GrblTurntable(port="/dev/does-not-exist-grbl")
     with pytest.raises(ConnectionLost, match="cannot open '/dev/does-not-exist-grbl'"):
@@ -135,7 +143,7 @@ def test_on_position_follows_the_motion():
 
 def test_work_offset_with_mpos_or_wpos_reports():
     # G54 offset of +10: G1 X30 is machine 40; positions are reported in the G1 frame.
-    for mask in (1, 0):  # $10 bit 0: MPos (needs WCO) or WPos
+    for mask in (3, 0):  # $10 bit 0: MPos (needs WCO) or WPos; bit 1 adds Bf:
         with GrblEmulator("pty", settings={**FAST, 10: mask}, work_offset=(10.0, 0.0, 0.0)) as emu:
             with driver_for(emu) as table:
                 assert table.move_to(30.0) == pytest.approx(30.0, abs=0.004)
@@ -251,7 +259,12 @@ def test_soft_limit_alarm_locks_until_reset_fault():
             with pytest.raises(DeviceError, match=r"ALARM:2: soft limit"):
                 table.move_to(10.0)
             assert emu.state == "Alarm"
-            assert table.status().state == "alarm"
+            start = time.monotonic()
+            status = table.status()
+            assert status.state == "alarm" and status.detail["alarm"].startswith("ALARM:2")
+            assert time.monotonic() - start < 0.1, "a halted GRBL answers no '?': do not wait"
+            with pytest.raises(DeviceError, match="halted .*until reset_fault"):
+                table.position
             sent = len(g1_lines(emu))
             with pytest.raises(DeviceError, match="in alarm .*nothing was sent"):
                 table.move_to(-10.0)

@@ -302,6 +302,11 @@ class GrblTurntable(Turntable):
     def position(self) -> float:
         self._require("reading its position")
         with self._lock:
+            self._absorb("reading its position")
+            if self._critical:
+                raise DeviceError(self.name, "reading its position",
+                                  f"controller is halted ({self._alarm_phrase()}) and reports "
+                                  f"nothing until reset_fault()")
             return self._work_position(self._query("reading its position", alarms_ok=True),
                                        "reading its position")
 
@@ -323,7 +328,11 @@ class GrblTurntable(Turntable):
             with self._lock:
                 if self._stops != stops:
                     raise DeviceError(self.name, action, "interrupted by stop()")
-                report = self._query(action)
+                try:
+                    report = self._query(action)
+                except DeviceTimeout as e:
+                    # A controller that stops answering may still be turning the table.
+                    raise DeviceTimeout(self.name, action, e.reason + self._halt(action)) from None
             pos = self._work_position(report, action)
             if report.state == "Alarm":
                 self._alarm = self._alarm if self._alarm is not None else 0
@@ -393,6 +402,12 @@ class GrblTurntable(Turntable):
                         "last_alarm": self.last_alarm}
         try:
             with self._lock:
+                self._absorb("reading its status")
+                if self._critical:
+                    # GRBL's critical-event loop answers nothing, not even "?", until a reset.
+                    return DeviceStatus(self.name, self.driver, True, "alarm", {
+                        **detail, "grbl_state": "Alarm", "alarm": self._alarm_phrase(),
+                        "error": "halted until reset_fault() (GRBL: 'Reset to continue')"})
                 report = self._query("reading its status", alarms_ok=True)
                 mpos, wpos = self._positions(report, "reading its status")
         except ConnectionLost as e:

@@ -101,18 +101,23 @@ class GrblEmulator:
     auto_report_interval_s : float, optional
         Push a status report this often without being asked, as a pendant polling the same
         link (or grblHAL's auto-report) would, interleaving reports with replies.
+    version : str
+        Version in the banner (``Grbl 1.1h ['$' for help]``); another one for tests of
+        drivers that must refuse it.
     """
 
     def __init__(self, transport: Literal["pty", "tcp"] = "pty", *, axes: str = "XYZ",
                  settings: dict[int, float] | None = None,
                  work_offset: tuple[float, ...] | None = None, turntable_axis: str = "X",
                  on_position: Callable[[float], None] | None = None,
-                 auto_report_interval_s: float | None = None) -> None:
+                 auto_report_interval_s: float | None = None,
+                 version: str = GRBL_VERSION) -> None:
         if transport not in ("pty", "tcp"):
             raise ValueError(f"GrblEmulator: transport {transport!r} is neither 'pty' nor 'tcp'")
         if turntable_axis not in axes:
             raise ValueError(f"GrblEmulator: turntable_axis {turntable_axis!r} not in axes {axes!r}")
         self.transport = transport
+        self.version = version
         self.axes = axes
         self._n = len(axes)
         self._turn = axes.index(turntable_axis)
@@ -301,7 +306,10 @@ class GrblEmulator:
                 self._send(out, chunk)
             if self.on_position is not None and position != self._notified:
                 self._notified = position
-                self.on_position(position)
+                try:
+                    self.on_position(position)
+                except Exception:  # the world's bug must not kill the controller
+                    log.exception("GRBL emulator %s: on_position callback failed", self.port)
 
     def _poll(self, timeout: float) -> bytes:
         if self._drop_requested:
@@ -416,7 +424,7 @@ class GrblEmulator:
         self._wco_counter = 0
         self._ovr_counter = 0
         if not self._no_banner:
-            self._out += f"\r\nGrbl {GRBL_VERSION} ['$' for help]\r\n".encode()
+            self._out += f"\r\nGrbl {self.version} ['$' for help]\r\n".encode()
             if self._state == "Alarm":
                 self._emit("[MSG:'$H'|'$X' to unlock]")
 
@@ -669,7 +677,7 @@ class GrblEmulator:
                        f"F{self._feed_rate:.0f} S0]")
             return "ok"
         if line == "$I":
-            self._emit(f"[VER:{GRBL_VERSION}.20190825:]")
+            self._emit(f"[VER:{self.version}.20190825:]")
             self._emit(f"[OPT:V,{PLANNER_BLOCKS},128]")
             return "ok"
         if line == "$#":
@@ -845,6 +853,8 @@ class GrblEmulator:
             fields.append(f"MPos:{self._fmt(pos)}")
         else:
             fields.append(f"WPos:{self._fmt(pos - self._wco)}")
+        if int(self._settings[10]) & 2:
+            fields.append(f"Bf:{PLANNER_BLOCKS - len(self._queue)},{127 - len(self._rx)}")
         fields.append(f"FS:{self._velocity(now) * 60.0:.0f},0")
         busy = self._state in ("Run", "Hold", "Home", "Jog")
         if self._wco_counter > 0:
