@@ -99,6 +99,13 @@ def test_a_bad_url_is_a_config_error_naming_the_problem(url, problem):
     assert problem in str(e.value)
 
 
+def test_a_speed_the_register_cannot_hold_is_a_config_error():
+    with pytest.raises(ConfigError, match="speed_deg_s = 7000"):
+        ModbusArm("arm", "tcp://127.0.0.1:502", speed_deg_s=7000.0)
+    with pytest.raises(ConfigError, match="speed_deg_s = 0.01"):
+        ModbusArm("arm", "tcp://127.0.0.1:502", speed_deg_s=0.01)
+
+
 # -- motion profile of the emulator ------------------------------------------------------------
 
 @pytest.mark.parametrize("p0, v0, p1", [(0, 0, 40), (0, 0, 0.5), (0, 300, -10), (0, 400, 1),
@@ -238,6 +245,15 @@ def test_a_stalled_move_times_out_and_sends_stop(arm, drive):
     assert drive.position_deg == pytest.approx(20.0)
 
 
+def test_a_stalled_homing_times_out_and_sends_stop():
+    with ModbusDriveEmulator(start_deg=40.0, accel_deg_s2=ACCEL) as drive:
+        with make_arm(drive.url) as arm:
+            drive.stall(at_deg=30.0)
+            with pytest.raises(DeviceTimeout, match=r"arm: while homing: not finished .* at 30\.00°"):
+                arm.home(timeout_s=0.2)
+            assert drive.commands[-1] == CMD_STOP and not arm.status().detail["homed"]
+
+
 def test_a_drive_fault_is_a_device_error_with_its_code_until_reset(arm, drive):
     drive.raise_fault(0x2310)
     st = arm.status()
@@ -266,7 +282,12 @@ def test_the_limit_switch_bit_stops_the_move():
                 arm.move_to(70.0)
             assert drive.position_deg == 50.0
             assert arm.status().state == "limit"
+            arm.reset_fault()
+            assert arm.status().state == "idle"
             assert arm.move_to(20.0) == pytest.approx(20.0, abs=0.01)
+            with pytest.raises(LimitSwitchTripped):  # the switch trips again on the way out
+                arm.move_to(60.0)
+            assert arm.move_to(20.0) == pytest.approx(20.0, abs=0.01)  # a move clears it too
 
 
 @pytest.mark.parametrize("code", [ExcCodes.ILLEGAL_ADDRESS, ExcCodes.DEVICE_FAILURE,
@@ -277,6 +298,14 @@ def test_a_modbus_exception_response_is_a_device_error_naming_it(arm, drive, cod
         arm.move_to(10.0)
     assert drive.writes == []  # the first request (target, speed and command) was refused
     assert arm.move_to(10.0) == pytest.approx(10.0, abs=0.01)
+
+
+def test_the_next_n_requests_fail_then_the_drive_answers_again(arm, drive):
+    drive.fail_next(2, ExcCodes.DEVICE_BUSY)
+    for _ in range(2):
+        with pytest.raises(DeviceError, match="DEVICE_BUSY"):
+            arm.position
+    assert arm.position == 0.0
 
 
 def test_registers_the_drive_does_not_have_are_named_on_connect(drive):
