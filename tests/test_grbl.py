@@ -164,6 +164,18 @@ def test_home_runs_the_homing_cycle_to_zero():
             assert table.status().state == "idle"
 
 
+def test_homing_that_does_not_finish_is_reset(caplog):
+    with GrblEmulator("pty", settings={**FAST, 22: 1, 25: 100.0}) as emu:  # 100 °/min seek
+        with driver_for(emu) as table:
+            table.move_to(-60.0)
+            with pytest.raises(DeviceTimeout, match=r"no end of the homing cycle within 0.300 s"):
+                table.home(timeout_s=0.3)
+            # A feed hold does not stop homing; the reset did (ALARM:6), then $X unlocked.
+            assert table.last_alarm.startswith("ALARM:6: homing fail")
+            assert emu.state == "Idle" and -60.0 < emu.position_deg < -59.0
+            assert table.move_to(-50.0) == pytest.approx(-50.0, abs=0.004)
+
+
 def test_home_without_homing_enabled_is_error_5(turntable):
     with pytest.raises(DeviceError, match=r"error:5 .*homing is not enabled"):
         turntable.home()
@@ -182,6 +194,7 @@ def test_stop_during_a_move_holds_resets_and_leaves_the_controller_usable(turnta
     mover = threading.Thread(target=long_move)
     mover.start()
     time.sleep(0.3)
+    assert turntable.status().state == "moving"
     turntable.stop()
     mover.join(timeout=5)
     assert "interrupted by stop()" in str(outcome["error"])
@@ -322,6 +335,7 @@ def test_connection_lost_mid_move(emulator):
     assert not table.connected
     assert table.status().state == "disconnected"
     table.close()  # never raises for a lost link
+    assert table.make_safe() is None
     if emulator.transport == "tcp":  # a TCP peer accepts the next connection
         table.connect()
         assert table.position == pytest.approx(emulator.position_deg, abs=0.01)

@@ -278,6 +278,13 @@ class GrblTurntable(Turntable):
     def _close(self) -> None:
         self._drop_port()
 
+    def close(self) -> None:
+        """Stop the axis and release the port; a link lost on the way is logged, not raised."""
+        try:
+            super().close()
+        except ConnectionLost as e:
+            log.warning("%s", e)
+
     def make_safe(self) -> None:
         """Stop the axis; a link that is already gone cannot be commanded and is left be."""
         if self._connected and self._ser is not None:
@@ -377,7 +384,7 @@ class GrblTurntable(Turntable):
         self._stops += 1
         with self._lock:
             action = "stopping"
-            self._absorb(action, alarms_ok=True)
+            self._absorb(action, resets_ok=True)
             if self._critical or self._alarm is not None:
                 # An alarm has already halted the axis; unlocking it is reset_fault()'s call.
                 return
@@ -520,9 +527,10 @@ class GrblTurntable(Turntable):
                                "status report", resets_ok=resets_ok, alarms_ok=alarms_ok)
         return report
 
-    def _absorb(self, action: str, alarms_ok: bool = True) -> None:
+    def _absorb(self, action: str, resets_ok: bool = False) -> None:
         """Read what has arrived unasked (pushed alarms, late replies) without waiting."""
-        self._wait(action, 0.0, lambda k: False, "", alarms_ok=alarms_ok, no_reply=None)
+        self._wait(action, 0.0, lambda k: False, "", alarms_ok=True, resets_ok=resets_ok,
+                   no_reply=None)
 
     def _wait(self, action: str, timeout_s: float, accept: Callable[[str], bool], what: str, *,
               resets_ok: bool = False, alarms_ok: bool = False, collect: list | None = None,
@@ -548,7 +556,7 @@ class GrblTurntable(Turntable):
                 self._note_wco(payload)
             elif kind == "alarm":
                 self._alarm = payload
-                self.last_alarm = f"ALARM:{payload} ({alarm_text(payload)})"
+                self.last_alarm = f"ALARM:{payload}: {alarm_text(payload)}"
             elif kind == "msg":
                 self._note_message(payload, action)
             elif kind == "banner":
