@@ -5,9 +5,11 @@ The drive exposes holding registers (addresses from `rig.config.ModbusRegisters`
 0.1 °/s), command (1 move, 2 home, 3 stop, 4 reset fault), actual position (int32, 0.01°),
 status bits (0 ready, 1 moving, 2 homed, 3 fault, 4 limit) and a fault code.
 
-A move writes speed and target, then the move command, then polls actual position and
-status until the drive is still within tolerance of the target, bounded in time; on timeout
-it sends stop. Every failure comes out as a `rig.errors.DeviceError` naming the arm and
+A move writes target, speed and the move command (one request when the three are
+contiguous, as by default), then polls actual position, status and fault code (one read
+when contiguous) until the drive is still within tolerance of the target, bounded in time;
+on timeout it sends stop. One `ModbusArm` may be stopped from another thread while a move
+waits: pymodbus serialises the transactions. Every failure comes out as a `rig.errors.DeviceError` naming the arm and
 what it was doing: Modbus exception responses by name, a lost link as `ConnectionLost`, a
 silent drive as `DeviceTimeout`, the drive's fault bit with its fault code, the limit bit
 as `LimitSwitchTripped`.
