@@ -168,19 +168,30 @@ class Scene:
         return a
 
     def table_mesh(self, max_chord_error_mm: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-        """The table disc as a triangle fan whose chords stay within `max_chord_error_mm` of
-        the circle. Returns (vertices (N+1, 3) float64, faces (N, 3) int32); empty for no table."""
+        """The table disc as triangles: a Delaunay triangulation of a coarse square grid
+        inside a rim polygon whose chords stay within `max_chord_error_mm` of the circle.
+
+        Not a fan from the centre: thousands of slivers meeting at one point give a ray
+        caster's bounding-volume hierarchy nothing to separate (a table-filling view cast
+        ~5x slower that way). Returns (vertices (N, 3) float64 at z = 0, faces (M, 3) int32);
+        empty for no table."""
         if self.table_radius_mm is None:
             return np.zeros((0, 3)), np.zeros((0, 3), np.int32)
+        from scipy.spatial import Delaunay
+
         r = self.table_radius_mm
         # Sagitta of a chord spanning angle a: r (1 - cos(a/2)) <= error.
         n = max(16, int(np.ceil(np.pi / np.arccos(max(0.0, 1.0 - max_chord_error_mm / r)))))
         a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
-        rim = np.stack([r * np.cos(a), r * np.sin(a), np.zeros(n)], axis=1)
-        verts = np.vstack([np.zeros((1, 3)), rim])
-        i = np.arange(n)
-        faces = np.stack([np.zeros(n, int), 1 + i, 1 + (i + 1) % n], axis=1).astype(np.int32)
-        return verts, faces
+        rim = np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+        step = r / 40.0
+        g = np.arange(-r, r + step, step)
+        gx, gy = np.meshgrid(g, g)
+        grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        grid = grid[np.hypot(grid[:, 0], grid[:, 1]) < r - 0.5 * step]
+        xy = np.vstack([rim, grid])
+        faces = Delaunay(xy).simplices.astype(np.int32)
+        return np.column_stack([xy, np.zeros(len(xy))]), faces
 
     def raycaster(self):
         """The open3d `RaycastingScene` of object (geometry id 0, when present) and table,

@@ -392,3 +392,14 @@ def test_scene_from_mesh_file_takes_grey_albedo_from_vertex_colours(tmp_path, su
     assert np.all(Scene.from_open3d(plain, constant_albedo=0.4).albedo == 0.4)
     with pytest.raises(FileNotFoundError, match="does not exist"):
         Scene.from_mesh_file(tmp_path / "missing.ply")
+
+
+def test_table_disc_triangulation_covers_the_circle_within_its_chord_error():
+    scene = Scene.from_arrays(np.zeros((0, 3)), np.zeros((0, 3), np.int32), table_radius_mm=300.0)
+    v, f = scene.table_mesh(max_chord_error_mm=1e-3)
+    assert np.all(v[:, 2] == 0) and np.hypot(v[:, 0], v[:, 1]).max() <= 300.0 + 1e-9
+    area = 0.5 * np.abs(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])[:, 2]).sum()
+    # The polygon misses at most a sagitta-wide strip along the rim: 2πr · 1e-3 mm.
+    assert 0 <= np.pi * 300.0 ** 2 - area <= 2 * np.pi * 300.0 * 1e-3
+    # No fan: no vertex is shared by more than a handful of triangles.
+    assert np.bincount(f.ravel()).max() < 20
