@@ -161,6 +161,7 @@ def test_home_runs_the_homing_cycle_to_zero():
             assert table.home() == pytest.approx(0.0, abs=0.004)
             assert time.monotonic() - start >= 60.0 / (30000.0 / 60.0)
             assert "$H" in emu.received_lines
+            assert emu.machine_position.tolist() == [0.0, 0.0, 0.0]
             assert table.status().state == "idle"
 
 

@@ -263,7 +263,10 @@ class GrblTurntable(Turntable):
         self.startup_alarm = None
         try:
             with self._lock:
-                self._ser.reset_input_buffer()  # a power-up banner or stale replies
+                try:
+                    self._ser.reset_input_buffer()  # a power-up banner or stale replies
+                except (serial.SerialException, OSError) as e:
+                    self._lose(action, e)
                 self._reset(action, connecting=True)
                 self.settings = self._read_settings(action)
                 if int(self.settings.get(13, 0)):
@@ -319,8 +322,7 @@ class GrblTurntable(Turntable):
 
     def _move_to(self, deg: float, timeout_s: float) -> float:
         action = f"moving to {deg:.3f}°"
-        start = time.monotonic()
-        deadline = start + timeout_s
+        deadline = time.monotonic() + timeout_s
         with self._lock:
             stops = self._stops
             self._absorb(action)

@@ -232,10 +232,6 @@ class GrblEmulator:
         with self._lock:
             return list(self._received_realtime)
 
-    def setting(self, number: int) -> float:
-        with self._lock:
-            return self._settings[number]
-
     # -- fault injection -------------------------------------------------------------------
 
     def suppress_banner(self, on: bool = True) -> None:
