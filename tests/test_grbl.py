@@ -97,6 +97,12 @@ def test_other_grbl_versions_are_refused():
         assert not table.connected
 
 
+def test_a_controller_reporting_inches_is_refused():
+    with GrblEmulator("tcp", settings={**FAST, 13: 1}) as emu:
+        with pytest.raises(DeviceError, match=r"reports in inches \(\$13=1\)"):
+            driver_for(emu).connect()
+
+
 def test_unopenable_port_is_connection_lost():
     table = GrblTurntable(port="/dev/does-not-exist-grbl")
     with pytest.raises(ConnectionLost, match="cannot open '/dev/does-not-exist-grbl'"):

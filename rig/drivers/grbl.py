@@ -174,6 +174,10 @@ def _num(x: float) -> str:
 class GrblTurntable(Turntable):
     """A turntable driven as one axis of a GRBL 1.1 controller.
 
+    One move at a time; `status()`, `position` and `stop()` may be called from other threads
+    while it runs (each waits for at most the one exchange in flight, and a `stop()` makes the
+    running `move_to` raise).
+
     Parameters
     ----------
     name : str
