@@ -403,3 +403,12 @@ def test_table_disc_triangulation_covers_the_circle_within_its_chord_error():
     assert 0 <= np.pi * 300.0 ** 2 - area <= 2 * np.pi * 300.0 * 1e-3
     # No fan: no vertex is shared by more than a handful of triangles.
     assert np.bincount(f.ravel()).max() < 20
+
+
+def test_an_rgb_pattern_is_seen_through_luma_weights(facing):
+    view, normal, inner, _ = facing
+    s = dataclasses.replace(QUIET, black_level=0.0)
+    red = np.zeros(HEAD.projector.size[::-1] + (3,), np.uint8)
+    red[..., 0] = 255
+    level = render(view, red, s).astype(float)[inner] / render(view, white(), s).astype(float)[inner]
+    assert np.abs(level - 0.299).max() < 3e-3        # cv2's 8-bit luma rounds 0.299 * 255 to 76
