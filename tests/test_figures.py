@@ -284,6 +284,49 @@ def test_proportions_scale_the_limbs():
     assert np.allclose(long.local_rotations, base.local_rotations)
 
 
+PROPORTIONS = [
+    ("humanoid", {"arm_length": 1.15, "leg_length": 0.9, "girth": 1.1}),
+    ("humanoid", {"girth": 0.75, "torso_length": 1.3, "head_size": 1.2}),
+    ("quadruped", {"leg_length": 1.2, "body_length": 0.85, "girth": 1.15}),
+    ("quadruped", {"neck_length": 1.3, "tail_length": 1.4, "girth": 0.8}),
+]
+
+
+@pytest.mark.parametrize("body,factors", PROPORTIONS)
+def test_every_pose_keeps_its_topology_with_other_proportions(body, factors):
+    # make_figure refuses a figure whose mesh genus differs from its skeleton's loops, so
+    # building every pose is the check; the loop pose is re-solved for the new arm and hip.
+    for pose in list_bodies()[body]:
+        fig = make_figure(body, pose, proportions=factors, resolution_mm=3.0)
+        assert len(fig.extra_edges) == (1 if pose == "hand_on_hip" else 0)
+        edges = np.array(fig.bones + fig.extra_edges)
+        mid = 0.5 * (fig.joints[edges[:, 0]] + fig.joints[edges[:, 1]])
+        assert signed_distance(fig, np.vstack([fig.joints, mid])).max() < -1.0
+        assert fig.vertices[:, 2].min() == pytest.approx(0.0, abs=0.3)
+
+
+def test_quadruped_proportions_scale_what_they_name():
+    base = figure("quadruped", "rest")
+    long = make_figure("quadruped", "rest", proportions={"tail_length": 1.4, "body_length": 1.2}, resolution_mm=RES)
+    n = base.joint_names
+
+    def length(fig, a, b):
+        return np.linalg.norm(fig.joints[n.index(a)] - fig.joints[n.index(b)])
+
+    assert length(long, "tail2", "tail_end") == pytest.approx(1.4 * length(base, "tail2", "tail_end"))
+    assert length(long, "hips", "tail1") == pytest.approx(length(base, "hips", "tail1"))
+    assert np.ptp(long.vertices[:, 1]) > np.ptp(base.vertices[:, 1]) + 20.0
+
+
+def test_joint_radii_are_the_depth_below_the_surface():
+    fig = figure("humanoid", "rest")
+    assert [n["radius"] for n in fig.skeleton_json()["nodes"]] == list(fig.joint_radii)
+    # a hand or foot end is the centre of its round cone's 5 mm end cap
+    for end in ("l_hand_end", "r_hand_end", "l_foot_end", "r_foot_end"):
+        assert fig.joint_radii[fig.joint_names.index(end)] == pytest.approx(5.0, abs=0.4)
+    assert np.allclose(fig.joint_radii, -signed_distance(fig, fig.joints), atol=1e-3)
+
+
 def test_bad_requests_name_what_is_wrong():
     with pytest.raises(FigureError, match="unknown body 'robot'"):
         make_figure("robot")

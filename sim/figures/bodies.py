@@ -48,13 +48,35 @@ class ProportionSpec:
 
     ``joints``: joints whose offset from their parent is scaled (along ``axes`` only);
     ``ellipsoid_axes``: ellipsoids (by carrying joint) whose semi-axes along ``axes`` scale;
-    ``radii``: whether all radii and all semi-axes scale (girth).
+    ``radii``: whether all radii scale, and the semi-axes of all ellipsoids along
+    ``cross_axes`` (girth: the cross-section, not the length of the body).
     """
 
     joints: tuple[str, ...] = ()
     axes: tuple[int, ...] = (0, 1, 2)
     ellipsoids: tuple[str, ...] = ()
     radii: bool = False
+    cross_axes: tuple[int, ...] = (0, 1, 2)
+
+
+@dataclass(frozen=True)
+class ReachSpec:
+    """A loop pose solved by inverse kinematics (`sim.figures.reach`), for any proportions.
+
+    The rotations of ``joints`` about the rest axis ``axis`` (0 = x, 1 = y, 2 = z) are solved
+    so that joint ``end`` lies at ``target`` and its parent ``end``'s parent lies behind it
+    along ``approach``; ``target`` (fractions of the semi-axes) and ``approach`` (a unit
+    vector) are given in the frame of the ellipsoid carried by ``anchor``. ``guess`` holds the
+    starting angles, radians.
+    """
+
+    joints: tuple[str, ...]
+    axis: int
+    end: str
+    anchor: str
+    target: tuple[float, float, float]
+    approach: tuple[float, float, float]
+    guess: tuple[float, ...]
 
 
 @dataclass(frozen=True)
@@ -69,6 +91,7 @@ class BodyPlan:
     blend_mm : smooth-union blend width, mm
     poses : pose name -> {joint name: (rx, ry, rz) radians}
     loops : pose name -> skeleton edges (joint name pairs) closing a loop in that pose
+    reaches : pose name -> joint angles solved on top of the pose's angles
     proportions : factor name -> what it scales
     """
 
@@ -79,6 +102,7 @@ class BodyPlan:
     blend_mm: float
     poses: Mapping[str, Mapping[str, tuple[float, float, float]]]
     loops: Mapping[str, tuple[tuple[str, str], ...]] = field(default_factory=dict)
+    reaches: Mapping[str, ReachSpec] = field(default_factory=dict)
     proportions: Mapping[str, ProportionSpec] = field(default_factory=dict)
 
     def tree(self) -> JointTree:
@@ -112,6 +136,7 @@ def scaled_plan(
     offset_scale = np.ones((len(tree.names), 3))
     ellipsoid_scale = {e.joint: np.ones(3) for e in plan.ellipsoids}
     radius_scale = 1.0
+    cross_scale = np.ones(3)
     for key, value in factors.items():
         if key not in plan.proportions:
             raise FigureError(
@@ -129,6 +154,7 @@ def scaled_plan(
             ellipsoid_scale[name][list(spec.axes)] *= value
         if spec.radii:
             radius_scale *= value
+            cross_scale[list(spec.cross_axes)] *= value
     rest = tree.rest.copy()
     for j, p in enumerate(tree.parents):
         if p >= 0:
@@ -140,7 +166,7 @@ def scaled_plan(
     ellipsoids = []
     for e in plan.ellipsoids:
         j = tree.index(e.joint)
-        s = ellipsoid_scale[e.joint] * radius_scale
+        s = ellipsoid_scale[e.joint] * cross_scale
         # The centre keeps its offset from the carrying joint, stretched like the ellipsoid.
         centre = rest[j] + ellipsoid_scale[e.joint] * (np.array(e.centre) - tree.rest[j])
         ellipsoids.append(EllipsoidSpec(e.joint, tuple(centre), tuple(s * np.array(e.semi_axes))))
@@ -209,6 +235,9 @@ _HUMANOID_JOINTS = tuple(
 
 _HUMANOID_CONES = tuple(
     [
+        # the spine core keeps the torso in one piece whatever the ellipsoids do
+        ConeSpec("pelvis", "spine", 13.0, 12.0),
+        ConeSpec("spine", "chest", 12.0, 14.0),
         ConeSpec("chest", "neck", 9.0, 7.0),
         ConeSpec("neck", "head", 7.0, 8.0),
     ]
@@ -255,14 +284,8 @@ _HUMANOID_POSES: dict[str, dict[str, tuple[float, float, float]]] = {
         "r_wrist": (0.0, 0.3, 0.0),
         "head": (0.0, 0.15, 0.0),
     },
-    # Arm akimbo in the xz plane: angles solved (least squares on the forward kinematics) so
-    # that the wrist is at (45.8, 0, 175.6) and the hand end at (25, 0, 160), inside the
-    # left side of the pelvis; the arm and the torso then enclose a hole (genus 1).
-    "hand_on_hip": {
-        "l_shoulder": (0.0, -0.383, 0.0),
-        "l_elbow": (0.0, 1.7309, 0.0),
-        "l_wrist": (0.0, 0.1031, 0.0),
-    },
+    # Left arm akimbo, solved by `HUMANOID.reaches` (see there).
+    "hand_on_hip": {},
     "crouch": {
         "spine": (0.25, 0.0, 0.0),
         "chest": (0.15, 0.0, 0.0),
@@ -286,6 +309,21 @@ HUMANOID = BodyPlan(
     blend_mm=3.0,
     poses=_HUMANOID_POSES,
     loops={"hand_on_hip": (("l_hand_end", "l_hip"),)},
+    # The arm stays in the xz plane (rotations about y); the hand end goes 3 mm inside the
+    # left side of the pelvis ellipsoid at its mid-height, the hand pointing in and down, so
+    # the arm and the torso enclose a hole (genus 1) whatever the proportions. With the
+    # default body the angles are about (-0.383, 1.731, 0.103).
+    reaches={
+        "hand_on_hip": ReachSpec(
+            joints=("l_shoulder", "l_elbow", "l_wrist"),
+            axis=1,
+            end="l_hand_end",
+            anchor="pelvis",
+            target=(0.89, 0.0, 0.0),
+            approach=(-0.8, 0.0, -0.6),
+            guess=(-0.4, 1.7, 0.1),
+        )
+    },
     proportions={
         "arm_length": ProportionSpec(
             joints=("l_elbow", "l_wrist", "l_hand_end", "r_elbow", "r_wrist", "r_hand_end")
@@ -329,6 +367,8 @@ _QUADRUPED_JOINTS = tuple(
 )
 _QUADRUPED_CONES = tuple(
     [
+        ConeSpec("hips", "spine", 17.0, 16.0),
+        ConeSpec("spine", "chest", 16.0, 18.0),
         ConeSpec("chest", "neck", 16.0, 12.0),
         ConeSpec("neck", "head", 12.0, 10.0),
         ConeSpec("head", "head_end", 10.0, 6.5),
@@ -401,7 +441,10 @@ QUADRUPED = BodyPlan(
         "neck_length": ProportionSpec(joints=("neck", "head")),
         "tail_length": ProportionSpec(joints=("tail2", "tail_end")),
         "girth": ProportionSpec(
-            joints=("l_shoulder", "r_shoulder", "l_hip", "r_hip"), axes=(0,), radii=True
+            joints=("l_shoulder", "r_shoulder", "l_hip", "r_hip"),
+            axes=(0,),
+            radii=True,
+            cross_axes=(0, 2),
         ),
     },
 )

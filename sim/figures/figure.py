@@ -18,6 +18,7 @@ import numpy as np
 
 from sim.figures.bodies import BODIES, BodyPlan, scaled_plan
 from sim.figures.errors import FigureError
+from sim.figures.reach import solve_reach
 from sim.figures.surface import Ellipsoid, Part, RoundCone, mesh_parts, parts_bounds
 from sim.figures.weights import skin_weights, top_weights
 
@@ -48,6 +49,7 @@ class Figure:
     rest_joints : (J, 3) float64, joints of the same body in the rest pose, placed on the
         turntable like ``make_figure(body, "rest", proportions=...)`` places them
     weights : (V, J) float32, rows sum to 1
+    joint_radii : (J,) float64, distance from each joint to the mesh, mm
     height_mm : float, height of the mesh above the table
     """
 
@@ -65,6 +67,7 @@ class Figure:
     global_rotations: np.ndarray
     rest_joints: np.ndarray
     weights: np.ndarray
+    joint_radii: np.ndarray
 
     @property
     def height_mm(self) -> float:
@@ -83,8 +86,9 @@ class Figure:
     def skeleton_json(self) -> dict:
         """Ground-truth skeleton in the ``scanrig.skeleton/v1`` format.
 
-        Nodes are the joints (``kind`` "end" for the nodes of degree 1, else "joint"); edges
-        are the bones plus the loop-closing edges of the pose.
+        Nodes are the joints (``kind`` "end" for the nodes of degree 1, else "joint";
+        ``radius`` the joint's depth below the surface, mm); edges are the bones plus the
+        loop-closing edges of the pose.
         """
         edges = [list(e) for e in self.bones] + [list(e) for e in self.extra_edges]
         degree = np.bincount(np.array(edges).ravel(), minlength=len(self.joint_names))
@@ -94,6 +98,7 @@ class Figure:
                 "xyz": [float(v) for v in self.joints[i]],
                 "name": name,
                 "kind": "end" if degree[i] == 1 else "joint",
+                "radius": float(self.joint_radii[i]),
             }
             for i, name in enumerate(self.joint_names)
         ]
@@ -213,6 +218,12 @@ def make_figure(
     merged = dict(plan.poses[pose_name])
     merged.update(angles or {})
     local = tree.rotations_from_angles(merged)
+    if pose_name in plan.reaches:
+        local = solve_reach(tree, local, plan.reaches[pose_name], ellipsoids)
+        # angles the caller gives win over the solved ones
+        given = tree.rotations_from_angles(dict(angles or {}))
+        for name in angles or {}:
+            local[tree.index(name)] = given[tree.index(name)]
     joints, rot, parts = _posed_parts(plan, tree, cones, ellipsoids, local)
     t = _placement(parts)
     parts = [_translated(p, t) for p in parts]
@@ -250,7 +261,16 @@ def make_figure(
         global_rotations=rot,
         rest_joints=rest_joints,
         weights=weights,
+        joint_radii=_distance_to_mesh(joints, vertices, faces),
     )
+
+
+def _distance_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(vertices.astype(np.float32), faces.astype(np.uint32))
+    return scene.compute_distance(points.astype(np.float32)).numpy().astype(np.float64)
 
 
 def _part_albedo(n_joints: int) -> np.ndarray:

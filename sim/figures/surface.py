@@ -25,6 +25,9 @@ from sim.figures.errors import FigureError
 
 # A grid larger than this would need more than ~2 GB for the field and its temporaries.
 MAX_VOXELS = 250_000_000
+# Specks of marching-cubes debris up to this fraction of the vertices are dropped; a larger
+# separate piece means the parts do not overlap, an error.
+MAX_DROPPED = 0.001
 # Field samples closer than this many voxels to the level set are pushed to it (see below).
 NEAR_LEVEL = 0.02
 
@@ -201,7 +204,13 @@ def _largest_component(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     count, label = connected_components(graph, directed=False)
     if count == 1:
         return verts, faces
-    keep_label = np.argmax(np.bincount(label[faces[:, 0]], minlength=count))
+    sizes = np.bincount(label, minlength=count)
+    keep_label = int(np.argmax(sizes))
+    if n - sizes[keep_label] > MAX_DROPPED * n:
+        raise FigureError(
+            f"the body falls apart into {count} pieces (largest {sizes[keep_label]} of {n} "
+            "vertices): its parts do not overlap"
+        )
     keep = label == keep_label
     remap = np.cumsum(keep) - 1
     kept_faces = faces[keep[faces[:, 0]]]
