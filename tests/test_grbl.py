@@ -331,6 +331,25 @@ def test_unsolicited_reports_interleaved_with_replies():
             assert table.settings[120] == FAST[120]
 
 
+def test_a_controller_that_stops_answering_mid_move_times_out():
+    with GrblEmulator("pty", settings=FAST) as emu:
+        table = driver_for(emu, reply_timeout_s=0.2)
+        table.connect()
+        timer = threading.Timer(0.05, emu.freeze)
+        timer.start()
+        start = time.monotonic()
+        with pytest.raises(DeviceTimeout, match=r"no status report within 0.200 s; "
+                                                r"stopping failed: .*no status report"):
+            table.move_to(900.0)
+        assert time.monotonic() - start < 0.05 + 3 * 0.2 + 0.3
+        timer.join()
+        assert emu.received_realtime[-3:] == [b"?", b"!", b"?"]  # unanswered, hold, unanswered
+        emu.freeze(False)
+        table.reset_fault()
+        assert table.move_to(0.0) == pytest.approx(0.0, abs=0.004)
+        table.close()
+
+
 def test_connection_lost_mid_move(emulator):
     table = driver_for(emulator)
     table.connect()

@@ -32,7 +32,7 @@ What it models, as GRBL 1.1h does it:
 
 Faults for tests: no banner, a stall mid-move (position frozen while the state stays
 ``Run``), an error reply to the next line, an injected ``ALARM:N``, line noise, replies cut
-into small pieces, unsolicited status reports, a dropped connection.
+into small pieces, unsolicited status reports, hung serial handling, a dropped connection.
 
 The emulated axes' units are the driver's degrees (1 unit = 1°). `position_deg` and the
 `on_position` callback give the machine position of `turntable_axis`, so a simulated world
@@ -147,6 +147,7 @@ class GrblEmulator:
         self._stall_fraction: float | None = None
         self._chunk: int | None = None
         self._drop_requested = False
+        self._frozen = False
         self._last_auto_report = 0.0
         # transport handles
         self._master: int | None = None
@@ -268,6 +269,12 @@ class GrblEmulator:
         """Send output in pieces of `chunk_bytes` with a short pause between (None: whole)."""
         with self._lock:
             self._chunk = chunk_bytes
+
+    def freeze(self, on: bool = True) -> None:
+        """Hang the firmware's serial handling: bytes are received (and recorded) but neither
+        answered nor acted on, realtime ones included; motion already queued goes on."""
+        with self._lock:
+            self._frozen = on
 
     def drop_connection(self) -> None:
         """Break the link: the TCP client is disconnected (a new one may connect); a pty is
@@ -589,6 +596,10 @@ class GrblEmulator:
     # -- input -----------------------------------------------------------------------------
 
     def _feed(self, byte: int, now: float) -> None:
+        if self._frozen:
+            if byte in (0x3F, 0x21, 0x7E, RESET):
+                self._received_realtime.append(bytes([byte]))
+            return
         if byte in (0x3F, 0x21, 0x7E, RESET) or byte >= 0x80:
             self._received_realtime.append(bytes([byte]))
             if byte == RESET:
