@@ -70,53 +70,62 @@ class TransferResult:
     source_joint: np.ndarray
     match: Match
 
-    def to_bvh(self, *, to_file: np.ndarray = Y_UP_TO_Z_UP.T, scale: float = 1.0) -> BvhMotion:
-        """The transferred motion as BVH (y up by default, mm × `scale`).
+    def joint_rig(self) -> tuple["JointRig", np.ndarray]:
+        """Joints for BVH or glTF, where a joint's rotation moves all its children: a node
+        with one child bone is one joint carrying that bone; a branch node gets one
+        zero-offset joint per child bone, each carrying its bone; leaves are end joints.
 
-        A BVH joint's rotation moves all its children, so a branch node gets one zero-offset
-        joint per child bone, each carrying that bone's rotation."""
-        C = np.asarray(to_file, float)
+        Returns the rig and, per target node v, the index of the joint that carries the bone
+        into v (-1 for the root), which is what skin weights of that bone bind to."""
+        from skeleton.gltf import JointRig
+
         children: dict[int, list[int]] = {}
         for v, p in enumerate(self.parents):
             children.setdefault(int(p), []).append(v)
-        names, parents, offsets, G = [], [], [], []
         F = len(self.times)
-        eye = np.broadcast_to(np.eye(3), (F, 3, 3))
+        names, parents, rest, rot = [], [], [], []
+        carrier = np.full(len(self.rest), -1)
 
-        def add(name: str, parent: int, offset: np.ndarray, rot: np.ndarray) -> int:
+        def add(name: str, parent: int, at: np.ndarray, rotation: np.ndarray) -> int:
             names.append(name)
             parents.append(parent)
-            offsets.append(offset)
-            G.append(rot)
+            rest.append(at)
+            rot.append(rotation)
             return len(names) - 1
 
-        queue = deque([(self.root, -1, np.zeros(3), eye)])
+        eye = np.broadcast_to(np.eye(3), (F, 3, 3))
+        queue = deque([(self.root, -1, eye)])
         while queue:
-            v, parent_joint, offset, into = queue.popleft()
+            v, parent_joint, into = queue.popleft()
             kids = children.get(v, [])
             if not kids:
-                add(f"n{v}_end", parent_joint, offset, into)
-                continue
-            if len(kids) == 1:
-                j = add(f"n{v}", parent_joint, offset, self.rotations[:, kids[0]])
-                queue.append((kids[0], j, self.rest[kids[0]] - self.rest[v], None))
-                continue
-            j = add(f"n{v}", parent_joint, offset, into)
-            for c in kids:
-                k = add(f"n{v}_to_{c}", j, np.zeros(3), self.rotations[:, c])
-                queue.append((c, k, self.rest[c] - self.rest[v], None))
-            continue
-        # Joints added with rot=None take their own bone's rotation; resolve after the walk.
-        Gm = np.stack([g if g is not None else G[parents[i]] for i, g in enumerate(G)], axis=1)
-        Gf = C @ Gm @ C.T
-        local = np.empty_like(Gf)
-        for i, p in enumerate(parents):
-            local[:, i] = Gf[:, i] if p < 0 else np.swapaxes(Gf[:, p], -1, -2) @ Gf[:, i]
-        root_pos = scale * self.positions[:, self.root] @ C.T
-        offsets_f = scale * np.array(offsets) @ C.T
-        offsets_f[0] = root_pos[0]
+                add(f"n{v}_end", parent_joint, self.rest[v], into)
+            elif len(kids) == 1:
+                j = add(f"n{v}", parent_joint, self.rest[v], self.rotations[:, kids[0]])
+                carrier[kids[0]] = j
+                queue.append((kids[0], j, self.rotations[:, kids[0]]))
+            else:
+                j = add(f"n{v}", parent_joint, self.rest[v], into)
+                for c in kids:
+                    k = add(f"n{v}_to_{c}", j, self.rest[v], self.rotations[:, c])
+                    carrier[c] = k
+                    queue.append((c, k, self.rotations[:, c]))
+        rig = JointRig(names, np.array(parents), np.array(rest), np.stack(rot, axis=1),
+                       self.positions[:, self.root], self.times)
+        return rig, carrier
+
+    def to_bvh(self, *, to_file: np.ndarray = Y_UP_TO_Z_UP.T, scale: float = 1.0) -> BvhMotion:
+        """The transferred motion as BVH (y up by default, mm × `scale`); see `joint_rig`."""
+        rig, _ = self.joint_rig()
+        C = np.asarray(to_file, float)
+        local = C @ rig.local_rotations() @ C.T
+        root_pos = scale * rig.root_positions @ C.T
+        offsets = np.array([rig.rest[j] - (rig.rest[p] if p >= 0 else 0.0)
+                            for j, p in enumerate(rig.parents)])
+        offsets = scale * offsets @ C.T
+        F = len(self.times)
         dt = float(np.median(np.diff(self.times))) if F > 1 else 1.0 / 30
-        return motion_from_rotations(names, np.array(parents), offsets_f, local, root_pos, dt)
+        return motion_from_rotations(rig.names, rig.parents, offsets, local, root_pos, dt)
 
     def save_bvh(self, path: str | Path) -> None:
         write_bvh(self.to_bvh(), path)

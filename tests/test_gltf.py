@@ -1,0 +1,96 @@
+"""glTF 2.0: skin animations read from the Khronos Fox, skinned animated binaries written and
+checked by the Khronos glTF validator (installed from the npm registry on first use)."""
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pygltflib
+import pytest
+
+from sim.figures import make_figure
+from skeleton.animation import Animation
+from skeleton.bvh import read_bvh
+from skeleton.gltf import GltfError, read_gltf_animation, write_glb
+from skeleton.skinning import bone_weights
+from skeleton.transfer import transfer_animation
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+VALIDATOR_VERSION = "2.0.0-dev.3.10"
+
+
+@pytest.fixture(scope="session")
+def validator() -> Path:
+    """The Khronos validator package, installed once into .venv/node."""
+    prefix = ROOT / ".venv" / "node"
+    pkg = prefix / "node_modules" / "gltf-validator"
+    if not (pkg / "package.json").exists():
+        npm = shutil.which("npm")
+        assert npm, "npm is needed to install the Khronos glTF validator"
+        subprocess.run([npm, "install", "--silent", "--no-audit", "--no-fund", "--prefix",
+                        str(prefix), f"gltf-validator@{VALIDATOR_VERSION}"], check=True, timeout=300)
+    return pkg
+
+
+def validate(validator: Path, path: Path) -> dict:
+    out = subprocess.run(["node", str(ROOT / "tests" / "gltf_validate.cjs"), str(path)],
+                         env={"GLTF_VALIDATOR": str(validator), "PATH": "/usr/bin:/bin:/usr/local/bin"},
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+@pytest.fixture(scope="module")
+def transferred(tmp_path_factory):
+    fig = make_figure("humanoid", "rest", resolution_mm=4)
+    anim = Animation.from_bvh(read_bvh(DATA / "bvh" / "131_03.bvh")).resample(np.arange(0, 1.0, 1 / 30))
+    res = transfer_animation(anim, fig.rest_joints, np.array(fig.bones))
+    rig, carrier = res.joint_rig()
+    bones = np.flatnonzero(res.parents >= 0)
+    idx, w = bone_weights(fig.vertices, res.rest[res.parents[bones]], res.rest[bones])
+    path = tmp_path_factory.mktemp("glb") / "out.glb"
+    write_glb(path, rig, fig.vertices, fig.faces, carrier[bones][idx], w)
+    return path, fig, rig
+
+
+def test_written_glb_passes_the_khronos_validator(validator, transferred):
+    path, _, _ = transferred
+    report = validate(validator, path)
+    assert report["errors"] == 0, report["messages"]
+    assert report["warnings"] == 0, report["messages"]
+
+
+def test_written_glb_holds_mesh_skin_and_animation(transferred):
+    path, fig, rig = transferred
+    g = pygltflib.GLTF2().load(str(path))
+    assert len(g.skins[0].joints) == len(rig.names)
+    prim = g.meshes[0].primitives[0]
+    assert prim.attributes.JOINTS_0 is not None and prim.attributes.WEIGHTS_0 is not None
+    assert g.accessors[prim.attributes.POSITION].count == len(fig.vertices)
+    assert len(g.animations[0].channels) == len(rig.names) + 1
+    # Round trip: the animation read back equals what was written.
+    back = read_gltf_animation(path, 0)
+    P_back = back.positions()
+    name_to_back = {n: i for i, n in enumerate(back.names)}
+    order = [name_to_back[n] for n in rig.names]
+    assert np.allclose(back.rest[order], rig.rest, atol=1e-2)
+    # Joint paths after forward kinematics match the rig's own, frame by frame (mm).
+    R = rig.rotations
+    P = np.empty((len(rig.times),) + rig.rest.shape)
+    for j, p in enumerate(rig.parents):
+        P[:, j] = rig.root_positions if p < 0 else P[:, p] + np.einsum("fij,j->fi", R[:, p], rig.rest[j] - rig.rest[p])
+    assert np.abs(P_back[:, order] - P).max() < 0.05
+
+
+def test_the_khronos_fox_walk_is_read_as_an_animation():
+    anim = read_gltf_animation(DATA / "gltf" / "Fox" / "glTF-Binary" / "Fox.glb", "Walk", scale=10.0)
+    assert len(anim.names) == 24 and anim.names[0] == "_rootJoint"
+    assert anim.times[-1] == pytest.approx(0.708, abs=0.01)
+    P = anim.positions()
+    # The fox stands about 0.6–0.8 m tall (z up) and walks: its legs move.
+    assert 500 < anim.rest[:, 2].max() < 900
+    assert np.ptp(P[:, :, 2], axis=0).max() > 20
+    with pytest.raises(GltfError, match="no animation 'Dance'"):
+        read_gltf_animation(DATA / "gltf" / "Fox" / "glTF-Binary" / "Fox.glb", "Dance")
