@@ -377,7 +377,7 @@ class GrblTurntable(Turntable):
         with self._lock:
             self._absorb(action)
             if self._critical or self._alarm is not None:
-                self._recover(action)
+                self._reset(action)
             try:
                 self._command("$H", action, timeout_s, what="end of the homing cycle")
             except DeviceTimeout as e:
@@ -403,7 +403,7 @@ class GrblTurntable(Turntable):
         ALARM:3 the position may be off by lost steps; `home()` re-references it."""
         self._require("resetting a fault")
         with self._lock:
-            self._recover("resetting a fault")
+            self._reset("resetting a fault")
 
     # -- status ----------------------------------------------------------------------------
 
@@ -465,10 +465,6 @@ class GrblTurntable(Turntable):
             self._command("$X", action, self.reply_timeout_s)
             self._alarm = None
         self._command("G21 G90 G94", action, self.reply_timeout_s)
-
-    def _recover(self, action: str) -> None:
-        self._reset(action)
-        self._alarm = None
 
     def _halt(self, action: str, raise_errors: bool = False) -> str:
         """Feed hold, wait for it to complete, then reset to flush the planner.
