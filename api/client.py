@@ -1,0 +1,158 @@
+"""A small HTTP client of the scanrig API (what `scanrig jobs …` and scripts call).
+
+    c = ScanrigClient("http://127.0.0.1:8000", token=None)
+    sk = c.upload("skeleton", "pose1.json")
+    job = c.submit("match", skeleton_a=a["id"], skeleton_b=b["id"])
+    done = c.wait(job["id"])
+    c.download(done["result"], "match.json")
+
+Every error answer becomes `ApiClientError` carrying the status and the server's one-line
+message, so a CLI can print it as it is.
+"""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+class ApiClientError(Exception):
+    def __init__(self, status: int, message: str, body: dict | None = None) -> None:
+        super().__init__(f"HTTP {status}: {message}")
+        self.status, self.message, self.body = status, message, body or {}
+
+
+class ScanrigClient:
+    """Client of one scanrig service.
+
+    Parameters
+    ----------
+    base_url : str
+        e.g. ``http://127.0.0.1:8000`` (the ``/api/v1`` prefix is added).
+    token : str, optional
+        Bearer token; default ``$SCANRIG_TOKEN``.
+    client_name : str, optional
+        Sent as ``X-Scanrig-Client`` (who holds the rig, when auth is off).
+    timeout_s : float
+    """
+
+    def __init__(self, base_url: str, token: str | None = None, client_name: str | None = None,
+                 timeout_s: float = 30.0) -> None:
+        token = token if token is not None else os.environ.get("SCANRIG_TOKEN")
+        headers = {}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
+        if client_name:
+            headers["X-Scanrig-Client"] = client_name
+        self._http = httpx.Client(base_url=base_url.rstrip("/") + "/api/v1", headers=headers,
+                                  timeout=timeout_s)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> "ScanrigClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _call(self, method: str, path: str, **kw: Any) -> Any:
+        r = self._http.request(method, path, **kw)
+        if r.status_code >= 400:
+            try:
+                body = r.json()
+                message = body.get("message", r.text)
+            except ValueError:
+                body, message = None, r.text or r.reason_phrase
+            raise ApiClientError(r.status_code, message, body)
+        if r.status_code == 204 or not r.content:
+            return None
+        return r.json()
+
+    # -- jobs ---------------------------------------------------------------------------------
+    def submit(self, kind: str, **params: Any) -> dict:
+        return self._call("POST", "/jobs", json={"kind": kind, **params})
+
+    def jobs(self, kind: str | None = None, state: str | None = None, limit: int = 50,
+             offset: int = 0) -> dict:
+        q = {k: v for k, v in {"kind": kind, "state": state, "limit": limit, "offset": offset}.items()
+             if v is not None}
+        return self._call("GET", "/jobs", params=q)
+
+    def job(self, job_id: str) -> dict:
+        return self._call("GET", f"/jobs/{job_id}")
+
+    def cancel(self, job_id: str) -> dict:
+        return self._call("POST", f"/jobs/{job_id}/cancel")
+
+    def retry(self, job_id: str) -> dict:
+        return self._call("POST", f"/jobs/{job_id}/retry")
+
+    def wait(self, job_id: str, timeout_s: float = 600.0, poll_s: float = 0.2) -> dict:
+        """Poll until the job ends; the final job (whatever its state)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            job = self.job(job_id)
+            if job["state"] in TERMINAL:
+                return job
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"job {job_id} still {job['state']} after {timeout_s} s")
+            time.sleep(poll_s)
+
+    def kinds(self) -> list[dict]:
+        return self._call("GET", "/jobs/kinds")
+
+    # -- artefacts ----------------------------------------------------------------------------
+    def upload(self, kind: str, path: str | Path, name: str | None = None) -> dict:
+        """Upload a cloud (PLY) or skeleton (JSON) file, streamed."""
+        route = {"cloud": "/clouds", "skeleton": "/skeletons"}[kind]
+        path = Path(path)
+        with open(path, "rb") as f:
+            return self._call("POST", route, params={"name": name or path.name}, content=f,
+                              headers={"Content-Type": "application/octet-stream"})
+
+    def artefacts(self, kind: str | None = None, limit: int = 50, offset: int = 0) -> dict:
+        q = {"limit": limit, "offset": offset, **({"kind": kind} if kind else {})}
+        return self._call("GET", "/artefacts", params=q)
+
+    def download(self, artefact_id: str, dest: str | Path) -> Path:
+        dest = Path(dest)
+        with self._http.stream("GET", f"/artefacts/{artefact_id}/content") as r:
+            if r.status_code >= 400:
+                r.read()
+                self._raise(r)
+            tmp = dest.with_name(dest.name + ".part")
+            with open(tmp, "wb") as f:
+                for chunk in r.iter_bytes():
+                    f.write(chunk)
+            os.replace(tmp, dest)
+        return dest
+
+    def _raise(self, r: httpx.Response) -> None:
+        try:
+            body = r.json()
+        except ValueError:
+            body = {"message": r.text}
+        raise ApiClientError(r.status_code, body.get("message", r.text), body)
+
+    # -- rig ----------------------------------------------------------------------------------
+    def rig_status(self) -> dict:
+        return self._call("GET", "/rig")
+
+    def rig_move(self, turntable_deg: float | None = None, elevation_deg: float | None = None) -> dict:
+        return self._call("POST", "/rig/move", json={"turntable_deg": turntable_deg,
+                                                     "elevation_deg": elevation_deg})
+
+    def rig_home(self) -> dict:
+        return self._call("POST", "/rig/home")
+
+    def rig_stop(self) -> dict:
+        return self._call("POST", "/rig/stop")
+
+    def rig_reset(self) -> None:
+        self._call("POST", "/rig/reset")
