@@ -11,6 +11,8 @@ from scipy.spatial import cKDTree
 
 from sim.figures import FigureError, list_bodies, make_figure, sample_cloud
 from sim.figures.bodies import BODIES
+from sim.figures.rig_model import JointTree
+from sim.figures.surface import Ellipsoid, RoundCone, mesh_parts
 
 RES = 2.0  # coarse meshes keep the suite fast; the thinnest part (forearm) is 4.2 mm thick
 ENDS = {"humanoid": 5, "quadruped": 6}
@@ -453,3 +455,53 @@ def test_every_body_plan_is_consistent():
                 tree.index(joint)
         for pose, edges in plan.loops.items():
             assert pose in plan.poses
+
+
+def test_round_cone_distance_is_exact_outside_and_negative_inside():
+    rng = np.random.default_rng(0)
+    cone = RoundCone(np.array([0.0, 0.0, 0.0]), np.array([30.0, 10.0, -5.0]), 8.0, 3.0, joint=0)
+    p = rng.uniform(-30, 60, (4000, 3))
+    # A round cone is the union of the spheres interpolated between its end spheres, so the
+    # distance outside is the smallest distance to one of them.
+    t = np.linspace(0.0, 1.0, 4001)
+    centres = np.outer(t, cone.b - cone.a)
+    radii = cone.ra + t * (cone.rb - cone.ra)
+    brute = np.min(np.linalg.norm(p[:, None] - centres[None], axis=2) - radii, axis=1)
+    sd = cone.sdf(p)
+    outside = brute > 0
+    assert np.allclose(sd[outside], brute[outside], atol=1e-3)
+    assert np.all(sd[~outside] <= 1e-3)
+
+
+def test_a_sphere_is_meshed_to_its_radius_and_volume():
+    sphere = Ellipsoid(np.array([5.0, -3.0, 20.0]), np.eye(3), np.array([10.0, 10.0, 10.0]), joint=0)
+    v, f = mesh_parts([sphere], blend_mm=2.0, resolution_mm=1.0)
+    r = np.linalg.norm(v - sphere.centre, axis=1)
+    assert np.abs(r - 10.0).max() < 0.05
+    tri = v[f]
+    volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6
+    assert volume == pytest.approx(4 / 3 * np.pi * 1000, rel=0.01)
+    assert len(v) - len(f) * 3 // 2 + len(f) == 2
+
+
+def test_parts_that_do_not_overlap_are_an_error():
+    a = Ellipsoid(np.zeros(3), np.eye(3), np.full(3, 10.0), joint=0)
+    b = Ellipsoid(np.array([40.0, 0, 0]), np.eye(3), np.full(3, 10.0), joint=1)
+    with pytest.raises(FigureError, match="falls apart into 2 pieces"):
+        mesh_parts([a, b], blend_mm=2.0, resolution_mm=2.0)
+
+
+def test_forward_kinematics_of_a_planar_chain():
+    tree = JointTree(
+        names=("a", "b", "c"),
+        parents=np.array([-1, 0, 1]),
+        rest=np.array([[0.0, 0, 0], [10.0, 0, 0], [10.0, 0, -5.0]]),
+    )
+    local = tree.rotations_from_angles({"a": (0, 0, np.pi / 2), "b": (0, np.pi / 2, 0)})
+    pos, rot = tree.forward_kinematics(local)
+    # a turns b to +y; b's own turn about y takes c from -z to -x in b's frame, i.e. to -y
+    assert np.allclose(pos, [[0, 0, 0], [0, 10, 0], [0, 5, 0]])
+    assert np.allclose(rot[2], rot[1]) and np.allclose(rot[1], local[0] @ local[1])
+    assert tree.descendants(1).tolist() == [False, False, True]
+    with pytest.raises(FigureError, match="exactly one root"):
+        JointTree(names=("a", "b"), parents=np.array([-1, -1]), rest=np.zeros((2, 3)))

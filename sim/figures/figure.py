@@ -15,10 +15,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 
-from sim.figures.bodies import BODIES, BodyPlan, scaled_plan
+from sim.figures.bodies import BODIES, BodyPlan, ConeSpec, EllipsoidSpec, scaled_plan
 from sim.figures.errors import FigureError
 from sim.figures.reach import solve_reach
+from sim.figures.rig_model import JointTree
 from sim.figures.surface import Ellipsoid, Part, RoundCone, mesh_parts, parts_bounds
 from sim.figures.weights import skin_weights, top_weights
 
@@ -114,8 +116,6 @@ class Figure:
         """Write ``mesh.ply`` (binary, grey vertex colours = albedo), ``skeleton.json`` and
         ``weights.npz`` (weights, joint_names, parents, indices and top4 of the four strongest
         joints) into ``directory`` (created if missing). Returns the directory."""
-        import open3d as o3d
-
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
         mesh = o3d.geometry.TriangleMesh(
@@ -150,7 +150,10 @@ def _plan(body: str) -> BodyPlan:
         raise FigureError(f"unknown body {body!r}; bodies are {', '.join(BODIES)}") from None
 
 
-def _posed_parts(plan, tree, cones, ellipsoids, local) -> tuple[np.ndarray, np.ndarray, list[Part]]:
+def _posed_parts(
+    tree: JointTree, cones: list[ConeSpec], ellipsoids: list[EllipsoidSpec], local: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, list[Part]]:
+    """Posed joints (J, 3), global rotations (J, 3, 3) and body parts, before placement."""
     joints, rot = tree.forward_kinematics(local)
     parts: list[Part] = []
     for c in cones:
@@ -196,8 +199,9 @@ def make_figure(
         E.g. ``{"arm_length": 1.15, "leg_length": 0.9, "girth": 1.1}``; factors in [0.5, 2].
         See ``BODIES[body].proportions`` for the names.
     resolution_mm : float
-        Marching-cubes voxel size, mm (default 1.5 mm: about 40k triangles for the humanoid;
-        0.6 mm gives more than 200k).
+        Marching-cubes voxel size, mm. The humanoid at rest has about 55k triangles at the
+        default 1.5 mm, 194k at 0.8 mm, 254k at 0.7 mm (the triangle count goes as 1/res²);
+        every pose keeps its topology down to 6 mm, the coarsest tested.
 
     Returns
     -------
@@ -224,13 +228,13 @@ def make_figure(
         given = tree.rotations_from_angles(dict(angles or {}))
         for name in angles or {}:
             local[tree.index(name)] = given[tree.index(name)]
-    joints, rot, parts = _posed_parts(plan, tree, cones, ellipsoids, local)
+    joints, rot, parts = _posed_parts(tree, cones, ellipsoids, local)
     t = _placement(parts)
     parts = [_translated(p, t) for p in parts]
     joints = joints + t
 
     rest_joints, _, rest_parts = _posed_parts(
-        plan, tree, cones, ellipsoids, tree.rotations_from_angles({})
+        tree, cones, ellipsoids, tree.rotations_from_angles({})
     )
     rest_joints = rest_joints + _placement(rest_parts)
 
@@ -266,8 +270,6 @@ def make_figure(
 
 
 def _distance_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    import open3d as o3d
-
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(vertices.astype(np.float32), faces.astype(np.uint32))
     return scene.compute_distance(points.astype(np.float32)).numpy().astype(np.float64)
