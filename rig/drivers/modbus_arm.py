@@ -272,8 +272,9 @@ class ModbusArm(Arm):
             regs = self._read(action, r.actual, 4)
             actual, status, fault = regs[0:2], regs[2], regs[3]
         else:
-            actual = self._read(action, r.actual, 2)
+            # Status first: once it says "still", the position read after it is final.
             status = self._read(action, r.status, 1)[0]
+            actual = self._read(action, r.actual, 2)
             fault = self._read(action, r.fault, 1)[0]
         position = ModbusTcpClient.convert_from_registers(actual, _INT32) / 100.0
         return _DriveState(position, StatusBits(status), fault)
