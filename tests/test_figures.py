@@ -83,6 +83,16 @@ def test_mesh_is_closed_manifold_one_component_with_the_pose_genus(body, pose):
     assert volume > 0  # faces point outwards
 
 
+@pytest.mark.parametrize("body,pose", [("humanoid", "walk"), ("quadruped", "paw_raise")])
+def test_mesh_lies_on_the_implicit_surface(body, pose):
+    # marching cubes interpolates linearly: the error grows as res² / radius of curvature
+    fig = figure(body, pose)
+    on = fig.field(fig.vertices)
+    assert np.abs(on).max() < 0.15 * RES
+    assert np.sqrt(np.mean(on**2)) < 0.02 * RES
+    assert np.all(fig.field(fig.joints) < 0)
+
+
 def test_open3d_calls_the_loop_pose_watertight():
     # is_watertight also rules out self-intersections; it is slow, so one pose, coarse.
     fig = make_figure("humanoid", "hand_on_hip", resolution_mm=3.0)

@@ -21,7 +21,14 @@ from sim.figures.bodies import BODIES, BodyPlan, ConeSpec, EllipsoidSpec, scaled
 from sim.figures.errors import FigureError
 from sim.figures.reach import solve_reach
 from sim.figures.rig_model import JointTree
-from sim.figures.surface import Ellipsoid, Part, RoundCone, mesh_parts, parts_bounds
+from sim.figures.surface import (
+    Ellipsoid,
+    Part,
+    RoundCone,
+    mesh_parts,
+    parts_bounds,
+    union_field,
+)
 from sim.figures.weights import skin_weights, top_weights
 
 SKELETON_FORMAT = "scanrig.skeleton/v1"
@@ -52,6 +59,8 @@ class Figure:
         turntable like ``make_figure(body, "rest", proportions=...)`` places them
     weights : (V, J) float32, rows sum to 1
     joint_radii : (J,) float64, distance from each joint to the mesh, mm
+    parts : the posed body parts (round cones and ellipsoids, `sim.figures.surface`)
+    blend_mm : their smooth-union blend width, mm
     height_mm : float, height of the mesh above the table
     """
 
@@ -70,6 +79,8 @@ class Figure:
     rest_joints: np.ndarray
     weights: np.ndarray
     joint_radii: np.ndarray
+    parts: list[Part]
+    blend_mm: float
 
     @property
     def height_mm(self) -> float:
@@ -80,6 +91,11 @@ class Figure:
     def root(self) -> int:
         """Index of the root joint."""
         return int(np.flatnonzero(self.parents < 0)[0])
+
+    def field(self, points: np.ndarray) -> np.ndarray:
+        """The implicit body field at ``points`` (N, 3), mm: (N,) negative inside, zero on
+        the true surface that the mesh approximates, about the distance to it nearby."""
+        return union_field(np.asarray(points, dtype=float).reshape(-1, 3), self.parts, self.blend_mm)
 
     def top4(self) -> tuple[np.ndarray, np.ndarray]:
         """The four strongest joints per vertex: indices (V, 4) int32, weights (V, 4) float32."""
@@ -266,6 +282,8 @@ def make_figure(
         rest_joints=rest_joints,
         weights=weights,
         joint_radii=_distance_to_mesh(joints, vertices, faces),
+        parts=parts,
+        blend_mm=plan.blend_mm,
     )
 
 
