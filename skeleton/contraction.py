@@ -1,0 +1,208 @@
+"""Iterative Laplacian contraction of a point cloud (Au et al. 2008, Cao et al. 2010).
+
+Each iteration t solves, in the least-squares sense,
+
+    [ W_L L_t ]          [    0    ]
+    [  W_H,t  ]  P' =    [ W_H,t P_t ]
+
+i.e. the normal equations (W_L² L_tᵀ L_t + W_H,t²) P' = W_H,t² P_t, factorised once per
+iteration (sparse LU) and solved for the three coordinates. The contraction weight grows
+geometrically, W_L ← s_L W_L, and each point's attraction weight follows the shrinking of
+its one-ring, W_H,i = W_H0 √(A_i,0 / A_i,t), so points that have already collapsed are held
+in place (Au et al., section 4.1). L_t is the cotangent Laplacian at the current positions
+with the input's connectivity. The process stops when the total one-ring area has shrunk
+below `area_ratio_stop` of its start, or when it no longer shrinks, or after `max_iter`.
+
+Scale: the cotangent Laplacian is dimensionless, so W_L / W_H balances two lengths and the
+result does not depend on the unit. It is not area-normalised, though: on a tube of radius r
+sampled at spacing h the eigenvalue of the cross-section mode is ~ (h / r)², so a given
+contraction per step needs W_L ~ (r / h)². The starting weight is therefore
+W_L0 = c · diag² / Ā (diag the bounding-box diagonal, Ā the mean one-ring area), the same
+contraction schedule at any density and unit (Au et al.'s W_L0 = 10⁻³ √A plays that role for
+their area-normalised operator).
+
+An iteration that makes the total one-ring area grow again (the system has become stiff
+enough to fold the thin rings over), or that shrinks the whole cloud (once the rings are
+slivers along the curves, their huge cotangents start to shorten the curves themselves), is
+discarded and ends the contraction.
+
+References
+----------
+Au et al., "Skeleton extraction by mesh contraction", SIGGRAPH 2008, section 4.
+Cao et al., "Point cloud skeletons via Laplacian-based contraction", SMI 2010, section 3.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+try:  # QDLDL (OSQP's sparse LDLᵀ with AMD ordering) factorises these systems ~6× faster
+    import qdldl  # than SuperLU and refactorises a fixed pattern without re-ordering.
+except ImportError:  # pragma: no cover - exercised only where qdldl is not installed
+    qdldl = None
+
+from skeleton.errors import ContractionError
+from skeleton.laplacian import cotangent_laplacian, one_ring_areas
+
+
+@dataclass(frozen=True)
+class ContractionParams:
+    """Parameters of `contract`.
+
+    Attributes
+    ----------
+    wl0_scale : float
+        c in W_L0 = c · diag² / Ā (module docstring).
+    s_l : float
+        Growth factor of W_L per iteration (Au: 2–3).
+    wh0 : float
+        Starting attraction weight.
+    wl_max : float
+        Upper bound of W_L (Au: 2048), relative to the start.
+    max_iter : int
+    area_ratio_stop : float
+        Stop when Σ A_t / Σ A_0 falls below this.
+    min_spread : float
+        An iteration that shrinks the RMS distance of the points to their centroid below this
+        fraction of its value before the iteration is discarded and ends the contraction:
+        collapsing cross-sections barely changes it, collapsing curves lengthwise does.
+    collapsed_ratio, slowdown : float
+        Stop once Σ A_t / Σ A_0 < collapsed_ratio and an iteration shrank it by less than a
+        factor slowdown: the cross-sections have collapsed and further steps would only
+        shorten the curves.
+    """
+
+    wl0_scale: float = 5.0e-4
+    s_l: float = 3.0
+    wh0: float = 1.0
+    wl_max: float = 2048.0
+    max_iter: int = 12
+    area_ratio_stop: float = 1.0e-2
+    min_spread: float = 0.5
+    collapsed_ratio: float = 0.1
+    slowdown: float = 0.5
+
+
+@dataclass
+class ContractionResult:
+    """Contracted positions and how the contraction went.
+
+    Attributes
+    ----------
+    positions : (n, 3) float64, mm
+    iterations : int
+    area_ratios : list of float
+        Σ A_t / Σ A_0 after each iteration (the last one may be of a discarded iteration).
+    stop_reason : str
+    """
+
+    positions: np.ndarray
+    iterations: int
+    area_ratios: list[float] = field(default_factory=list)
+    stop_reason: str = ""
+
+
+def contract(points: np.ndarray, triangles: np.ndarray,
+             params: ContractionParams = ContractionParams()) -> ContractionResult:
+    """Contract a point cloud towards its curve skeleton.
+
+    Parameters
+    ----------
+    points : (n, 3) float64, mm
+    triangles : (T, 3) int64
+        One-ring triangles (centre, a, b) from `neighbourhood.local_delaunay_one_rings`.
+    params : ContractionParams
+
+    Returns
+    -------
+    ContractionResult
+    """
+    P = np.asarray(points, np.float64).copy()
+    n = len(P)
+    a0 = one_ring_areas(P, triangles)
+    total0 = a0.sum()
+    if not total0 > 0:
+        raise ContractionError("contraction: the one-rings have zero total area (flat or degenerate cloud)")
+    # Isolated rings (no triangle) get the mean area, so they are neither frozen nor free.
+    a0 = np.where(a0 > 0, a0, a0[a0 > 0].mean())
+    diag = float(np.linalg.norm(P.max(0) - P.min(0)))
+    wl = params.wl0_scale * diag * diag / a0.mean()
+    wl_cap = wl * params.wl_max
+    wh = np.full(n, params.wh0)
+    ratios: list[float] = []
+    reason = "max_iter"
+    it = 0
+    prev = 1.0
+    solver = _NormalEquationsSolver()
+    prev_spread = _rms_spread(P)
+    for it in range(1, params.max_iter + 1):
+        L = cotangent_laplacian(P, triangles)
+        M = ((wl * wl) * (L.T @ L) + sp.diags(wh * wh)).tocsc()
+        M.sort_indices()
+        try:
+            Pn = solver.solve(M, (wh * wh)[:, None] * P)
+        except (RuntimeError, ValueError) as exc:  # singular factor
+            raise ContractionError(f"contraction: iteration {it}: {exc}") from exc
+        if not np.isfinite(Pn).all():
+            raise ContractionError(f"contraction: iteration {it}: non-finite positions")
+        at = one_ring_areas(Pn, triangles)
+        ratio = float(at.sum() / total0)
+        ratios.append(ratio)
+        if ratio > prev:
+            reason = "area_grew"
+            it -= 1
+            break
+        spread = _rms_spread(Pn)
+        if spread < params.min_spread * prev_spread:
+            reason = "shrank_lengthwise"
+            it -= 1
+            break
+        prev_spread = spread
+        P = Pn
+        if ratio < params.area_ratio_stop:
+            reason = "area_ratio"
+            break
+        if ratio < params.collapsed_ratio and ratio > params.slowdown * prev:
+            # the cross-sections are gone; further steps only shrink the curves lengthwise
+            reason = "collapsed"
+            break
+        prev = ratio
+        wl = min(wl * params.s_l, wl_cap)
+        wh = params.wh0 * np.sqrt(a0 / np.maximum(at, 1e-12 * a0))
+    return ContractionResult(positions=P, iterations=it, area_ratios=ratios, stop_reason=reason)
+
+
+def _rms_spread(P: np.ndarray) -> float:
+    return float(np.sqrt(((P - P.mean(0)) ** 2).sum(1).mean()))
+
+
+class _NormalEquationsSolver:
+    """Sparse SPD solves of successive matrices that share one sparsity pattern.
+
+    The connectivity never changes during contraction, so the symbolic factorisation
+    (ordering, elimination tree) is done once and only refreshed if the pattern changed
+    (an entry that cancelled to exactly zero).
+    """
+
+    def __init__(self) -> None:
+        self._solver = None
+        self._pattern: tuple[np.ndarray, np.ndarray] | None = None
+
+    def solve(self, M: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
+        """Solve M X = rhs; M (n, n) csc SPD, rhs (n, 3)."""
+        if qdldl is None:
+            lu = spla.splu(M, permc_spec="COLAMD")
+            return lu.solve(rhs)
+        same = (self._pattern is not None and self._pattern[0].shape == M.indices.shape
+                and np.array_equal(self._pattern[0], M.indices)
+                and np.array_equal(self._pattern[1], M.indptr))
+        if same:
+            self._solver.update(M)
+        else:
+            self._solver = qdldl.Solver(M)
+            self._pattern = (M.indices.copy(), M.indptr.copy())
+        return np.column_stack([self._solver.solve(np.ascontiguousarray(rhs[:, j]))
+                                for j in range(rhs.shape[1])])

@@ -1,0 +1,310 @@
+"""Curve skeleton of a point cloud: the paper's section 4 end to end.
+
+    points ─► checks, duplicate merge, components
+           ─► k-NN + local one-ring Delaunay triangulations, global triangulation D
+           ─► Laplacian contraction (cotangent Laplacian of the one-rings)
+           ─► simplification of D over the contracted points (QEM collapse)
+           ─► embedding refinement, radii, pruning of spurious branches
+           ─► `Skeleton` (nodes carry the ids of the input points they stand for)
+
+Input rules
+-----------
+- `points` must be an (n, 3) array of finite numbers in mm; a NaN or infinity is an error
+  that names the first offending row.
+- Fewer than `MIN_POINTS` points (after merging duplicates) is an error.
+- Duplicate points (closer than 10⁻⁶ of the bounding-box diagonal) are merged: the
+  skeleton is computed on one copy, and every copy's id is listed with the node of that
+  copy, so each input id appears in exactly one node.
+- A cloud whose graph D falls apart into several connected components is handled by
+  `components`: ``"largest"`` (default) skeletonises the largest and reports the others
+  (their ids belong to no node), ``"all"`` skeletonises each component of at least
+  `MIN_POINTS` points into one skeleton with several connected parts, ``"error"`` raises
+  `ComponentsError`. Components of fewer than `MIN_POINTS` points (outliers) are always
+  left out and reported.
+
+The root of the skeleton is the branch node nearest the centroid of the cloud (any node
+if there is no branch node), a neutral choice that the matching stage may override.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from skeleton.contraction import ContractionParams, ContractionResult, contract
+from skeleton.errors import ComponentsError, InputError
+from skeleton.model import Skeleton
+from skeleton.neighbourhood import default_k, local_delaunay_one_rings
+from skeleton.simplification import (SimplificationParams, cluster_contracted, collapse_to_skeleton,
+                                     merge_close_branch_nodes, node_means, point_to_skeleton_distances,
+                                     prune_short_branches, refine_embedding, refine_junctions)
+
+#: Smallest cloud (or component) that is skeletonised.
+MIN_POINTS = 50
+
+_COMPONENT_MODES = ("largest", "all", "error")
+
+
+@dataclass
+class ExtractionResult:
+    """A skeleton and how it was made.
+
+    Attributes
+    ----------
+    skeleton : Skeleton
+        Node point ids index the *input* array.
+    k : int
+        Neighbourhood size used.
+    n_input : int
+    duplicates_merged : int
+        Input points that were copies of another and were merged into it.
+    component_sizes : list of int
+        Points in each connected component of D, largest first.
+    skipped_points : (m,) int64
+        Input ids that belong to no node (other components, outliers).
+    contracted : (n, 3) float64, mm
+        Contracted position of every input point (NaN for skipped points).
+    contraction : list of ContractionResult, one per skeletonised component.
+    counts : dict
+        Node counts after each step: ``clusters``, ``collapsed``, ``final``.
+    timings : dict of str → seconds
+    """
+
+    skeleton: Skeleton
+    k: int
+    n_input: int
+    duplicates_merged: int
+    component_sizes: list[int]
+    skipped_points: np.ndarray
+    contracted: np.ndarray
+    contraction: list[ContractionResult] = field(default_factory=list)
+    counts: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+
+def check_points(points: object) -> np.ndarray:
+    """Validate a point cloud and return it as (n, 3) float64.
+
+    Raises
+    ------
+    InputError
+        Wrong shape or type, NaN/infinite values, or fewer than `MIN_POINTS` points.
+    """
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"point cloud: not a numeric array ({exc})") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InputError(f"point cloud: expected shape (n, 3), got {arr.shape}")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise InputError(f"point cloud: {int(bad.sum())} of {len(arr)} points are NaN or infinite "
+                         f"(first at index {int(np.argmax(bad))})")
+    if len(arr) < MIN_POINTS:
+        raise InputError(f"point cloud: {len(arr)} points, at least {MIN_POINTS} are needed")
+    return arr
+
+
+def merge_duplicates(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge points closer than 10⁻⁶ of the bounding-box diagonal.
+
+    Returns
+    -------
+    unique_ids : (u,) int64, input index of the kept copy of each distinct point
+    inverse : (n,) int64, for each input point the row in `unique_ids` it was merged into
+    """
+    n = len(points)
+    diag = float(np.linalg.norm(points.max(0) - points.min(0)))
+    tol = 1e-6 * diag
+    pairs = cKDTree(points).query_pairs(tol, output_type="ndarray") if diag > 0 else \
+        np.column_stack([np.zeros(n - 1, np.int64), np.arange(1, n)])
+    if len(pairs) == 0:
+        return np.arange(n), np.arange(n)
+    g = sp.csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    first = np.full(comp.max() + 1, n)
+    np.minimum.at(first, comp, np.arange(n))
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return first[order], rank[comp]
+
+
+def extract_skeleton(points: np.ndarray, k: int | None = None, **kwargs) -> Skeleton:
+    """Curve skeleton of a point cloud (paper section 4). See `run_extraction`."""
+    return run_extraction(points, k, **kwargs).skeleton
+
+
+def run_extraction(points: np.ndarray, k: int | None = None, *, components: str = "largest",
+                   contraction: ContractionParams = ContractionParams(),
+                   simplification: SimplificationParams = SimplificationParams()) -> ExtractionResult:
+    """Curve skeleton of a point cloud, with diagnostics.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float, mm, any frame.
+    k : int, optional
+        Neighbourhood size; default the paper's k = 0.02 n clamped to [8, 12].
+    components : {"largest", "all", "error"}
+        What to do when the cloud is in several pieces (module docstring).
+    contraction, simplification : parameter sets of the two stages.
+
+    Returns
+    -------
+    ExtractionResult
+    """
+    t0 = time.perf_counter()
+    pts = check_points(points)
+    if components not in _COMPONENT_MODES:
+        raise InputError(f"components={components!r}: expected one of {_COMPONENT_MODES}")
+    n_input = len(pts)
+    uid, inverse = merge_duplicates(pts)
+    upts = pts[uid]
+    if len(upts) < MIN_POINTS:
+        raise InputError(f"point cloud: {len(upts)} distinct points after merging duplicates, "
+                         f"at least {MIN_POINTS} are needed")
+    if k is None:
+        k = default_k(len(upts))
+    if not isinstance(k, (int, np.integer)) or not 3 <= k < len(upts):
+        raise InputError(f"k={k!r}: must be an integer in [3, {len(upts) - 1}]")
+    timings: dict[str, float] = {}
+
+    t = time.perf_counter()
+    rings = local_delaunay_one_rings(upts, int(k))
+    timings["neighbourhood"] = time.perf_counter() - t
+    n = len(upts)
+    g = sp.csr_matrix((np.ones(len(rings.edges)), (rings.edges[:, 0], rings.edges[:, 1])), shape=(n, n))
+    n_comp, comp = connected_components(g, directed=False)
+    sizes = np.bincount(comp)
+    order = np.argsort(-sizes, kind="stable")
+    big = [int(c) for c in order if sizes[c] >= MIN_POINTS]
+    if not big:
+        raise InputError(f"point cloud: no connected piece has {MIN_POINTS} points "
+                         f"(largest {int(sizes.max())}); the cloud is too sparse for k={k}")
+    if components == "error" and n_comp > 1:
+        raise ComponentsError([int(sizes[c]) for c in order])
+    chosen = big[:1] if components == "largest" else big
+
+    all_nodes, all_edges, all_radii, node_of = [], [], [], np.full(n, -1, np.int64)
+    contracted = np.full((n, 3), np.nan)
+    results: list[ContractionResult] = []
+    counts = {"clusters": 0, "collapsed": 0, "final": 0}
+    offset = 0
+    for c in chosen:
+        ids = np.nonzero(comp == c)[0]
+        sub = _component(upts, rings, ids, contraction, simplification, timings, counts)
+        nodes, edges, radii, labels, cres = sub
+        results.append(cres)
+        contracted[ids] = cres.positions
+        node_of[ids] = labels + offset
+        all_nodes.append(nodes)
+        all_edges.append(edges + offset)
+        all_radii.append(radii)
+        offset += len(nodes)
+    nodes = np.vstack(all_nodes)
+    edges = np.vstack(all_edges)
+    radii = np.concatenate(all_radii)
+    # back to input ids: every copy of a duplicate goes with its kept copy
+    input_node = node_of[inverse]
+    skipped = np.nonzero(input_node < 0)[0]
+    used = np.nonzero(input_node >= 0)[0]
+    order_pts = used[np.argsort(input_node[used], kind="stable")]
+    bounds = np.searchsorted(input_node[order_pts], np.arange(len(nodes) + 1))
+    node_points = [order_pts[bounds[i]:bounds[i + 1]] for i in range(len(nodes))]
+    skel = Skeleton(nodes=nodes, edges=edges, root=_choose_root(nodes, edges, upts),
+                    points=node_points, radii=radii)
+    timings["total"] = time.perf_counter() - t0
+    return ExtractionResult(
+        skeleton=skel, k=int(k), n_input=n_input, duplicates_merged=n_input - len(uid),
+        component_sizes=[int(sizes[c]) for c in order], skipped_points=skipped,
+        contracted=contracted[inverse], contraction=results, counts=counts, timings=timings)
+
+
+def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionParams,
+               sparams: SimplificationParams, timings: dict, counts: dict):
+    """Skeleton of one connected component (rows `ids` of `upts`)."""
+    n = len(upts)
+    local = np.full(n, -1, np.int64)
+    local[ids] = np.arange(len(ids))
+    P = upts[ids]
+    tri = rings.triangles[np.isin(rings.triangles[:, 0], ids)]
+    tri = local[tri]
+    edges = local[rings.edges[np.isin(rings.edges[:, 0], ids)]]
+    normals = rings.normals[ids]
+
+    t = time.perf_counter()
+    cres = contract(P, tri, cparams)
+    timings["contraction"] = timings.get("contraction", 0.0) + time.perf_counter() - t
+
+    t = time.perf_counter()
+    spacing = float(cKDTree(P).query(P, 2)[0][:, 1].mean())
+    # How far points moved is the local thickness of the shape; the cell follows it so the
+    # skeleton's resolution is the same at any sampling density.
+    thickness = float(np.median(np.linalg.norm(P - cres.positions, axis=1)))
+    cell = max(sparams.cell_factor * thickness, sparams.min_cell_spacings * spacing)
+    labels = cluster_contracted(cres.positions, edges, cell)
+    m = int(labels.max()) + 1
+    cpos = node_means(cres.positions, labels, m)
+    ce = labels[edges]
+    ce = ce[ce[:, 0] != ce[:, 1]]
+    ce = np.unique(np.sort(ce, 1), axis=0)
+    owner, kedges, kept = collapse_to_skeleton(cpos, ce, sparams)
+    remap = np.full(m, -1, np.int64)
+    remap[kept] = np.arange(len(kept))
+    labels = remap[owner[labels]]
+    kedges = remap[kedges]
+    timings["collapse"] = timings.get("collapse", 0.0) + time.perf_counter() - t
+    counts["clusters"] += m
+    counts["collapsed"] += len(kept)
+
+    t = time.perf_counter()
+    C = cres.positions
+    count = len(kept)
+    # Pruning and merging see the nodes where the contraction put them; refinement comes last.
+    anchors = node_means(C, labels, count)
+    radii = _radii(P, labels, refine_embedding(P, normals, labels, anchors, sparams.anchor_weight),
+                   kedges, count)
+    labels, kedges = prune_short_branches(anchors, kedges, radii, labels, sparams.prune_factor)
+    labels, kedges, count = _compact(labels, kedges)
+    anchors = node_means(C, labels, count)
+    nodes = refine_embedding(P, normals, labels, anchors, sparams.anchor_weight)
+    radii = _radii(P, labels, nodes, kedges, count)
+    labels, kedges = merge_close_branch_nodes(nodes, kedges, radii, labels, sparams.merge_factor)
+    labels, kedges, count = _compact(labels, kedges)
+    nodes = refine_embedding(P, normals, labels, node_means(C, labels, count), sparams.anchor_weight)
+    radii = _radii(P, labels, nodes, kedges, count)
+    nodes = refine_junctions(nodes, kedges, radii)
+    radii = _radii(P, labels, nodes, kedges, count)
+    timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t
+    counts["final"] += count
+    return nodes, kedges, radii, labels, cres
+
+
+def _compact(labels: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Drop nodes left without points and renumber."""
+    used = np.unique(labels)
+    remap = np.full(max(int(labels.max()), int(edges.max()) if len(edges) else 0) + 1, -1, np.int64)
+    remap[used] = np.arange(len(used))
+    edges = remap[edges].reshape(-1, 2)
+    return remap[labels], edges[(edges >= 0).all(1)], len(used)
+
+
+def _radii(P: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray, count: int) -> np.ndarray:
+    """Mean distance of each node's points to the skeleton edges at that node, mm."""
+    d = point_to_skeleton_distances(P, labels, nodes, edges)
+    return np.bincount(labels, d, count) / np.maximum(np.bincount(labels, minlength=count), 1)
+
+
+def _choose_root(nodes: np.ndarray, edges: np.ndarray, pts: np.ndarray) -> int:
+    if len(nodes) == 0:
+        return 0
+    deg = np.bincount(edges.ravel(), minlength=len(nodes))
+    cand = np.nonzero(deg > 2)[0]
+    if len(cand) == 0:
+        cand = np.arange(len(nodes))
+    d = np.linalg.norm(nodes[cand] - pts.mean(0), axis=1)
+    return int(cand[np.argmin(d)])

@@ -1,0 +1,72 @@
+"""Cotangent Laplacian of a point cloud assembled from its local one-ring triangulations.
+
+Row i is built from the one-ring of p_i alone (Cao et al. 2010, eq. 3): for an edge
+(p_i, p_j) of that ring, L_ij = cot α_ij + cot β_ij, the cotangents of the angles opposite
+the edge in the two ring triangles sharing it (one only on a ring's boundary), and
+L_ii = -Σ_j L_ij. The rings of neighbouring points need not agree, so L is not symmetric.
+The angles are measured at the current 3D positions while the connectivity stays that of
+the input, as Au et al. (2008) do during contraction.
+
+References
+----------
+Au, O. K.-C., Tai, C.-L., Chu, H.-K., Cohen-Or, D., Lee, T.-Y. "Skeleton extraction by
+mesh contraction", SIGGRAPH 2008, section 4.1.
+Cao et al., "Point cloud skeletons via Laplacian-based contraction", SMI 2010.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+#: Bound on a single cotangent. Contracted rings degenerate into slivers whose cotangents
+#: diverge; bounding them keeps the system well conditioned (Cao et al. cap at 10^4 too).
+COT_BOUND = 1.0e4
+
+
+def _cot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """cot of the angle between row vectors u and v, (T, 3) → (T,), bounded."""
+    dot = (u * v).sum(1)
+    cross = np.linalg.norm(np.cross(u, v), axis=1)
+    scale = np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1)
+    cot = dot / np.maximum(cross, 1e-12 * np.maximum(scale, 1e-300))
+    return np.clip(cot, 0.0, COT_BOUND)
+
+
+def cotangent_laplacian(positions: np.ndarray, triangles: np.ndarray) -> sp.csr_matrix:
+    """Point-cloud cotangent Laplacian.
+
+    Parameters
+    ----------
+    positions : (n, 3) float64, mm
+        Current positions.
+    triangles : (T, 3) int64
+        One-ring triangles (centre, a, b), see `neighbourhood.OneRings`.
+
+    Returns
+    -------
+    L : (n, n) scipy.sparse.csr_matrix, float64, dimensionless
+        Rows sum to zero; off-diagonal L_ij = cot α + cot β.
+    """
+    n = len(positions)
+    c, a, b = triangles.T
+    pc, pa, pb = positions[c], positions[a], positions[b]
+    cot_at_b = _cot(pc - pb, pa - pb)   # opposite edge (c, a)
+    cot_at_a = _cot(pc - pa, pb - pa)   # opposite edge (c, b)
+    rows = np.concatenate([c, c])
+    cols = np.concatenate([a, b])
+    w = np.concatenate([cot_at_b, cot_at_a])
+    off = sp.csr_matrix((w, (rows, cols)), shape=(n, n))   # duplicates are summed
+    diag = np.asarray(off.sum(axis=1)).ravel()
+    return (off - sp.diags(diag)).tocsr()
+
+
+def one_ring_areas(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area of each point's one-ring at the current positions.
+
+    Returns
+    -------
+    areas : (n,) float64, mm²
+    """
+    c, a, b = triangles.T
+    tri = 0.5 * np.linalg.norm(np.cross(positions[a] - positions[c], positions[b] - positions[c]), axis=1)
+    return np.bincount(c, weights=tri, minlength=len(positions))

@@ -1,0 +1,499 @@
+"""From contracted points to a curve skeleton: simplification of the global triangulation D.
+
+Paper section 4.1: once the cloud is contracted, the skeleton is built by simplifying the
+global triangulation D (the union of local one-ring Delaunay edges) with a modified QEM
+edge collapse (Au et al. 2008, section 5), rather than by grouping contracted points by
+Euclidean distance as Cao et al. (2010) do, so that branches which lie close together but
+are not connected on the surface stay apart. Four steps:
+
+1. `cluster_contracted` — contracted points coincide in large numbers, so they are first
+   merged per grid cell of the contracted space, and within a cell only along edges of D
+   (a cell never joins points that D does not connect inside it). This is the part of the
+   collapse whose cost is ~0 (edges of near-zero length) done in bulk, so that the
+   sequential collapse runs on a few thousand nodes instead of n.
+2. `collapse_to_skeleton` — Au et al.'s collapse on the clustered graph: the cost of
+   collapsing i into j is  w_a F_a + w_b F_b  with the shape cost F_a = p_jᵀ (Q_i + Q_j) p_j
+   (Q_i the sum of the line quadrics KᵀK of the edges at i) and the sampling cost
+   F_b = ‖p_i − p_j‖ Σ_k ‖p_i − p_k‖; only edges that belong to a triangle (three mutually
+   connected nodes) may collapse, and collapsing stops when no triangle remains.
+3. `refine_embedding` — each node moves to the point closest (least squares) to the normal
+   lines of the input points it stands for, weakly held at their contracted mean. The normals of a
+   tube meet on its axis and those of an end cap at its centre, so this centres a node even
+   when part of the cross-section is missing, where a plain centroid is pulled towards the
+   sampled side. (Au et al. shift nodes towards the centre of their local cross-section;
+   this is our way of finding that centre on a cloud.)
+4. `prune_short_branches` — a leaf branch (leaf to the first node of valence ≠ 2) is
+   spurious if it is shorter than `prune_factor` × the local radius at its junction; it is
+   removed and its points given to the junction. Lengths are measured between the nodes'
+   contracted positions (a strip of surface that the collapse left hanging sits on the axis
+   there, but on the surface once refined); the local radius is the largest radius among
+   the junction and its other neighbours. The rule is scale free. Then branch nodes
+   closer than `merge_factor` × their radius along the skeleton are merged into one.
+
+References
+----------
+Au et al., "Skeleton extraction by mesh contraction", SIGGRAPH 2008, sections 5–6.
+Garland, M., Heckbert, P. "Surface simplification using quadric error metrics", 1997.
+"""
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from skeleton.model import Skeleton
+
+
+@dataclass(frozen=True)
+class SimplificationParams:
+    """Parameters of the skeleton-building steps.
+
+    Attributes
+    ----------
+    cell_factor : float
+        Grid cell of step 1, in units of the median distance the points moved during
+        contraction (≈ the local radius of the shape).
+    min_cell_spacings : float
+        Lower bound of that cell, in mean nearest-neighbour spacings of the input.
+    w_shape, w_sampling : float
+        Au et al.'s weights w_a, w_b of the collapse cost (1.0 and 0.1 in their paper).
+    anchor_weight : float
+        Pull of a node to its contracted position in step 3, relative to its normal lines.
+    prune_factor : float
+        A leaf branch shorter than this × the junction's radius is removed (step 4).
+    merge_factor : float
+        Branch nodes closer than this × their larger radius along the skeleton are merged.
+    """
+
+    cell_factor: float = 0.4
+    min_cell_spacings: float = 2.0
+    w_shape: float = 1.0
+    w_sampling: float = 0.1
+    anchor_weight: float = 0.05
+    prune_factor: float = 2.0
+    merge_factor: float = 1.0
+
+
+# --------------------------------------------------------------------------------------
+# 1. clustering of coincident contracted points
+# --------------------------------------------------------------------------------------
+def cluster_contracted(contracted: np.ndarray, edges: np.ndarray, cell: float) -> np.ndarray:
+    """Label contracted points by (grid cell, D-connected piece inside the cell).
+
+    Parameters
+    ----------
+    contracted : (n, 3) float64, mm
+    edges : (E, 2) int64, edges of D
+    cell : float, mm, grid cell side
+
+    Returns
+    -------
+    labels : (n,) int64 in 0..m-1
+    """
+    n = len(contracted)
+    ijk = np.floor((contracted - contracted.min(0)) / cell).astype(np.int64)
+    _, cell_id = np.unique(ijk, axis=0, return_inverse=True)
+    cell_id = cell_id.ravel()
+    same = cell_id[edges[:, 0]] == cell_id[edges[:, 1]]
+    e = edges[same]
+    g = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    _, labels = connected_components(g, directed=False)
+    return labels.astype(np.int64)
+
+
+# --------------------------------------------------------------------------------------
+# 2. QEM collapse (Au et al. 2008, section 5)
+# --------------------------------------------------------------------------------------
+def _edge_quadric(pi: np.ndarray, pj: np.ndarray) -> np.ndarray:
+    """4×4 quadric KᵀK of the line through pi, pj: pᵀKᵀKp = squared distance of p to it."""
+    a = pj - pi
+    length = np.linalg.norm(a)
+    if length == 0:
+        return np.zeros((4, 4))
+    a = a / length
+    b = np.cross(a, pi)
+    K = np.array([[0.0, -a[2], a[1], -b[0]],
+                  [a[2], 0.0, -a[0], -b[1]],
+                  [-a[1], a[0], 0.0, -b[2]]])
+    return K.T @ K
+
+
+def collapse_to_skeleton(positions: np.ndarray, edges: np.ndarray,
+                         params: SimplificationParams = SimplificationParams()
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Collapse edges of a graph until it has no triangle left.
+
+    Parameters
+    ----------
+    positions : (m, 3) float64, mm, node positions (clustered contracted points)
+    edges : (E, 2) int64, undirected
+
+    Returns
+    -------
+    owner : (m,) int64
+        For every input node, the surviving node it was collapsed into.
+    kept_edges : (F, 2) int64
+        Edges between surviving nodes (indices into the input nodes).
+    kept : (S,) int64
+        The surviving nodes, ascending.
+    """
+    m = len(positions)
+    P = positions
+    nbrs: list[set[int]] = [set() for _ in range(m)]
+    for a, b in edges.tolist():
+        if a != b:
+            nbrs[a].add(b)
+            nbrs[b].add(a)
+    Q = np.zeros((m, 4, 4))
+    for a, b in edges.tolist():
+        if a != b:
+            q = _edge_quadric(P[a], P[b])
+            Q[a] += q
+            Q[b] += q
+    homog = np.column_stack([P, np.ones(m)])
+    alive = np.ones(m, bool)
+    owner = np.arange(m)
+    version = np.zeros(m, np.int64)
+    spread = np.zeros(m)           # Σ_k ‖p_i − p_k‖ over the current neighbours k of i
+    wa, wb = params.w_shape, params.w_sampling
+    heap: list[tuple[float, int, int, int, int]] = []
+
+    def in_triangle(i: int, j: int) -> bool:
+        small, large = (nbrs[i], nbrs[j]) if len(nbrs[i]) < len(nbrs[j]) else (nbrs[j], nbrs[i])
+        return any(x in large for x in small)
+
+    def refresh_spread(nodes: list[int]) -> None:
+        src = [t for t in nodes for _ in nbrs[t]]
+        if not src:
+            return
+        dst = [k for t in nodes for k in nbrs[t]]
+        d = np.linalg.norm(P[src] - P[dst], axis=1)
+        spread[nodes] = 0.0
+        np.add.at(spread, src, d)
+
+    def push(pairs: list[tuple[int, int]]) -> None:
+        """Queue the collapses i → j of `pairs` with their current cost."""
+        if not pairs:
+            return
+        ij = np.asarray(pairs, np.int64)
+        i, j = ij[:, 0], ij[:, 1]
+        hj = homog[j]
+        fa = np.einsum("ni,nij,nj->n", hj, Q[i] + Q[j], hj)
+        fb = np.linalg.norm(P[i] - P[j], axis=1) * spread[i]
+        for (a, b), c in zip(pairs, (wa * fa + wb * fb).tolist()):
+            heapq.heappush(heap, (c, a, b, int(version[a]), int(version[b])))
+
+    refresh_spread(list(range(m)))
+    push([(a, b) for a in range(m) for b in nbrs[a] if in_triangle(a, b)])
+    while heap:
+        _, i, j, vi, vj = heapq.heappop(heap)
+        if vi != version[i] or vj != version[j] or not (alive[i] and alive[j]) or j not in nbrs[i]:
+            continue
+        if not in_triangle(i, j):
+            continue
+        alive[i] = False
+        owner[i] = j
+        for k in nbrs[i]:
+            nbrs[k].discard(i)
+            if k != j:
+                nbrs[k].add(j)
+                nbrs[j].add(k)
+        nbrs[i] = set()
+        Q[j] += Q[i]
+        # j's quadric and neighbours changed, and so did the neighbour sets (hence spreads
+        # and triangles) of all of j's neighbours: re-queue every edge at those nodes.
+        touched = [j, *nbrs[j]]
+        version[touched] += 1
+        refresh_spread(touched)
+        tset = set(touched)
+        pairs = []
+        for t in touched:
+            for k in nbrs[t]:
+                if in_triangle(t, k):
+                    pairs.append((t, k))
+                    if k not in tset:
+                        pairs.append((k, t))
+        push(pairs)
+    # resolve chains of owners
+    for i in range(m):
+        r = i
+        while owner[r] != r:
+            r = owner[r]
+        owner[i] = r
+    kept = np.nonzero(alive)[0]
+    kept_edges = np.array(sorted({(min(a, b), max(a, b)) for a in kept.tolist() for b in nbrs[a]}),
+                          np.int64).reshape(-1, 2)
+    return owner, kept_edges, kept
+
+
+# --------------------------------------------------------------------------------------
+# 3. embedding refinement and radii
+# --------------------------------------------------------------------------------------
+def refine_embedding(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, anchors: np.ndarray,
+                     anchor_weight: float) -> np.ndarray:
+    """Centre of the input points of each node (see module docstring, step 3).
+
+    Minimises Σ_p ‖(I − n_p n_pᵀ)(x − p)‖² + μ N ‖x − a‖² over the N points p of a node,
+    i.e. the squared distances of x to the points' normal lines, plus a weak pull to the
+    node's anchor a (the mean of its contracted positions) for the directions the normals
+    leave free (a flat patch, or a narrow strip of a tube whose normals are nearly parallel).
+
+    Parameters
+    ----------
+    points : (n, 3) float64, mm, input points
+    normals : (n, 3) float64, unit (sign irrelevant)
+    labels : (n,) int64, node of each point in 0..N-1 (every node has ≥ 1 point)
+    anchors : (N, 3) float64, mm
+    anchor_weight : float, μ
+
+    Returns
+    -------
+    centres : (N, 3) float64, mm
+    """
+    count = len(anchors)
+    sizes = np.bincount(labels, minlength=count).astype(np.float64)
+    proj = np.eye(3)[None] - normals[:, :, None] * normals[:, None, :]        # (n, 3, 3)
+    A = np.zeros((count, 3, 3))
+    np.add.at(A, labels, proj)
+    b = np.zeros((count, 3))
+    np.add.at(b, labels, np.einsum("nij,nj->ni", proj, points))
+    reg = anchor_weight * sizes
+    A += reg[:, None, None] * np.eye(3)[None]
+    b += reg[:, None] * anchors
+    return np.linalg.solve(A, b[..., None])[..., 0]
+
+
+def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
+                     near: float = 1.0, far: float = 4.0) -> np.ndarray:
+    """Move each branch node to where the axes of its branches meet.
+
+    Around a junction the cross-sections of the branches overlap, so a node centred on its
+    own points drifts into the widest branch (0.5–1 radius on a Y of tubes). The branches
+    away from the junction are clean: for each branch, a line is fitted (PCA) to its nodes
+    between `near` and `far` × the junction radius along the skeleton (at least three nodes
+    past `near` when the branch has them), and the node is put
+    at the least-squares meeting point of those lines, weakly held at its old position for
+    the directions the lines leave free (parallel branches).
+
+    Parameters
+    ----------
+    nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm
+
+    Returns
+    -------
+    nodes : (N, 3) mm, branch nodes moved, others unchanged
+    """
+    adj = _adjacency_lists(len(nodes), edges)
+    out = nodes.copy()
+    for b in [v for v in range(len(nodes)) if len(adj[v]) > 2]:
+        lo, hi = near * radii[b], far * radii[b]
+        A = 1e-3 * np.eye(3)
+        rhs = 1e-3 * nodes[b]
+        lines = 0
+        for first in adj[b]:
+            path, prev, cur, dist = [], b, first, 0.0
+            while True:
+                dist += float(np.linalg.norm(nodes[cur] - nodes[prev]))
+                if dist > hi and len(path) >= 3:
+                    break
+                if dist >= lo:
+                    path.append(cur)
+                nxt = [x for x in adj[cur] if x != prev]
+                if len(adj[cur]) != 2:
+                    break
+                prev, cur = cur, nxt[0]
+            if len(path) < 2:
+                continue
+            pts = nodes[path]
+            c = pts.mean(0)
+            d = np.linalg.svd(pts - c)[2][0]
+            proj = np.eye(3) - np.outer(d, d)
+            A += proj
+            rhs += proj @ c
+            lines += 1
+        if lines >= 2:
+            out[b] = np.linalg.solve(A, rhs)
+    return out
+
+
+def node_means(values: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:
+    """Mean of `values` (n, 3) over the points of each node, (count, 3)."""
+    sizes = np.maximum(np.bincount(labels, minlength=count), 1).astype(np.float64)
+    return np.stack([np.bincount(labels, values[:, c], count) for c in range(3)], 1) / sizes[:, None]
+
+
+def point_to_skeleton_distances(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray,
+                                edges: np.ndarray) -> np.ndarray:
+    """Distance of every input point to the skeleton edges at its node (or to the node).
+
+    Returns
+    -------
+    (n,) float64, mm
+    """
+    dist = np.linalg.norm(points - nodes[labels], axis=1)
+    if len(edges) == 0:
+        return dist
+    # (point, incident edge) pairs: the points of each node against each of its edges
+    e2 = np.concatenate([edges, edges[:, ::-1]])                 # directed (node, other)
+    order = np.argsort(labels, kind="stable")
+    starts = np.searchsorted(labels[order], np.arange(len(nodes) + 1))
+    per_node = np.diff(starts)
+    reps = per_node[e2[:, 0]]
+    pair_edge = np.repeat(np.arange(len(e2)), reps)
+    offs = np.arange(len(pair_edge)) - np.repeat(np.cumsum(reps) - reps, reps)
+    pair_pt = order[starts[e2[pair_edge, 0]] + offs]
+    a = nodes[e2[pair_edge, 0]]
+    ab = nodes[e2[pair_edge, 1]] - a
+    t = np.clip(((points[pair_pt] - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-300), 0.0, 1.0)
+    d = np.linalg.norm(points[pair_pt] - (a + t[:, None] * ab), axis=1)
+    np.minimum.at(dist, pair_pt, d)
+    return dist
+
+
+# --------------------------------------------------------------------------------------
+# 4. pruning of spurious branches, merging of split junctions
+# --------------------------------------------------------------------------------------
+def _adjacency_lists(count: int, edges: np.ndarray) -> list[set[int]]:
+    adj: list[set[int]] = [set() for _ in range(count)]
+    for a, b in edges.tolist():
+        adj[a].add(b)
+        adj[b].add(a)
+    return adj
+
+
+def _leaf_branches(adj: list[set[int]], alive: np.ndarray) -> list[list[int]]:
+    """Paths from every leaf to the first node of valence ≠ 2 (that node last)."""
+    out = []
+    for leaf in np.nonzero(alive)[0].tolist():
+        if len(adj[leaf]) != 1:
+            continue
+        path, prev, cur = [leaf], -1, leaf
+        while True:
+            nxt = [x for x in adj[cur] if x != prev]
+            if len(nxt) != 1:
+                break
+            prev, cur = cur, nxt[0]
+            path.append(cur)
+            if len(adj[cur]) != 2:
+                break
+        out.append(path)
+    return out
+
+
+def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, labels: np.ndarray,
+                         prune_factor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Remove leaf branches shorter than `prune_factor` × the radius at their junction.
+
+    Shortest first, one at a time, until none is left; the removed nodes' points go to the
+    junction. A component that is a single path is never shortened.
+
+    Parameters
+    ----------
+    nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm ; labels : (n,) node of each point
+
+    Returns
+    -------
+    labels : (n,) int64, node of each point after pruning (indices into the N nodes)
+    edges : (E', 2) int64, remaining edges
+    """
+    n_nodes = len(nodes)
+    adj = _adjacency_lists(n_nodes, edges)
+    alive = np.ones(n_nodes, bool)
+    owner = np.arange(n_nodes)
+    while True:
+        best = None
+        for path in _leaf_branches(adj, alive):
+            junction = path[-1]
+            if len(adj[junction]) < 3:
+                continue
+            length = float(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1).sum())
+            # The junction's own radius can be tiny when it holds few points; its other
+            # neighbours see the same cross-section.
+            local = max(radii[junction], max(radii[x] for x in adj[junction] if x != path[-2]))
+            if length < prune_factor * local and (best is None or length < best[0]):
+                best = (length, path)
+        if best is None:
+            break
+        path = best[1]
+        junction = path[-1]
+        for v in path[:-1]:
+            for x in adj[v]:
+                adj[x].discard(v)
+            adj[v] = set()
+            alive[v] = False
+            owner[v] = junction
+    kept_edges = np.array(sorted({(min(a, b), max(a, b)) for a in range(n_nodes) for b in adj[a]}),
+                          np.int64).reshape(-1, 2)
+    return owner[labels], kept_edges
+
+
+def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
+                             labels: np.ndarray, merge_factor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge branch nodes joined by a skeleton path shorter than `merge_factor` × radius.
+
+    A junction of four branches often comes out of the collapse as two valence-3 nodes a
+    little apart; they are one junction if their distance along the skeleton is below the
+    shape's local radius. A merge that would close or open a cycle is not done.
+
+    Returns
+    -------
+    labels, edges : as in `prune_short_branches`
+    """
+    n_nodes = len(nodes)
+    adj = _adjacency_lists(n_nodes, edges)
+    deg = np.array([len(a) for a in adj])
+    owner = np.arange(n_nodes)
+    for b in np.nonzero(deg > 2)[0].tolist():
+        for first in list(adj[b]):
+            path, prev, cur = [b, first], b, first
+            while deg[cur] == 2:
+                nxt = [x for x in adj[cur] if x != prev]
+                prev, cur = cur, nxt[0]
+                path.append(cur)
+            if deg[cur] < 3 or cur == b:
+                continue
+            length = float(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1).sum())
+            if length >= merge_factor * max(radii[b], radii[cur]):
+                continue
+            ob, oc = owner[b], owner[cur]
+            while owner[ob] != ob:
+                ob = owner[ob]
+            while owner[oc] != oc:
+                oc = owner[oc]
+            if ob == oc:
+                continue
+            trial = owner.copy()
+            for v in path:
+                r = v
+                while trial[r] != r:
+                    r = trial[r]
+                trial[r] = ob
+            if _cycles(_resolve(trial), edges) == _cycles(_resolve(owner), edges):
+                owner = trial
+    owner = _resolve(owner)
+    e = owner[edges]
+    e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
+    return owner[labels], e
+
+
+def _resolve(owner: np.ndarray) -> np.ndarray:
+    out = owner.copy()
+    for _ in range(len(out)):
+        nxt = out[out]
+        if np.array_equal(nxt, out):
+            break
+        out = nxt
+    return out
+
+
+def _cycles(owner: np.ndarray, edges: np.ndarray) -> int:
+    e = owner[edges]
+    e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
+    used = np.unique(owner)
+    n = len(owner)
+    g = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    comps = connected_components(g, directed=False)[0] - (n - len(used))
+    return int(len(e) - len(used) + comps)

@@ -1,0 +1,34 @@
+"""Laplacian contraction of point clouds (Au et al. 2008 / Cao et al. 2010)."""
+from __future__ import annotations
+
+import numpy as np
+
+from skeleton.contraction import contract
+from skeleton.neighbourhood import local_delaunay_one_rings
+
+from skeleton_shapes import capsule_union, segment_distance
+
+AXIS = ((0.0, 0.0, 0.0), (0.0, 0.0, 400.0))
+
+
+def test_capsule_contracts_onto_its_axis():
+    pts = capsule_union([(*AXIS, 40.0)], 3000, seed=1)
+    rings = local_delaunay_one_rings(pts, 10)
+    res = contract(pts, rings.triangles)
+    d = segment_distance(res.positions, [AXIS])
+    # from 40 mm on the surface; the skeleton nodes are re-centred later (refinement)
+    assert np.median(d) < 0.15 * 40.0
+    assert np.percentile(d, 95) < 0.5 * 40.0
+    assert res.area_ratios[res.iterations - 1] < 0.1
+    assert res.stop_reason in ("collapsed", "area_grew", "area_ratio")
+    # the attraction weights keep the tube from collapsing lengthwise into a point
+    assert np.ptp(res.positions[:, 2]) > 0.5 * 400.0
+
+
+def test_contraction_does_not_depend_on_the_unit():
+    pts = capsule_union([(*AXIS, 40.0)], 2000, seed=2)
+    rings = local_delaunay_one_rings(pts, 10)
+    mm = contract(pts, rings.triangles)
+    m = contract(pts / 1000.0, rings.triangles)
+    assert m.iterations == mm.iterations
+    np.testing.assert_allclose(m.positions * 1000.0, mm.positions, atol=1e-3)

@@ -1,0 +1,160 @@
+"""Skeleton extraction end to end on closed-form shapes with known curve skeletons."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from skeleton.errors import ComponentsError, InputError
+from skeleton.extract import extract_skeleton, run_extraction
+from skeleton.preview import render_preview
+
+from skeleton_shapes import Y_SHAPE, capsule_union, segment_distance, torus
+
+OFFSET = np.array([500.0, -300.0, 50.0])   # nothing may depend on where the origin is
+Y_SEGMENTS = [(np.add(a, OFFSET), np.add(b, OFFSET)) for a, b, _ in Y_SHAPE]
+
+
+@pytest.fixture(scope="module")
+def y_result():
+    pts = capsule_union(Y_SHAPE, 4000, seed=5) + OFFSET
+    return pts, run_extraction(pts)
+
+
+def test_y_topology_is_three_ends_one_junction_no_cycle(y_result):
+    _, res = y_result
+    s = res.skeleton
+    assert len(s.ends()) == 3
+    assert len(s.branch_nodes()) == 1
+    assert s.cycle_count() == 0 and s.component_count() == 1
+    assert s.root == int(s.branch_nodes()[0])
+
+
+def test_y_nodes_lie_on_the_true_axes(y_result):
+    pts, res = y_result
+    s = res.skeleton
+    height = np.ptp(pts[:, 2])
+    d = segment_distance(s.nodes, Y_SEGMENTS)
+    assert d.mean() < 0.005 * height
+    assert np.percentile(d, 95) < 0.015 * height
+    junction = s.nodes[s.branch_nodes()[0]]
+    assert np.linalg.norm(junction - (OFFSET + [0, 0, 400])) < 0.04 * height
+    # ends at the capsule tips' centres (the bone ends), within a few % of the height
+    tips = OFFSET + np.array([[0, 0, 0], [200, 0, 600], [-200, 0, 600]])
+    ends = s.nodes[s.ends()]
+    gap = np.linalg.norm(ends[:, None] - tips[None], axis=2).min(0)
+    assert (gap < 0.02 * height).all(), gap
+
+
+def test_y_every_point_belongs_to_one_node_and_radii_match(y_result):
+    pts, res = y_result
+    s = res.skeleton
+    ids = np.concatenate(s.points)
+    assert np.array_equal(np.sort(ids), np.arange(len(pts)))
+    # the radius of a node on the stem is ≈ 40 mm, on an arm ≈ 30 mm
+    d_stem = segment_distance(s.nodes, Y_SEGMENTS[:1])
+    stem = (d_stem < 5) & (s.nodes[:, 2] - OFFSET[2] > 80) & (s.nodes[:, 2] - OFFSET[2] < 300)
+    assert stem.sum() >= 2
+    np.testing.assert_allclose(s.radii[stem], 40.0, rtol=0.1)
+    mid_arm = (np.abs(s.nodes[:, 0] - OFFSET[0]) > 80) & (np.abs(s.nodes[:, 0] - OFFSET[0]) < 160)
+    assert mid_arm.sum() >= 2
+    np.testing.assert_allclose(s.radii[mid_arm], 30.0, rtol=0.1)
+
+
+def test_torus_gives_one_cycle_on_its_core_circle():
+    R, r = 200.0, 40.0
+    pts = torus(R, r, 4000, seed=2) + OFFSET
+    s = extract_skeleton(pts)
+    assert s.cycle_count() == 1
+    assert len(s.ends()) == 0 and len(s.branch_nodes()) == 0
+    q = s.nodes - OFFSET
+    d = np.hypot(np.hypot(q[:, 0], q[:, 1]) - R, q[:, 2])
+    assert d.mean() < 0.01 * 2 * (R + r)
+    assert d.max() < 0.03 * 2 * (R + r)
+    # the loop goes all the way round
+    angles = np.sort(np.arctan2(q[:, 1], q[:, 0]))
+    assert np.diff(np.r_[angles, angles[0] + 2 * np.pi]).max() < np.pi / 4
+
+
+def test_parallel_tubes_a_few_samples_apart_stay_apart():
+    # Two parallel capsules whose surfaces are 20 mm (≈ 3 sample spacings) apart: D does
+    # not connect them, so their skeletons stay apart however the contraction moves points.
+    caps = [((0, 0, 0), (0, 0, 400), 30.0), ((80, 0, 0), (80, 0, 400), 30.0)]
+    pts = capsule_union(caps, 4000, seed=4) + OFFSET
+    res = run_extraction(pts, components="all")
+    s = res.skeleton
+    assert len(res.component_sizes) == 2
+    assert s.component_count() == 2 and s.cycle_count() == 0 and len(s.ends()) == 4
+    d = segment_distance(s.nodes, [(np.add(a, OFFSET), np.add(b, OFFSET)) for a, b, _ in caps])
+    assert d.max() < 5.0
+
+
+def test_components_option(tmp_path):
+    big = capsule_union([((0, 0, 0), (0, 0, 300), 30.0)], 3000, seed=6)
+    small = capsule_union([((400, 0, 0), (400, 0, 100), 20.0)], 600, seed=7)
+    pts = np.vstack([big, small]) + OFFSET
+    with pytest.raises(ComponentsError, match="2 disconnected components") as info:
+        run_extraction(pts, components="error")
+    assert info.value.sizes == [3000, 600]
+    largest = run_extraction(pts)                     # default "largest"
+    assert largest.component_sizes == [3000, 600]
+    assert np.array_equal(largest.skipped_points, np.arange(3000, 3600))
+    assert largest.skeleton.component_count() == 1
+    both = run_extraction(pts, components="all")
+    assert both.skeleton.component_count() == 2 and len(both.skipped_points) == 0
+    with pytest.raises(InputError, match="components="):
+        run_extraction(pts, components="some")
+
+
+def test_duplicates_are_merged_and_every_copy_is_listed():
+    pts = capsule_union(Y_SHAPE, 3000, seed=8) + OFFSET
+    dup = np.vstack([pts, pts[:200]])
+    res = run_extraction(dup)
+    assert res.duplicates_merged == 200
+    s = res.skeleton
+    owner = np.empty(len(dup), int)
+    for i, p in enumerate(s.points):
+        owner[p] = i
+    assert np.array_equal(np.sort(np.concatenate(s.points)), np.arange(len(dup)))
+    assert np.array_equal(owner[3000:], owner[:200])
+    assert len(s.ends()) == 3 and len(s.branch_nodes()) == 1
+
+
+@pytest.mark.parametrize("bad, message", [
+    (np.zeros((0, 3)), "at least"),
+    (np.zeros((10, 3)) + np.arange(10)[:, None], "10 points"),
+    (np.zeros((100, 2)), r"shape \(n, 3\)"),
+    ("points", "numeric"),
+])
+def test_bad_input_is_named(bad, message):
+    with pytest.raises(InputError, match=message):
+        extract_skeleton(bad)
+
+
+def test_nan_is_reported_with_its_index():
+    pts = capsule_union(Y_SHAPE, 500, seed=9)
+    pts[17, 1] = np.nan
+    pts[40, 0] = np.inf
+    with pytest.raises(InputError, match=r"2 of 500 points .*\(first at index 17\)"):
+        extract_skeleton(pts)
+
+
+def test_all_copies_of_one_point_is_too_few():
+    with pytest.raises(InputError, match="1 distinct points"):
+        extract_skeleton(np.ones((200, 3)))
+
+
+def test_bad_k():
+    pts = capsule_union(Y_SHAPE, 500, seed=9)
+    with pytest.raises(InputError, match="k=2"):
+        extract_skeleton(pts, k=2)
+
+
+def test_preview_png_has_three_panels(tmp_path, y_result):
+    pts, res = y_result
+    out = render_preview(pts, res.skeleton, tmp_path / "p.png", panel_px=300)
+    img = cv2.imread(str(out))
+    assert img.shape == (300, 900, 3)
+    # skeleton edges are drawn in red over a white background with grey points
+    red = (img[:, :, 2] > 180) & (img[:, :, 1] < 80) & (img[:, :, 0] < 80)
+    assert red[:, :300].sum() > 100 and red[:, 300:600].sum() > 50 and red[:, 600:].sum() > 100
