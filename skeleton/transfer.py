@@ -59,6 +59,16 @@ class TransferResult:
         Source joint whose rotation drives the bone into each node (-1: none, rigid).
     match : Match
         The target-onto-source match used.
+    chains : list of (target chain, target arcs, source path, source arcs)
+        Per matched branch: target node ids from the end nearer the root, their normalised
+        arc positions, the source skeleton's node ids along the matched branch in the same
+        direction, and theirs (see `skeleton.animation.bone_skeleton`).
+    source_nodes : (M, 3) float ndarray
+        The source skeleton's nodes as placed over the target (scaled, turned, centred), mm.
+    align : (N, 3, 3) float ndarray
+        Rest alignment of each target bone onto its source bone.
+    placement : (scale, rotation (3, 3), source centre (3,), target centre (3,))
+        How source coordinates were put over the target: ``x' = s R (x − c_s) + c_t``.
     """
 
     rest: np.ndarray
@@ -69,6 +79,15 @@ class TransferResult:
     times: np.ndarray
     source_joint: np.ndarray
     match: Match
+    chains: list[tuple[list[int], np.ndarray, np.ndarray, np.ndarray]]
+    source_nodes: np.ndarray
+    align: np.ndarray
+    placement: tuple[float, np.ndarray, np.ndarray, np.ndarray]
+
+    def place(self, x: np.ndarray) -> np.ndarray:
+        """Source-frame points (..., 3) put over the target, as the source skeleton was."""
+        s, R, c_s, c_t = self.placement
+        return s * (np.asarray(x, float) - c_s) @ R.T + c_t
 
     def joint_rig(self) -> tuple["JointRig", np.ndarray]:
         """Joints for BVH or glTF, where a joint's rotation moves all its children: a node
@@ -265,8 +284,10 @@ def transfer_animation(anim: Animation, target_nodes: np.ndarray, target_edges: 
     N = len(rest)
     source_joint = np.full(N, -1)
     align = np.broadcast_to(np.eye(3), (N, 3, 3)).copy()
+    mapped = []
     for chain, arc, spath in chains:
         s_arc = arc_positions(s_placed[spath])
+        mapped.append((chain, arc, spath, s_arc))
         seg = map_segments(s_arc, arc)
         for k, l in enumerate(seg):
             u, v = chain[k], chain[k + 1]
@@ -301,4 +322,4 @@ def transfer_animation(anim: Animation, target_nodes: np.ndarray, target_edges: 
             rotations[:, v] = rotations[:, u]
         positions[:, v] = positions[:, u] + np.einsum("fij,j->fi", rotations[:, v], rest[v] - rest[u])
     return TransferResult(rest, parents, root, rotations, positions, anim.times.copy(),
-                          source_joint, match)
+                          source_joint, match, mapped, s_placed, align, (scale, Rz, c_s, c_t))
