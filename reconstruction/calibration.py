@@ -30,11 +30,11 @@ import cv2
 import numpy as np
 
 from reconstruction.board import Chessboard
-from reconstruction.decode import Correspondence, decode, decode_opencv_graycode
+from reconstruction.decode import Correspondence, decode_capture
 from reconstruction.errors import ReconstructionError
-from reconstruction.patterns import OpenCVGrayCodeSet, PatternSet, opencv_graycode_layout
+from reconstruction.patterns import OpenCVGrayCodeSet, opencv_graycode_layout
 from reconstruction.response import ProjectorResponse
-from reconstruction.stack import load_stack
+from reconstruction.stack import CaptureStack, load_stack
 from rig.head import PinholeModel
 
 LAYOUTS = ("opencv-graycode", "scanrig")
@@ -505,7 +505,9 @@ def load_view(directory: str | Path, layout: str, projector_size: tuple[int, int
     """Read and decode one capture directory.
 
     A directory with ``stack.json`` (`reconstruction.stack.save_stack`) is read as such and
-    must match `layout` and `projector_size`. Otherwise, for ``"opencv-graycode"``, every PNG
+    must match `layout` and `projector_size`; it is decoded by `decode_capture` (sub-pixel
+    for the scanrig set, whole pixels for OpenCV's Gray code; thresholds scaled to the bit
+    depth). Otherwise, for ``"opencv-graycode"``, every PNG
     in it, sorted by name, is taken as the frames of `opencv_graycode_layout` (pattern/inverse
     pairs, column bits then row bits, white, black), as procam-calibration writes them
     (``graycode_00.png`` …).
@@ -524,7 +526,6 @@ def load_view(directory: str | Path, layout: str, projector_size: tuple[int, int
         if (pat.width, pat.height) != (pw, ph):
             raise CalibrationError(f"{directory}: stack is for a {pat.width}x{pat.height} projector, "
                                    f"asked for {pw}x{ph}")
-        frames = stack.frames
     else:
         if layout != "opencv-graycode":
             raise CalibrationError(f"{directory}: no stack.json; only opencv-graycode captures can be "
@@ -535,13 +536,8 @@ def load_view(directory: str | Path, layout: str, projector_size: tuple[int, int
         if len(files) != expected:
             raise CalibrationError(f"{directory}: {len(files)} PNG files, the OpenCV Gray-code layout "
                                    f"for a {pw}x{ph} projector has {expected}")
-        frames = _read_frames(files)
-    lay = pat.layout()
-    if isinstance(pat, PatternSet):
-        corr = decode(frames, pat)
-    else:
-        corr = decode_opencv_graycode(frames, pw, ph)
-    return ProcamView(frames[lay.white], corr, directory.name)
+        stack = CaptureStack(_read_frames(files), pat)
+    return ProcamView(stack.frames[pat.layout().white], decode_capture(stack), directory.name)
 
 
 def calibrate_from_dirs(dirs: Sequence[str | Path], layout: str = "opencv-graycode",

@@ -1,5 +1,7 @@
-"""Projector-camera calibration: board strings, local homographies, closed-form synthetic
-views with known models, file round trips, and the real procam-chessboard captures."""
+"""Projector-camera calibration: board strings, local homographies on closed-form data, input
+checks, file round trips, and the real procam-chessboard captures against the reference
+calibration made from them. Recovery of known models from rendered views is in
+test_calibration_sim.py."""
 from __future__ import annotations
 
 import json
@@ -39,83 +41,7 @@ def test_bad_board_string_is_named(text):
         parse_board(text)
 
 
-# -- closed-form synthetic views ------------------------------------------------------------
-
-CAM = PinholeModel(800, 600, 900.0, 905.0, 405.0, 296.0, (-0.12, 0.09, 0.0008, -0.0005, 0.0))
-PROJ = PinholeModel(640, 400, 780.0, 782.0, 322.0, 260.0, (0.03, -0.04, 0.0, 0.0, 0.0))
-BOARD = Chessboard(9, 7, 25.0)
-
-
-def _rot(rx: float, ry: float, rz: float) -> np.ndarray:
-    return cv2.Rodrigues(np.array([rx, ry, rz], float))[0]
-
-
-# Projector 180 mm right of the camera, toed in by 12° about y: X_p = R X_c + T.
-R_TRUE = _rot(0.0, math.radians(12.0), 0.0)
-T_TRUE = -R_TRUE @ np.array([180.0, 0.0, 0.0])
-
-
-def _board_coords(board_R: np.ndarray, board_t: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Camera pixels (any shape) → board-plane (x, y) in mm, through the camera's distortion."""
-    pix = np.stack([xs.ravel(), ys.ravel()], 1).reshape(-1, 1, 2).astype(np.float64)
-    # OpenCV's default 5 iterations invert this distortion to ~1e-6 px.
-    rays = cv2.undistortPoints(pix, CAM.K, np.array(CAM.dist)).reshape(-1, 2)
-    # Board plane z = 0 → normalised camera coordinates is the homography [r1 r2 t].
-    Hinv = np.linalg.inv(np.column_stack([board_R[:, 0], board_R[:, 1], board_t]))
-    q = rays @ Hinv[:, :2].T + Hinv[:, 2]
-    return (q[:, :2] / q[:, 2:]).reshape(*xs.shape, 2)
-
-
-def _synthetic_view(board_R: np.ndarray, board_t: np.ndarray, ss: int = 2) -> ProcamView:
-    """The board under white light (supersampled ss×ss) and its exact-then-rounded projector
-    coordinates, as a whole-pixel Gray code would decode them."""
-    w, h = CAM.size
-    sq = BOARD.square_mm
-
-    def squares(bxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        i, j = np.floor(bxy[..., 0] / sq), np.floor(bxy[..., 1] / sq)
-        on_checks = (i >= -1) & (i < BOARD.cols) & (j >= -1) & (j < BOARD.rows)
-        on_paper = (i >= -2) & (i < BOARD.cols + 1) & (j >= -2) & (j < BOARD.rows + 1)
-        return on_checks & ((i + j) % 2 == 0), on_paper
-
-    sub = (np.arange(ss) + 0.5) / ss - 0.5
-    xs = (np.arange(w)[:, None] + sub[None, :]).ravel()
-    ys = (np.arange(h)[:, None] + sub[None, :]).ravel()
-    black, paper = squares(_board_coords(board_R, board_t, *np.meshgrid(xs, ys)))
-    value = np.where(black, 35.0, np.where(paper, 215.0, 70.0))
-    image = value.reshape(h, ss, w, ss).mean(axis=(1, 3)).round().astype(np.uint8)
-
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    bxy = _board_coords(board_R, board_t, xx, yy)
-    pts = np.column_stack([bxy.reshape(-1, 2), np.zeros(h * w)]) @ board_R.T + board_t
-    rvec = cv2.Rodrigues(R_TRUE)[0]
-    uv, _ = cv2.projectPoints(pts, rvec, T_TRUE, PROJ.K, np.array(PROJ.dist))
-    uv = np.rint(uv.reshape(h, w, 2))
-    _, paper = squares(bxy)
-    mask = paper & (uv[..., 0] >= 0) & (uv[..., 0] < PROJ.width) & (uv[..., 1] >= 0) & (uv[..., 1] < PROJ.height)
-    u = np.where(mask, uv[..., 0], np.nan).astype(np.float32)
-    v = np.where(mask, uv[..., 1], np.nan).astype(np.float32)
-    corr = Correspondence(u, v, mask, mask.astype(np.float32) * 100, PROJ.size)
-    return ProcamView(image, corr, f"synthetic {np.round(board_t).tolist()}")
-
-
-# Board poses: 450–560 mm away, tilted up to ~30°, spread across both fields of view.
-POSES = [((0.35, -0.30, 0.05), (-100, -80, 480)), ((-0.40, 0.25, -0.10), (-90, -70, 520)),
-         ((0.10, 0.45, 0.15), (-60, -80, 470)), ((-0.15, -0.50, 0.0), (-110, -60, 540)),
-         ((0.50, 0.10, -0.20), (-70, -90, 500)), ((-0.30, -0.10, 0.30), (-130, -50, 560)),
-         ((0.20, -0.20, -0.35), (-40, -60, 450)), ((0.0, 0.35, 0.0), (-90, -75, 510))]
-
-
-@pytest.fixture(scope="module")
-def synthetic_views() -> list[ProcamView]:
-    board_offset = -np.array([BOARD.cols - 1, BOARD.rows - 1, 0]) * BOARD.square_mm / 2
-    views = []
-    for rv, t in POSES:
-        R = _rot(*rv)
-        # Pose given for the board centre; the board frame starts at its first corner.
-        views.append(_synthetic_view(R, np.array(t, float) + np.array([90.0, 75.0, 0.0]) + R @ board_offset))
-    return views
-
+# -- local homographies -------------------------------------------------------------------
 
 def test_local_homography_maps_corner_with_subpixel_accuracy():
     rng = np.random.default_rng(0)
@@ -146,50 +72,33 @@ def test_local_homography_maps_corner_with_subpixel_accuracy():
     assert not ok.any()
 
 
-@pytest.fixture(scope="module")
-def synthetic_calibration(synthetic_views) -> Calibration:
-    return calibrate_procam(synthetic_views, BOARD, PROJ.size)
+def _blank_view(name: str, size=(800, 600), proj_size=(640, 400)) -> ProcamView:
+    w, h = size
+    nan = np.full((h, w), np.nan, np.float32)
+    corr = Correspondence(nan, nan.copy(), np.zeros((h, w), bool), np.zeros((h, w), np.float32), proj_size)
+    return ProcamView(np.full((h, w), 128, np.uint8), corr, name)
 
 
-def test_synthetic_views_recover_the_true_models(synthetic_calibration):
-    calib = synthetic_calibration
-    cam, proj, proj_from_cam = calib.to_head_models()
-    for est, true in ((cam, CAM), (proj, PROJ)):
-        assert est.fx == pytest.approx(true.fx, rel=1e-3)
-        assert est.fy == pytest.approx(true.fy, rel=1e-3)
-        assert abs(est.cx - true.cx) < 0.5 and abs(est.cy - true.cy) < 0.5
-        assert abs(est.dist[0] - true.dist[0]) < 0.01 and abs(est.dist[1] - true.dist[1]) < 0.05
-    assert (cam.width, cam.height, proj.width, proj.height) == (*CAM.size, *PROJ.size)
-    assert np.linalg.norm(calib.T) == pytest.approx(np.linalg.norm(T_TRUE), rel=1e-3)
-    angle = np.degrees(np.linalg.norm(cv2.Rodrigues(calib.R @ R_TRUE.T)[0]))
-    assert angle < 0.05
-    assert np.allclose(proj_from_cam[:3, :3], calib.R) and np.allclose(proj_from_cam[:3, 3], calib.T)
-    # Rendered corners and whole-pixel decodes: what is left is a few hundredths of a pixel.
-    assert calib.camera_rms < 0.1 and calib.projector_rms < 0.1 and calib.stereo_rms < 0.1
-    assert calib.stereo_view_rms.shape == (len(POSES), 2)
-    assert calib.points_per_view.min() >= 50
-
-
-def test_fixing_intrinsics_fits_pose_only(synthetic_views, synthetic_calibration):
-    fixed = calibrate_procam(synthetic_views, BOARD, PROJ.size, refine_intrinsics=False)
-    joint = synthetic_calibration
-    assert np.allclose(fixed.camera_K[:2, :2].diagonal(), [CAM.fx, CAM.fy], rtol=2e-3)
-    # The joint maximum-likelihood fit can only lower the error of the same data.
-    assert joint.stereo_rms <= fixed.stereo_rms + 1e-9
-    assert np.linalg.norm(fixed.T) == pytest.approx(np.linalg.norm(T_TRUE), rel=5e-3)
-
-
-def test_calibration_inputs_are_checked(synthetic_views):
+def test_calibration_inputs_are_checked():
+    views = [_blank_view(f"v{i}") for i in range(3)]
     with pytest.raises(CalibrationError, match="at least 3"):
-        calibrate_procam(synthetic_views[:2], BOARD, PROJ.size)
-    with pytest.raises(CalibrationError, match="projector"):
-        calibrate_procam(synthetic_views, BOARD, (1024, 768))
-    blank = ProcamView(np.full((600, 800), 128, np.uint8), synthetic_views[0].correspondence, "blank")
-    with pytest.raises(CalibrationError, match="blank: chessboard:9x7:25 not found"):
-        calibrate_procam([blank, *synthetic_views[1:]], BOARD, PROJ.size)
+        calibrate_procam(views[:2], "chessboard:9x7:25", (640, 400))
+    with pytest.raises(CalibrationError, match="v0: correspondence is for a"):
+        calibrate_procam(views, "chessboard:9x7:25", (1024, 768))
+    with pytest.raises(CalibrationError, match="v0: chessboard:9x7:25 not found"):
+        calibrate_procam(views, "chessboard:9x7:25", (640, 400))
+    odd = ProcamView(np.zeros((10, 10), np.uint8), views[0].correspondence, "odd")
+    with pytest.raises(CalibrationError, match="odd: image"):
+        calibrate_procam([odd, *views[1:]], "chessboard:9x7:25", (640, 400))
 
 
 # -- files ----------------------------------------------------------------------------------
+
+CAM = PinholeModel(800, 600, 900.0, 905.0, 405.0, 296.0, (-0.12, 0.09, 0.0008, -0.0005, 0.0))
+PROJ = PinholeModel(640, 400, 780.0, 782.0, 322.0, 260.0, (0.03, -0.04, 0.0, 0.0, 0.0))
+R_TRUE = cv2.Rodrigues(np.array([0.01, 0.2, -0.02]))[0]
+T_TRUE = np.array([-176.0, 2.0, 37.0])
+
 
 def _some_calibration() -> Calibration:
     levels = np.linspace(0, 1, 5)
