@@ -8,7 +8,7 @@ that frame, at rest:
 * a rotation about +y turns a downward bone towards -x (the figure's right).
 
 The humanoid is 300 mm tall at rest (an A-pose, arms 30 degrees from the body so that they
-touch nothing). The quadruped (a dog) is about 190 mm tall and 300 mm long. Each body's
+touch nothing). The quadruped (a dog) is about 185 mm tall and 270 mm long. Each body's
 curve skeleton has one end per limb tip: humanoid 5 (head, two hands, two feet), quadruped 6
 (head, tail, four paws).
 """
@@ -174,14 +174,15 @@ def scaled_plan(
 
 
 def _mirror(items: list[tuple[str, str | None, tuple[float, float, float]]]):
-    """Left joints (x > 0, names ``l_*``) and their right mirror images."""
-    out = []
-    for name, parent, (x, y, z) in items:
-        out.append((name, parent, (x, y, z)))
+    """Left joints (x > 0, names ``l_*``), then their right mirror images (``r_*``).
+
+    The parent of a left joint is a left joint listed before it or a centre joint, so parents
+    still come before their children."""
+    right = []
     for name, parent, (x, y, z) in items:
         rp = parent if parent is None or not parent.startswith("l_") else "r_" + parent[2:]
-        out.append(("r_" + name[2:], rp, (-x, y, z)))
-    return out
+        right.append(("r_" + name[2:], rp, (-x, y, z)))
+    return list(items) + right
 
 
 def _mirror_cones(cones: list[ConeSpec]) -> list[ConeSpec]:
@@ -227,11 +228,8 @@ _HUMANOID_JOINTS = tuple(
         ("head", "neck", (0.0, 0.0, 263.0)),
         ("head_end", "head", (0.0, -2.0, 288.0)),
     ]
-    # parents first: the left chain, then the right chain
-    + [j for j in _mirror(_HUMANOID_LEFT)]
+    + _mirror(_HUMANOID_LEFT)
 )
-# `_mirror` lists all left joints before the right ones, and every parent of a left joint is
-# a left joint or a torso joint, so parents still come before children.
 
 _HUMANOID_CONES = tuple(
     [
