@@ -184,4 +184,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    # Run the copy imported as `api.queue`: Huey names tasks by module, and API and workers
+    # must agree on "api.queue.scanrig.run_job", not "__main__.…".
+    from api.queue import main as _main
+    _main()

@@ -116,8 +116,10 @@ def start_worker(s: Settings, threads: int = 1) -> subprocess.Popen:
                SCANRIG_JOB_PLUGINS=json.dumps(s.job_plugins), PYTHONPATH=str(ROOT))
     if s.redis_url:
         env["SCANRIG_REDIS_URL"] = s.redis_url
+    s.data_dir.mkdir(parents=True, exist_ok=True)
+    log = open(s.data_dir / f"worker-{time.monotonic_ns()}.log", "wb")
     return subprocess.Popen([sys.executable, "-m", "api.queue", "--workers", str(threads)], cwd=ROOT,
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env=env, stdout=subprocess.DEVNULL, stderr=log,
                             start_new_session=True)
 
 
