@@ -515,3 +515,13 @@ def test_forward_kinematics_of_a_planar_chain():
     assert tree.descendants(1).tolist() == [False, False, True]
     with pytest.raises(FigureError, match="exactly one root"):
         JointTree(names=("a", "b"), parents=np.array([-1, -1]), rest=np.zeros((2, 3)))
+
+
+def test_the_skeleton_stage_reads_the_ground_truth_skeleton():
+    from skeleton.model import Skeleton
+
+    fig = figure("humanoid", "hand_on_hip")
+    sk = Skeleton.from_json(fig.skeleton_json(), source="hand_on_hip")
+    assert np.allclose(sk.nodes, fig.joints)
+    assert len(sk.edges) == len(fig.bones) + 1 and sk.root == fig.root
+    assert np.allclose(sk.radii, fig.joint_radii)
