@@ -57,6 +57,8 @@ POSITION_TOLERANCE_DEG = 0.05
 # Pixels whose white - black reaches this fraction of full scale carry the latency checks:
 # there a copy of the previous frame differs from the right one by far more than the noise.
 _WELL_LIT = 0.2
+# White - black (8-bit grey levels) from which the decoder takes a pixel as lit.
+_SHADOW = 20.0
 
 
 class AcquisitionError(ReconstructionError, RuntimeError):
@@ -177,24 +179,47 @@ class _Capturer:
                 "camera_resolution": list(cam.resolution),
                 "projector_resolution": list(self.rig.projector.resolution)}
 
-    def uniform(self, image: np.ndarray, name: str, previous: np.ndarray, white: np.ndarray,
-                black: np.ndarray) -> tuple[np.ndarray, float]:
-        """One frame checked only against being a copy of `previous`."""
-        frame, ts = self.shoot(image)
+    def uniform(self, image: np.ndarray, name: str, previous_ratio: float | None,
+                white: np.ndarray, black: np.ndarray) -> tuple[np.ndarray, float]:
+        """One uniform frame, dimmer than the uniform frame before it (if any).
+
+        Its level relative to white, ``(frame - black) / (white - black)``, must be the same
+        on every well-lit pixel (a late copy of a pattern frame varies across the image) and
+        below `previous_ratio` (a late copy of the previous, brighter uniform frame is not),
+        whatever the projector's response.
+
+        Returns the frame and its median relative level."""
         attempts = 0
-        while self.checks.enabled:
-            reason = self._changed(frame, previous, white, black)
-            if reason is None:
+        while True:
+            frame, _ = self.shoot(image)
+            if attempts:
+                frame, _ = self.shoot(image)
+            reason, ratio = self._uniform_level(frame, previous_ratio, white, black)
+            if reason is None or not self.checks.enabled:
                 break
             attempts += 1
             if attempts > self.checks.max_recaptures:
                 raise AcquisitionError(f"frame {name!r} does not show its pattern after "
                                        f"{self.checks.max_recaptures} recaptures: {reason}; "
                                        "check the projector-camera latency")
-            self.shoot(image)
-            frame, ts = self.shoot(image)
         self.tick(name)
-        return frame, ts
+        return frame, ratio
+
+    def _uniform_level(self, frame: np.ndarray, previous_ratio: float | None, white: np.ndarray,
+                       black: np.ndarray) -> tuple[str | None, float]:
+        signal = white - black
+        well = (signal >= _WELL_LIT * self.max_dn) & (white < self.saturation_dn)
+        if int(well.sum()) < self.checks.min_pixels:
+            return None, float("nan")
+        r = (frame.astype(np.float32)[well] - black[well]) / signal[well]
+        q25, ratio, q75 = (float(x) for x in np.percentile(r, [25, 50, 75]))
+        if q75 - q25 > 0.2:
+            return (f"not uniform: its level relative to white spans {q25:.2f}..{q75:.2f} "
+                    "(interquartile) over the well-lit pixels, a pattern frame's image"), ratio
+        if previous_ratio is not None and np.isfinite(previous_ratio) and ratio >= 0.8 * previous_ratio:
+            return (f"relative level {ratio:.3f} is not below the previous, brighter uniform "
+                    f"frame's {previous_ratio:.3f}: a copy of it"), ratio
+        return None, ratio
 
     # -- the checked stack ---------------------------------------------------------------
 
@@ -259,39 +284,34 @@ class _Capturer:
                      "recaptures": recaptures, "latency_checked": checked})
         return np.stack(frames), meta
 
-    def _levels(self, frames: list, layout: FrameLayout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        white = frames[layout.white].astype(np.float32)
-        black = frames[layout.black].astype(np.float32)
-        signal = white - black
-        well = (signal >= _WELL_LIT * self.max_dn) & (white < self.saturation_dn)
-        return white, black, well
-
     def _check(self, i: int, role: tuple | None, frames: list, layout: FrameLayout,
                require_lit: bool) -> tuple[str | None, list[int]]:
-        """(None, []) if frame i passes; ("skip", []) when the stack cannot be checked;
-        else (reason, frames to recapture)."""
+        """(None, []) if frame i passes; ("skip", []) when nothing is lit enough to check the
+        stack (only where `require_lit` is False); else (reason, frames to recapture)."""
         if role is None:
             return None, []
         c = self.checks
         if role[0] == "white-black":
             white, black = (frames[layout.white].astype(np.float32),
                             frames[layout.black].astype(np.float32))
-            lit = int(((white - black) >= 20.0 * _grey_scale(self.bit_depth)).sum())
+            lit = int(((white - black) >= _SHADOW * _grey_scale(self.bit_depth)).sum())
             if lit >= c.min_pixels:
                 return None, []
             if not require_lit:
                 return "skip", []
             return (f"white exceeds black on only {lit} pixels (fewer than {c.min_pixels}): "
                     "nothing lit, or a late frame", [layout.white, layout.black])
-        white, black, well = self._levels(frames, layout)
-        if int(well.sum()) < c.min_pixels:
-            return "skip", []
+        white = frames[layout.white].astype(np.float32)
+        black = frames[layout.black].astype(np.float32)
         if role[0] == "pair":
             p = role[1]
             fp, fq = frames[p].astype(np.float32), frames[i].astype(np.float32)
             mid = 0.5 * (white + black)
             quarter = 0.25 * (white - black)
-            clear = well & (np.abs(fp - mid) > quarter) & (np.abs(fq - mid) > quarter)
+            # Binary patterns: saturation does not matter, and every pixel the decoder would
+            # take counts (a late frame may differ from the right one only on dim surfaces).
+            lit = (white - black) >= _SHADOW * _grey_scale(self.bit_depth)
+            clear = lit & (np.abs(fp - mid) > quarter) & (np.abs(fq - mid) > quarter)
             n_clear = int(clear.sum())
             if n_clear < c.min_pixels:
                 return None, []
@@ -438,15 +458,14 @@ def _acquire_weighted(rig, patterns: PatternSet, layout: FrameLayout, base: np.n
     white = probe_frames[layout.white].astype(np.float32)
     black = probe_frames[layout.black].astype(np.float32)
     h, w = base.shape[1:]
-    previous = probe_frames[layout.row.phase[-1] if layout.row.phase else -1]
     uniform = []
-    for level in opt.probe_levels:
+    ratio = None
+    for level in sorted(opt.probe_levels, reverse=True):
         image = np.full((h, w), linear_levels(np.array([level]), response)[0], np.uint8)
-        frame, _ = cap.uniform(image, f"uniform_{level:g}", previous, white, black)
+        frame, ratio = cap.uniform(image, f"uniform_{level:g}", ratio, white, black)
         uniform.append(frame)
-        previous = frame
     signal, _ = full_light_signal(white, black, np.stack(uniform) if uniform else None,
-                                  tuple(opt.probe_levels), cap.saturation_dn)
+                                  tuple(sorted(opt.probe_levels, reverse=True)), cap.saturation_dn)
     black_level = float(np.median(black[corr.mask]))
     target = opt.target_fraction * cap.max_dn - black_level
     if target <= 0:
@@ -528,7 +547,7 @@ def _acquire_exposures(rig, patterns, layout: FrameLayout, base: np.ndarray, out
     return CaptureStack(stored, patterns, meta)
 
 
-def decode_view(stack: CaptureStack, *, min_contrast: float = 5.0, shadow_thresh: float = 20.0,
+def decode_view(stack: CaptureStack, *, min_contrast: float = 5.0, shadow_thresh: float = _SHADOW,
                 min_modulation: float = 5.0, mask_saturated: bool = True) -> Correspondence:
     """Decode a captured (or loaded) stack, with thresholds in 8-bit grey levels.
 

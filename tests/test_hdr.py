@@ -239,6 +239,9 @@ def test_weights_are_applied_in_linear_light_on_a_gamma_projector(stripes_ply):
         bright = result["lit"] & (view.albedo > 0.95)
         white = stack.frames[ps.layout().white].astype(float)
         target = stack.meta["hdr"]["target_dn"]
-        # The brightest stripe lands near the target, not at target ** 2.2.
         assert abs(np.median(white[bright]) - target) < 0.08 * target
+        # In linear light the first weight map is right: nothing saturates under it (with the
+        # weights sent as plain input levels a quarter of the surface would, and the map
+        # would need refining).
+        assert stack.meta["hdr"]["saturated_fraction"][0] < 0.002
     assert result["fraction"] >= 0.98 and result["uv_rms"] < 0.1
