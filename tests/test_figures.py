@@ -525,3 +525,18 @@ def test_the_skeleton_stage_reads_the_ground_truth_skeleton():
     assert np.allclose(sk.nodes, fig.joints)
     assert len(sk.edges) == len(fig.bones) + 1 and sk.root == fig.root
     assert np.allclose(sk.radii, fig.joint_radii)
+
+
+def test_skinning_the_rest_mesh_with_the_ground_truth_lands_on_the_posed_surface():
+    # Linear blend skinning with the true weights and the true joint transforms carries the
+    # rest mesh onto the posed body: exactly where one joint dominates, nearly at the joints.
+    rest, posed = figure("humanoid", "rest"), figure("humanoid", "walk")
+    w = rest.weights.astype(np.float64)
+    offsets = rest.vertices[:, None, :] - rest.rest_joints[None]
+    carried = posed.joints[None] + np.einsum("jab,vjb->vja", posed.global_rotations, offsets)
+    skinned = np.einsum("vj,vjk->vk", w, carried)
+    miss = np.abs(posed.field(skinned))
+    rigid = w.max(axis=1) > 0.99
+    assert rigid.mean() > 0.5
+    assert miss[rigid].max() < 0.15 * RES  # the meshing error of the rest mesh
+    assert np.percentile(miss, 95) < 0.15 * RES and miss.max() < 1.5
