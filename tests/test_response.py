@@ -93,3 +93,29 @@ def test_bad_inputs_are_named():
         estimate_response(levels, np.full((3, 4, 4), 7, np.uint8))
     with pytest.raises(ResponseError, match="strictly increasing"):
         ProjectorResponse(np.array([0.0, 0.5, 1.0]), np.array([0.0, 0.6, 0.5]), 1.0)
+
+
+def test_simulated_projector_gamma_is_recovered_and_linearised():
+    """The renderer's projector has R(p) = black + (1 - black) p**gamma; uniform levels on
+    the table, captured with sensor noise, give back its gamma, and corrected levels come
+    out linear in the camera."""
+    from rig.head import HeadGeometry
+    from sim.render import RenderSettings, cast_view, render
+    from sim.scene import Scene
+
+    head = HeadGeometry.default().scaled(0.25)
+    view = cast_view(Scene.from_arrays(np.zeros((0, 3)), np.zeros((0, 3), np.int32), table_radius_mm=400.0,
+                                       table_albedo=0.7), head, 0.0, 35.0)
+    settings = RenderSettings(gamma=GAMMA, bit_depth=12)
+    rng = np.random.default_rng(5)
+    pw, ph = head.projector.size
+    levels = np.linspace(0, 255, 18).round()
+    frames = np.stack([render(view, np.full((ph, pw), int(x), np.uint8), settings, rng) for x in levels])
+    lit = view.mask
+    resp = estimate_response(levels, frames[:, lit], saturation=settings.max_dn)
+    assert resp.gamma == pytest.approx(GAMMA, abs=0.02)
+    wanted = np.array([0.1, 0.25, 0.5, 0.75])
+    inputs = correct_pattern(np.round(255 * wanted).astype(np.uint8), resp)
+    seen = np.stack([render(view, np.full((ph, pw), int(x), np.uint8), settings, rng)[lit] for x in inputs])
+    norm = (seen.mean(axis=1) - frames[0][lit].mean()) / (frames[-1][lit].mean() - frames[0][lit].mean())
+    assert np.max(np.abs(norm - wanted)) < 0.01
