@@ -6,6 +6,7 @@ models, so the OpenAPI schema documents every kind and a wrong parameter is a 42
 """
 # No `from __future__ import annotations`: the submit body type is built at run time and
 # FastAPI must see it as an object, not a string naming a local.
+import logging
 from typing import Annotated, Union
 
 from fastapi import APIRouter, Body, Depends, Path, Query
@@ -21,6 +22,8 @@ from api.schemas import ERRORS, JobKindOut, JobList, JobOut, JobState
 from api.settings import Settings
 from api.storage import ArtefactStore
 from api.tasks import KINDS, JobParams
+
+log = logging.getLogger(__name__)
 
 _JOB_ID = Path(pattern=r"^[0-9a-f]{32}$", description="job id (32 hex digits)")
 
@@ -38,6 +41,16 @@ def _check_inputs(params: JobParams, store: ArtefactStore) -> None:
                 raise InvalidInput(f"{ident} is not a {kind} in the store", where, "unknown_input") from None
 
 
+def _enqueue(queue, job_id: str) -> None:
+    """Hand the job to the queue. The job table already holds it, so a queue that is down
+    (Redis restarting) does not lose it: the supervisor enqueues it once the queue is back."""
+    try:
+        queue.enqueue(job_id)
+    except Exception as e:
+        log.error("job %s: recorded but not enqueued (%s: %s); the supervisor will retry",
+                  job_id, type(e).__name__, e)
+
+
 def build_router() -> APIRouter:
     """The jobs router for the kinds registered now (call after plugins are loaded)."""
     router = APIRouter(prefix="/jobs", tags=["jobs"], responses=ERRORS)
@@ -51,7 +64,7 @@ def build_router() -> APIRouter:
         _check_inputs(params, store)
         job = table.submit(params.kind, params.model_dump(mode="json"), caller.name,
                            settings.job_max_attempts)
-        queue.enqueue(job.id)
+        _enqueue(queue, job.id)
         return JobOut.of(job)
 
     @router.get("/kinds", response_model=list[JobKindOut], summary="The job kinds and their parameters")
@@ -80,7 +93,7 @@ def build_router() -> APIRouter:
     def retry(job_id: str = _JOB_ID, table: JobTable = Depends(get_table), queue=Depends(get_queue),
               caller: Caller = Depends(get_caller)) -> JobOut:
         job = table.retry(job_id, caller.name)
-        queue.enqueue(job.id)
+        _enqueue(queue, job.id)
         return JobOut.of(job)
 
     @router.get("/{job_id}/events", summary="Follow a job: server-sent events until it ends",
