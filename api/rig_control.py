@@ -145,7 +145,10 @@ class RigControl:
                 outcome["failures"] = self.rig.stop()
             except Exception as e:  # stop must report, never raise
                 outcome["failures"] = [f"rig: {e}"]
-            loop.call_soon_threadsafe(done.set)
+            try:
+                loop.call_soon_threadsafe(done.set)
+            except RuntimeError:  # the request already answered (timeout) and its loop is gone
+                pass
 
         # A thread of its own: the threadpool may be full of waiting moves.
         threading.Thread(target=make_safe, name="rig-estop", daemon=True).start()
