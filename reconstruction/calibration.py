@@ -35,7 +35,7 @@ from reconstruction.errors import ReconstructionError
 from reconstruction.patterns import OpenCVGrayCodeSet, opencv_graycode_layout
 from reconstruction.response import ProjectorResponse
 from reconstruction.stack import CaptureStack, load_stack
-from rig.head import PinholeModel
+from rig.head import HeadGeometry, PinholeModel
 
 LAYOUTS = ("opencv-graycode", "scanrig")
 
@@ -172,6 +172,12 @@ class Calibration:
         proj_from_cam[:3, :3], proj_from_cam[:3, 3] = self.R, self.T
         return (model(self.camera_K, self.camera_dist, self.camera_size),
                 model(self.projector_K, self.projector_dist, self.projector_size), proj_from_cam)
+
+    def to_head_geometry(self, radius_mm: float = 500.0, centre_height_mm: float = 150.0) -> HeadGeometry:
+        """A `rig.head.HeadGeometry` with the calibrated models and mounting; the arm's
+        `radius_mm` and `centre_height_mm` are not something calibration measures."""
+        camera, projector, proj_from_cam = self.to_head_models()
+        return HeadGeometry(camera, projector, proj_from_cam, radius_mm, centre_height_mm)
 
     @property
     def baseline_mm(self) -> float:

@@ -54,6 +54,10 @@ def test_true_models_are_recovered(calibration):
     assert np.linalg.norm(calibration.T) == pytest.approx(np.linalg.norm(true_T), rel=2e-3)
     assert np.degrees(np.linalg.norm(cv2.Rodrigues(calibration.R @ HEAD.proj_from_cam[:3, :3].T)[0])) < 0.1
     assert np.allclose(proj_from_cam[:3, 3], calibration.T)
+    geometry = calibration.to_head_geometry(HEAD.radius_mm, HEAD.centre_height_mm)
+    # The calibrated head puts the projector where the true one is, to a fraction of a mm.
+    true_centre = HEAD.world_from_projector(0.0, 30.0)[:3, 3]
+    assert np.linalg.norm(geometry.world_from_projector(0.0, 30.0)[:3, 3] - true_centre) < 0.5
     # Rendered with noise and decoded to whole projector pixels: a few hundredths of a pixel.
     assert calibration.stereo_rms < 0.1
     assert calibration.points_per_view.tolist() == [63] * len(POSES)
