@@ -89,3 +89,42 @@ def test_many_clients_at_once_lose_no_job_and_run_none_twice(cluster):
     runs = _runs(data_dir)
     tags = [r["tag"] for r in runs if r["event"] == "end"]
     assert len(tags) == len(set(tags)) == sum(1 for r in results if r["kind"] == "wait")
+
+
+def test_serve_runs_the_api_and_its_workers_in_one_process(tmp_path):
+    """`api.server.serve` (what `scanrig serve` calls): SQLite queue, workers inside, and a
+    clean exit on SIGINT."""
+    import subprocess
+    import sys
+
+    import httpx
+
+    from api_fixtures import ROOT, free_port
+    port = free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT), SCANRIG_JOB_PLUGINS='["tests.api_test_kinds"]')
+    proc = subprocess.Popen([sys.executable, "-c", "from api.server import serve; "
+                             f"serve('127.0.0.1', {port}, {str(tmp_path / 'data')!r}, None, 1)"],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        url = f"http://127.0.0.1:{port}"
+
+        def up():
+            try:
+                return httpx.get(url + "/api/v1/health", timeout=1).json()
+            except httpx.HTTPError:
+                return None
+        assert wait_for(up, 30)["queue"] == "sqlite"
+        c = ScanrigClient(url)
+        assert c.wait(c.submit("wait", steps=2, step_s=0.05)["id"], 20)["state"] == "succeeded"
+        assert (tmp_path / "data" / "queue.sqlite3").exists()
+        # Ctrl-C while a job runs: the API stops, the running job is finished, then exit
+        # (uvicorn re-raises SIGINT once it has shut down, hence -SIGINT).
+        last = c.submit("wait", steps=10, step_s=0.1)["id"]
+        wait_for(lambda: c.job(last)["state"] == "running", 10)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(20) in (0, -signal.SIGINT)
+        from api.db import Database
+        from api.jobs import JobTable
+        assert JobTable(Database(tmp_path / "data" / "scanrig.sqlite3")).get(last).state == "succeeded"
+    finally:
+        stop_process(proc)
