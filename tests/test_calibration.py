@@ -162,9 +162,13 @@ needs_data = pytest.mark.skipif(not (DATA / "capture_0").is_dir(), reason="proca
 
 
 @pytest.fixture(scope="module")
-def real_calibration() -> Calibration:
-    dirs = [DATA / f"capture_{i}" for i in range(5)]
-    return calibrate_from_dirs(dirs, "opencv-graycode", (1024, 768), "chessboard:9x7:75")
+def real_views() -> list[ProcamView]:
+    return [load_view(DATA / f"capture_{i}", "opencv-graycode", (1024, 768)) for i in range(5)]
+
+
+@pytest.fixture(scope="module")
+def real_calibration(real_views) -> Calibration:
+    return calibrate_procam(real_views, "chessboard:9x7:75", (1024, 768))
 
 
 @needs_data
@@ -189,26 +193,30 @@ def test_real_captures_beat_the_reference(real_calibration):
 
 
 @needs_data
-def test_real_calibration_triangulates_the_board_to_scale(real_calibration):
-    """Corners triangulated from camera + projector lie 75 mm apart on a plane."""
+def test_real_calibration_triangulates_the_board_to_scale(real_calibration, real_views):
+    """Corners triangulated from camera + projector lie 75 mm apart on a plane, in every view."""
     c = real_calibration
-    view = load_view(DATA / "capture_2", "opencv-graycode", (1024, 768))
     board = parse_board(c.board)
-    corners = board.find_corners(view.image)
-    proj, ok = project_corners(corners, view.correspondence)
-    assert ok.all()
-    a = cv2.undistortPoints(corners.reshape(-1, 1, 2), c.camera_K, c.camera_dist).reshape(-1, 2)
-    b = cv2.undistortPoints(proj.reshape(-1, 1, 2), c.projector_K, c.projector_dist).reshape(-1, 2)
     P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
     P2 = np.hstack([c.R, c.T.reshape(3, 1)])
-    X = cv2.triangulatePoints(P1, P2, a.T, b.T)
-    X = (X[:3] / X[3]).T.reshape(board.rows, board.cols, 3)
-    steps = np.concatenate([np.linalg.norm(np.diff(X, axis=0), axis=2).ravel(),
-                            np.linalg.norm(np.diff(X, axis=1), axis=2).ravel()])
-    assert abs(np.mean(steps) - 75.0) < 0.3   # scale
-    assert np.std(steps) < 0.6                # shape
-    centred = X.reshape(-1, 3) - X.reshape(-1, 3).mean(0)
-    assert np.linalg.svd(centred, compute_uv=False)[2] / math.sqrt(len(centred)) < 0.5  # flat, mm
+    for view in real_views:
+        corners = board.find_corners(view.image)
+        proj, ok = project_corners(corners, view.correspondence)
+        a = cv2.undistortPoints(corners.reshape(-1, 1, 2), c.camera_K, c.camera_dist).reshape(-1, 2)
+        b = cv2.undistortPoints(proj.reshape(-1, 1, 2), c.projector_K, c.projector_dist).reshape(-1, 2)
+        X = cv2.triangulatePoints(P1, P2, a.T, b.T)
+        X = (X[:3] / X[3]).T.reshape(board.rows, board.cols, 3)
+        ok = ok.reshape(board.rows, board.cols)
+        # Distances between neighbours that both mapped into the projector.
+        steps = np.concatenate([np.linalg.norm(np.diff(X, axis=0), axis=2)[ok[1:] & ok[:-1]],
+                                np.linalg.norm(np.diff(X, axis=1), axis=2)[ok[:, 1:] & ok[:, :-1]]])
+        assert abs(np.mean(steps) - 75.0) < 0.2, view.name    # scale (measured within 0.07 mm)
+        assert np.std(steps) < 0.3, view.name                 # shape (measured 0.11-0.12 mm)
+        pts = X[ok]
+        # Out-of-plane RMS, measured 0.4-0.65 mm: the printed board on its stand is not quite
+        # flat; a wrong pose or distortion bends it by millimetres.
+        flat = np.linalg.svd(pts - pts.mean(0), compute_uv=False)[2] / math.sqrt(len(pts))
+        assert flat < 1.0, view.name
 
 
 @needs_data
@@ -230,3 +238,5 @@ def test_capture_dir_errors_are_named(tmp_path):
         load_view(tmp_path, "opencv-graycode", (1024, 768))
     with pytest.raises(CalibrationError, match="layout 'phase'"):
         load_view(tmp_path, "phase", (1024, 768))
+    with pytest.raises(CalibrationError, match="at least 3 capture directories, got 2"):
+        calibrate_from_dirs([tmp_path, tmp_path], "opencv-graycode", (1024, 768), "chessboard:9x7:75")
