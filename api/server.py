@@ -18,13 +18,14 @@ from api.settings import Settings
 log = logging.getLogger(__name__)
 
 
-def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None = None,
+def serve(host: str | None = None, port: int | None = None, data_dir: str | Path | None = None,
           redis_url: str | None = None, workers: int | None = None) -> None:
     """Run the scanrig service until interrupted.
 
     Parameters
     ----------
-    host, port : where the API listens; a non-loopback host turns bearer-token auth on.
+    host, port : where the API listens (default $SCANRIG_HOST / $SCANRIG_PORT, 127.0.0.1:8000);
+        a non-loopback host turns bearer-token auth on.
     data_dir : artefacts, job table and SQLite queue (default $SCANRIG_DATA_DIR).
     redis_url : use RedisHuey (default $SCANRIG_REDIS_URL; SqliteHuey when unset).
     workers : Huey worker threads in this process (default $SCANRIG_WORKERS, 2).
@@ -44,3 +45,21 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
     finally:
         if consumer is not None:
             consumer.stop(graceful=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m api.server`` (the API container's command); flags override $SCANRIG_*."""
+    import argparse
+    p = argparse.ArgumentParser(prog="python -m api.server", description="the scanrig service")
+    p.add_argument("--host")
+    p.add_argument("--port", type=int)
+    p.add_argument("--data-dir")
+    p.add_argument("--redis-url")
+    p.add_argument("--workers", type=int, help="job worker threads in this process")
+    a = p.parse_args(argv)
+    s = Settings()
+    serve(a.host or s.host, a.port if a.port is not None else s.port, a.data_dir, a.redis_url, a.workers)
+
+
+if __name__ == "__main__":
+    main()
