@@ -65,10 +65,15 @@ class ContractionParams:
     max_iter : int
     area_ratio_stop : float
         Stop when Σ A_t / Σ A_0 falls below this.
+    max_growth : float
+        An iteration that multiplies Σ A_t by more than this is discarded and ends the
+        contraction.
     min_spread : float
-        An iteration that shrinks the RMS distance of the points to their centroid below this
-        fraction of its value before the iteration is discarded and ends the contraction:
-        collapsing cross-sections barely changes it, collapsing curves lengthwise does.
+        Once Σ A_t / Σ A_0 < collapsed_ratio, an iteration that shrinks the RMS distance of
+        the points to their centroid below this fraction of its value before the iteration
+        is discarded and ends the contraction: collapsing the last thin cross-sections
+        barely changes it (≥ 0.98 on tubes, tori and the figures), shortening the curves
+        themselves (a ring shrinking, limbs retracting) does.
     collapsed_ratio, slowdown : float
         Stop once Σ A_t / Σ A_0 < collapsed_ratio and an iteration shrank it by less than a
         factor slowdown: the cross-sections have collapsed and further steps would only
@@ -81,9 +86,10 @@ class ContractionParams:
     wl_max: float = 2048.0
     max_iter: int = 12
     area_ratio_stop: float = 1.0e-2
-    min_spread: float = 0.5
-    collapsed_ratio: float = 0.1
-    slowdown: float = 0.5
+    max_growth: float = 1.0
+    min_spread: float = 0.95
+    collapsed_ratio: float = 0.5
+    slowdown: float = 0.8
 
 
 @dataclass
@@ -96,12 +102,15 @@ class ContractionResult:
     iterations : int
     area_ratios : list of float
         Σ A_t / Σ A_0 after each iteration (the last one may be of a discarded iteration).
+    spread_ratios : list of float
+        RMS distance to the centroid after each iteration over its value before it.
     stop_reason : str
     """
 
     positions: np.ndarray
     iterations: int
     area_ratios: list[float] = field(default_factory=list)
+    spread_ratios: list[float] = field(default_factory=list)
     stop_reason: str = ""
 
 
@@ -133,6 +142,7 @@ def contract(points: np.ndarray, triangles: np.ndarray,
     wl_cap = wl * params.wl_max
     wh = np.full(n, params.wh0)
     ratios: list[float] = []
+    spreads: list[float] = []
     reason = "max_iter"
     it = 0
     prev = 1.0
@@ -151,12 +161,13 @@ def contract(points: np.ndarray, triangles: np.ndarray,
         at = one_ring_areas(Pn, triangles)
         ratio = float(at.sum() / total0)
         ratios.append(ratio)
-        if ratio > prev:
+        if ratio > params.max_growth * prev:
             reason = "area_grew"
             it -= 1
             break
         spread = _rms_spread(Pn)
-        if spread < params.min_spread * prev_spread:
+        spreads.append(spread / prev_spread)
+        if ratio < params.collapsed_ratio and spread < params.min_spread * prev_spread:
             reason = "shrank_lengthwise"
             it -= 1
             break
@@ -172,7 +183,8 @@ def contract(points: np.ndarray, triangles: np.ndarray,
         prev = ratio
         wl = min(wl * params.s_l, wl_cap)
         wh = params.wh0 * np.sqrt(a0 / np.maximum(at, 1e-12 * a0))
-    return ContractionResult(positions=P, iterations=it, area_ratios=ratios, stop_reason=reason)
+    return ContractionResult(positions=P, iterations=it, area_ratios=ratios, spread_ratios=spreads,
+                             stop_reason=reason)
 
 
 def _rms_spread(P: np.ndarray) -> float:

@@ -20,7 +20,7 @@ import scipy.sparse as sp
 
 #: Bound on a single cotangent. Contracted rings degenerate into slivers whose cotangents
 #: diverge; bounding them keeps the system well conditioned (Cao et al. cap at 10^4 too).
-COT_BOUND = 1.0e4
+COT_BOUND = 10.0
 
 
 def _cot(u: np.ndarray, v: np.ndarray) -> np.ndarray:

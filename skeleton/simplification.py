@@ -74,7 +74,7 @@ class SimplificationParams:
     w_sampling: float = 0.1
     anchor_weight: float = 0.05
     prune_factor: float = 2.0
-    merge_factor: float = 1.0
+    merge_factor: float = 2.0
 
 
 # --------------------------------------------------------------------------------------
@@ -276,7 +276,8 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     between `near` and `far` × the junction radius along the skeleton (at least three nodes
     past `near` when the branch has them), and the node is put
     at the least-squares meeting point of those lines, weakly held at its old position for
-    the directions the lines leave free (parallel branches).
+    the directions the lines leave free; a move of more than the junction's radius (nearly
+    parallel branches, whose lines meet far away) is not made.
 
     Parameters
     ----------
@@ -290,8 +291,8 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     out = nodes.copy()
     for b in [v for v in range(len(nodes)) if len(adj[v]) > 2]:
         lo, hi = near * radii[b], far * radii[b]
-        A = 1e-3 * np.eye(3)
-        rhs = 1e-3 * nodes[b]
+        A = np.zeros((3, 3))
+        rhs = np.zeros(3)
         lines = 0
         for first in adj[b]:
             path, prev, cur, dist = [], b, first, 0.0
@@ -315,7 +316,10 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
             rhs += proj @ c
             lines += 1
         if lines >= 2:
-            out[b] = np.linalg.solve(A, rhs)
+            x = np.linalg.solve(A + 0.05 * lines * np.eye(3), rhs + 0.05 * lines * nodes[b])
+            # nearly parallel branches (two legs) meet far away or nowhere: keep the node
+            if np.linalg.norm(x - nodes[b]) <= radii[b]:
+                out[b] = x
     return out
 
 
