@@ -42,7 +42,7 @@ def cmd_rig(args: argparse.Namespace) -> int:
 def cmd_sim_figure(args: argparse.Namespace) -> int:
     from sim.figures import list_bodies, make_figure
     if args.list:
-        print(json.dumps(list_bodies(), indent=1))
+        print(json.dumps(list_bodies()))
         return 0
     if not args.out:
         raise ValueError("sim figure needs --out DIR (or --list)")
@@ -82,6 +82,142 @@ def cmd_sim_render(args: argparse.Namespace) -> int:
     return 0
 
 
+
+# -- reconstruction -------------------------------------------------------------------------
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size {text!r}: expected WIDTHxHEIGHT, e.g. 1024x768") from None
+    return w, h
+
+
+def cmd_decode(args: argparse.Namespace) -> int:
+    from reconstruction.acquisition import decode_view
+    from reconstruction.calibration import load_view
+    from reconstruction.decode import save_previews
+    from reconstruction.stack import load_stack
+
+    stack_dir = Path(args.stack)
+    if (stack_dir / "stack.json").exists():
+        stack = load_stack(stack_dir)
+        if args.layout and args.layout != stack.layout_name:
+            raise ValueError(f"{stack_dir}: the stack says layout {stack.layout_name!r}, "
+                             f"--layout says {args.layout!r}")
+        corr = decode_view(stack)
+    elif args.layout == "opencv-graycode":
+        if not args.projector:
+            raise ValueError("an OpenCV Gray-code folder needs --projector WIDTHxHEIGHT")
+        corr = load_view(stack_dir, "opencv-graycode", _size(args.projector)).correspondence
+    else:
+        raise ValueError(f"{stack_dir}: no stack.json; for a folder of OpenCV Gray-code PNGs "
+                         f"give --layout opencv-graycode --projector WxH")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    corr.save(out / "correspondence.npz")
+    save_previews(corr, out)
+    print(json.dumps({"out": str(out), "decoded_fraction": float(corr.mask.mean()),
+                      "decoded_pixels": int(corr.mask.sum())}))
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from reconstruction.calibration import calibrate_from_dirs
+    calib = calibrate_from_dirs(args.captures, args.layout, _size(args.projector), args.board)
+    calib.save(args.out)
+    summary = calib.summary()
+    print(json.dumps({"out": args.out, **{k: summary[k] for k in ("camera_rms", "projector_rms", "stereo_rms")}}))
+    return 0
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from reconstruction.acquisition import reconstruct_view
+    from reconstruction.calibration import Calibration
+    from reconstruction.stack import load_stack
+    stack = load_stack(args.stack)
+    calib = Calibration.load(args.calib)
+    cloud = reconstruct_view(stack, calib, max_reproj_px=args.max_reproj_px)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    cloud.save_ply(args.out)
+    print(json.dumps({"out": args.out, "points": int(len(cloud.points))}))
+    return 0
+
+
+# -- skeletons ------------------------------------------------------------------------------
+
+def _read_cloud(path: str):
+    import numpy as np
+    import open3d as o3d
+    if not Path(path).is_file():
+        raise ValueError(f"{path}: no such file")
+    pcd = o3d.io.read_point_cloud(path)
+    pts = np.asarray(pcd.points)
+    if len(pts) == 0:
+        raise ValueError(f"{path}: no points read (not a point-cloud PLY?)")
+    return pts
+
+
+def _skeleton_of(path: str, k: int | None = None):
+    """A skeleton from a skeleton JSON, or extracted from a point-cloud PLY."""
+    from skeleton.extract import extract_skeleton
+    from skeleton.model import Skeleton
+    if path.lower().endswith(".json"):
+        return Skeleton.load(path)
+    return extract_skeleton(_read_cloud(path), k)
+
+
+def cmd_skeleton(args: argparse.Namespace) -> int:
+    from skeleton.extract import run_extraction
+    from skeleton.preview import render_preview
+    pts = _read_cloud(args.cloud)
+    result = run_extraction(pts, args.k, components=args.components)
+    skel = result.skeleton
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    skel.save(args.out)
+    if args.preview:
+        render_preview(pts, skel, args.preview)
+    print(json.dumps({"out": args.out, "nodes": len(skel.nodes), "ends": len(skel.ends()),
+                      "branch_nodes": len(skel.branch_nodes()), "cycles": skel.cycle_count(),
+                      "seconds": round(result.timings["total"], 2)}))
+    return 0
+
+
+def cmd_match(args: argparse.Namespace) -> int:
+    from skeleton.matching import match_skeletons
+    from skeleton.model import Skeleton
+    a, b = Skeleton.load(args.a), Skeleton.load(args.b)
+    m = match_skeletons(a.nodes, a.edges, b.nodes, b.edges)
+    m.save(args.out)
+    print(json.dumps({"out": args.out, "error": float(m.best.error), "geometry_mm": float(m.best.geometry),
+                      "node_pairs": len(m.node_pairs()), "alternatives": len(m.solutions) - 1}))
+    return 0
+
+
+def cmd_joints(args: argparse.Namespace) -> int:
+    from skeleton.joints import detect_joints
+    from skeleton.union import union_skeleton
+    skels = [_skeleton_of(p) for p in args.inputs]
+    union = union_skeleton([(s.nodes, s.edges) for s in skels])
+    joints = detect_joints(union, threshold_deg=args.threshold)
+    joints.save(args.out)
+    if args.preview:
+        from skeleton.preview import render_joints_preview
+        render_joints_preview(joints, args.preview)
+    print(json.dumps({"out": args.out, "joints": len(joints.nodes),
+                      "by_symmetry": int(joints.by_symmetry.sum())}))
+    return 0
+
+
+def cmd_transfer(args: argparse.Namespace) -> int:
+    from skeleton.retarget import run_transfer
+    report = run_transfer(args.animation, args.target, args.out, clip=args.clip,
+                          source_skeleton=args.source_skeleton, mesh=args.mesh,
+                          weights=args.weights, unit_mm=args.unit_mm)
+    print(json.dumps(report))
+    return 0
+
+
 # -- parser ---------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
@@ -113,12 +249,68 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--out", required=True)
     v.set_defaults(run=cmd_sim_render)
+
+    d = sub.add_parser("decode", help="decode a pattern stack to projector coordinates")
+    d.add_argument("stack", help="STACK_DIR")
+    d.add_argument("--layout", choices=["scanrig", "opencv-graycode"])
+    d.add_argument("--projector", help="WIDTHxHEIGHT (OpenCV Gray-code folders)")
+    d.add_argument("--out", required=True)
+    d.set_defaults(run=cmd_decode)
+
+    c = sub.add_parser("calibrate", help="projector-camera calibration from board captures")
+    c.add_argument("captures", nargs="+", help="CAPTURE_DIR, one per board pose")
+    c.add_argument("--layout", default="opencv-graycode", choices=["scanrig", "opencv-graycode"])
+    c.add_argument("--projector", required=True, help="WIDTHxHEIGHT")
+    c.add_argument("--board", default="chessboard:9x7:75", help="chessboard:COLSxROWS:SQUARE_MM")
+    c.add_argument("--out", required=True, help="calib.yml (OpenCV FileStorage)")
+    c.set_defaults(run=cmd_calibrate)
+
+    t = sub.add_parser("reconstruct", help="triangulate a stack into a point cloud")
+    t.add_argument("stack", help="STACK_DIR")
+    t.add_argument("--calib", required=True, help="calib.yml")
+    t.add_argument("--max-reproj-px", type=float, default=1.0)
+    t.add_argument("--out", required=True, help="cloud.ply")
+    t.set_defaults(run=cmd_reconstruct)
+
+    k = sub.add_parser("skeleton", help="curve skeleton of a point cloud")
+    k.add_argument("cloud", help="CLOUD.ply")
+    k.add_argument("--out", required=True, help="SKELETON.json")
+    k.add_argument("--k", type=int, help="neighbours (default 0.02 n clamped to [8, 12])")
+    k.add_argument("--components", default="largest", choices=["largest", "all", "error"])
+    k.add_argument("--preview", help="PNG drawing the skeleton over the cloud")
+    k.set_defaults(run=cmd_skeleton)
+
+    m = sub.add_parser("match", help="match two skeletons")
+    m.add_argument("a", help="A.json")
+    m.add_argument("b", help="B.json")
+    m.add_argument("--out", required=True, help="MATCH.json")
+    m.set_defaults(run=cmd_match)
+
+    j = sub.add_parser("joints", help="union skeleton and joints from several poses")
+    j.add_argument("inputs", nargs="+", help="SKELETON.json or CLOUD.ply, one per pose")
+    j.add_argument("--out", required=True, help="JOINTS.json")
+    j.add_argument("--threshold", type=float, default=20.0, help="degrees")
+    j.add_argument("--preview", help="PNG of the union skeleton with its joints in red")
+    j.set_defaults(run=cmd_joints)
+
+    x = sub.add_parser("transfer", help="transfer an animation onto a skeleton")
+    x.add_argument("--animation", required=True, help="SRC.bvh or SRC.glb")
+    x.add_argument("--clip", help="glTF animation name or index (default the first)")
+    x.add_argument("--source-skeleton", help="SRC.json the animation is first carried onto")
+    x.add_argument("--target", required=True, help="TARGET.json")
+    x.add_argument("--mesh", help="TARGET.ply, for .glb output")
+    x.add_argument("--weights", help="SRC.glb whose skin weights are transferred to --mesh")
+    x.add_argument("--unit-mm", type=float, help="mm per animation file unit (BVH default 10, glTF 1000)")
+    x.add_argument("--out", required=True, help="OUT.bvh or OUT.glb")
+    x.set_defaults(run=cmd_transfer)
     return p
 
 
 def _known_errors() -> tuple[type[BaseException], ...]:
     from rig.errors import RigError
-    return (RigError, ValueError, OSError)
+    from reconstruction.errors import ReconstructionError
+    from skeleton.errors import SkeletonError
+    return (RigError, ReconstructionError, SkeletonError, ValueError, OSError)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -198,3 +198,38 @@ def central_key_node(graph: CollapsedGraph) -> int:
     ecc, total = dist[candidates].max(axis=1), dist[candidates].sum(axis=1)
     order = np.lexsort((total, ecc))
     return int(candidates[order[0]])
+
+
+def merge_junctions(nodes: np.ndarray, edges: np.ndarray, max_length: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge branch nodes joined by a topological branch shorter than `max_length` (mm).
+
+    Curve-skeleton extraction often splits one junction into two close ones (the chest, where
+    both arms and the neck leave the spine, becomes two valence-3 nodes a few centimetres
+    apart in one pose and one valence-4 node in another). Matching requires equal or higher
+    valence, so such a pair would never match its single counterpart. Each short
+    junction-to-junction path, shortest first, is contracted into one node at the path's
+    centroid. Nodes left without edges are dropped; the result is renumbered.
+    """
+    nodes = np.asarray(nodes, float).copy()
+    edges = np.asarray(edges, int).reshape(-1, 2)
+    while True:
+        g = collapse(nodes, edges)
+        short = [b for b in g.branches if b.ends[0] != b.ends[1] and b.length < max_length
+                 and g.valence[b.ends[0]] > 2 and g.valence[b.ends[1]] > 2]
+        if not short:
+            break
+        b = min(short, key=lambda x: x.length)
+        group = np.array(b.path)
+        rep = group[0]
+        nodes[rep] = nodes[group].mean(axis=0)
+        remap = np.arange(len(nodes))
+        remap[group] = rep
+        e = remap[edges]
+        e = e[e[:, 0] != e[:, 1]]
+        edges = np.unique(np.sort(e, axis=1), axis=0)
+        used = np.zeros(len(nodes), bool)
+        used[edges.ravel()] = True
+        used[rep] = True
+        new_index = np.cumsum(used) - 1
+        nodes, edges = nodes[used], new_index[edges]
+    return nodes, edges

@@ -317,3 +317,59 @@ def write_glb(path: str | Path, rig: JointRig, vertices: np.ndarray, faces: np.n
     )
     gltf.set_binary_blob(bytes(blob))
     gltf.save_binary(str(path))
+
+
+def read_gltf_skin(path: str | Path, *, to_world: np.ndarray = Y_UP_TO_Z_UP,
+                   scale: float = 1000.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, Animation]:
+    """The first skinned mesh of a glTF file in its bind pose, as a weight-transfer source.
+
+    Returns
+    -------
+    vertices : (V, 3) float ndarray, world frame, mm
+    faces : (F, 3) int ndarray
+    weights : (V, J) float ndarray
+        Dense skin weights over the joints of the returned animation, rows summing to 1.
+    rest : Animation
+        The skin's joints in bind pose (one frame), ordered as `read_gltf_animation` orders
+        them.
+    """
+    import pygltflib
+
+    path = Path(path)
+    try:
+        gltf = pygltflib.GLTF2().load(str(path))
+    except Exception as e:
+        raise GltfError(f"{path}: not a readable glTF file: {e}") from None
+    node = next((n for n in gltf.nodes if n.mesh is not None and n.skin is not None), None)
+    if node is None:
+        raise GltfError(f"{path}: has no skinned mesh")
+    blob = gltf.binary_blob()
+    if blob is None:
+        blob = b"".join(Path(path.parent, b.uri).read_bytes() for b in gltf.buffers)
+    prim = gltf.meshes[node.mesh].primitives[0]
+    pos = _accessor_data(gltf, blob, prim.attributes.POSITION)
+    if prim.indices is not None:
+        faces = _accessor_data(gltf, blob, prim.indices).reshape(-1, 3).astype(int)
+    else:
+        faces = np.arange(len(pos)).reshape(-1, 3)
+    if prim.attributes.JOINTS_0 is None or prim.attributes.WEIGHTS_0 is None:
+        raise GltfError(f"{path}: the skinned mesh has no JOINTS_0 / WEIGHTS_0")
+    j4 = _accessor_data(gltf, blob, prim.attributes.JOINTS_0).astype(int)
+    w4 = _accessor_data(gltf, blob, prim.attributes.WEIGHTS_0).astype(float)
+    # Same joint order as read_gltf_animation's (parents first), matched by node name.
+    anim = read_gltf_animation(path, 0, to_world=to_world, scale=scale) if gltf.animations else None
+    skin = gltf.skins[node.skin]
+    names = [gltf.nodes[n].name for n in skin.joints]
+    if anim is None or len(set(names)) != len(names):
+        raise GltfError(f"{path}: needs an animation and uniquely named joints to order them")
+    order = np.array([anim.names.index(n) for n in names])
+    weights = np.zeros((len(pos), len(names)))
+    for c in range(4):
+        np.add.at(weights, (np.arange(len(pos)), order[j4[:, c]]), w4[:, c])
+    weights /= np.maximum(weights.sum(1, keepdims=True), 1e-12)
+    C = np.asarray(to_world, float)
+    vertices = scale * pos @ C.T
+    J = len(anim.names)
+    rest = Animation(anim.names, anim.parents, anim.rest, np.tile([0.0, 0.0, 0.0, 1.0], (1, J, 1)),
+                     anim.rest[[anim.root_joint]], np.zeros(1))
+    return vertices, faces, weights, rest

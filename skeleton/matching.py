@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skeleton.branches import CollapsedGraph, central_key_node, collapse
+from skeleton.branches import CollapsedGraph, central_key_node, collapse, merge_junctions
 
 UNMATCHED = -1
 
@@ -97,11 +97,11 @@ class Match:
     def to_json(self) -> dict:
         def one(s: Solution) -> dict:
             return {
-                "error": s.error,
-                "geometry_mm": s.geometry,
+                "error": float(s.error),
+                "geometry_mm": float(s.geometry),
                 "node_pairs": [list(p) for p in self.node_pairs(s)],
-                "branch_pairs": [{"a": list(self.a.branches[i].path),
-                                  "b": list(self.b.branches[j].path)}
+                "branch_pairs": [{"a": [int(n) for n in self.a.branches[i].path],
+                                  "b": [int(n) for n in self.b.branches[j].path]}
                                  for i, j in s.branch_pairs],
                 "unmatched_a": [int(self.a.key_nodes[i])
                                 for i, j in enumerate(s.assignment) if j == UNMATCHED],
@@ -343,30 +343,52 @@ def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None
     return keep[:max_solutions], visited[0]
 
 
+def _depths(g: CollapsedGraph, root: int) -> np.ndarray:
+    """Breadth-first depth of each key node from `root` (unreachable: large)."""
+    depth = np.full(len(g.key_nodes), 1 << 30)
+    depth[root] = 0
+    queue = deque([root])
+    while queue:
+        u = queue.popleft()
+        for w in g.neighbours[u]:
+            if depth[w] > depth[u] + 1:
+                depth[w] = depth[u] + 1
+                queue.append(w)
+    return depth
+
+
 def geometry_sort(a: CollapsedGraph, b: CollapsedGraph, solutions: list[Solution],
-                  samples: int = 9) -> list[Solution]:
+                  root_a: int | None = None, samples: int = 9) -> list[Solution]:
     """Step 6 of Algorithm 1 (GeometrySort): order solutions by the mean Euclidean distance
     between matched parts, after moving both skeletons' matched parts to a common centroid.
 
     The paper compares matched nodes; key nodes alone cannot tell left from right when the
     two scans bend opposite knees (the feet end up nearer their mirror images), so every
-    matched branch is compared at `samples` points of equal normalised arc length. No
+    matched branch is compared at `samples` points of equal normalised arc length, walked
+    from the end nearer `root_a` (default A's central key node). No
     rotation is removed: both skeletons are in the rig's world frame, and removing it would
     let a 180° turn about the vertical swap left and right limbs."""
+    depth_a = _depths(a, central_key_node(a) if root_a is None else root_a)
     t = np.linspace(0.0, 1.0, samples)
+    # Poses move the far ends of limbs most; the parts next to a junction tell left from
+    # right. Samples are weighted (1 − t)², t from the end nearer the root.
+    w = (1.0 - t) ** 2 + 1e-3
     rated = []
     for s in solutions:
-        pa, pb = [], []
+        pa, pb, ww = [], [], []
         for i, j in s.branch_pairs:
-            start_image = s.assignment[a.branches[i].ends[0]]
-            pa.append(a.branch_points(i, t))
-            pb.append(b.branch_points(j, t, reverse=b.branches[j].ends[0] != start_image))
-        ia = [i for i, j in enumerate(s.assignment) if j != UNMATCHED]
-        pa.append(a.xyz[ia])
-        pb.append(b.xyz[[s.assignment[i] for i in ia]])
-        pa, pb = np.concatenate(pa), np.concatenate(pb)
-        g = 0.0 if len(pa) < 2 else float(
-            np.linalg.norm((pa - pa.mean(0)) - (pb - pb.mean(0)), axis=1).mean())
+            ea = a.branches[i].ends
+            flip = depth_a[ea[0]] > depth_a[ea[1]]
+            start = ea[1] if flip else ea[0]
+            pa.append(a.branch_points(i, t, reverse=flip))
+            pb.append(b.branch_points(j, t, reverse=b.branches[j].ends[0] != s.assignment[start]))
+            ww.append(w)
+        if not pa:
+            rated.append(Solution(s.assignment, s.branch_pairs, s.error, 0.0))
+            continue
+        pa, pb, ww = np.concatenate(pa), np.concatenate(pb), np.concatenate(ww)
+        ca, cb = (ww[:, None] * pa).sum(0) / ww.sum(), (ww[:, None] * pb).sum(0) / ww.sum()
+        g = float((ww * np.linalg.norm((pa - ca) - (pb - cb), axis=1)).sum() / ww.sum())
         rated.append(Solution(s.assignment, s.branch_pairs, s.error, g))
     # Topology decided the shortlist; geometry orders it, topology breaks exact ties.
     return sorted(rated, key=lambda s: (round(s.geometry, 6), s.error))
@@ -374,7 +396,7 @@ def geometry_sort(a: CollapsedGraph, b: CollapsedGraph, solutions: list[Solution
 
 def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarray,
                     edges_b: np.ndarray, *, length_weight: float = 0.5, tolerance: float = 1.0,
-                    exhaustive: bool = False) -> Match:
+                    exhaustive: bool = False, merge_junctions_mm: float | None = None) -> Match:
     """Algorithm 1 (MatchSkeletons): match skeleton A onto skeleton B.
 
     Parameters
@@ -385,17 +407,24 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
         Undirected edges.
     length_weight, tolerance, exhaustive
         See `match_graphs`.
+    merge_junctions_mm : float, optional
+        Merge branch nodes joined by a branch shorter than this first
+        (`skeleton.branches.merge_junctions`); node ids then refer to the merged skeletons,
+        whose nodes are ``match.a.nodes`` and ``match.b.nodes``.
 
     Returns
     -------
     Match
         Solutions best first; ``match.node_pairs()`` gives the key-node pairs.
     """
+    if merge_junctions_mm is not None:
+        nodes_a, edges_a = merge_junctions(nodes_a, edges_a, merge_junctions_mm)
+        nodes_b, edges_b = merge_junctions(nodes_b, edges_b, merge_junctions_mm)
     a, b = collapse(nodes_a, edges_a), collapse(nodes_b, edges_b)
     root_a = central_key_node(a)
     solutions, visited = match_graphs(a, b, root_a, length_weight=length_weight,
                                       tolerance=tolerance, exhaustive=exhaustive)
-    solutions = geometry_sort(a, b, solutions)
+    solutions = geometry_sort(a, b, solutions, root_a)
     root_b = solutions[0].assignment[root_a]
     if root_b == UNMATCHED:
         root_b = central_key_node(b)

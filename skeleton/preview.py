@@ -18,7 +18,8 @@ _VIEWS = (("front", 0, 2), ("side", 1, 2), ("top", 0, 1))
 
 
 def render_preview(points: np.ndarray, skeleton: Skeleton, path: str | Path,
-                   panel_px: int = 600, max_points: int = 60000) -> Path:
+                   panel_px: int = 600, max_points: int = 60000,
+                   highlight: np.ndarray | None = None) -> Path:
     """Draw `skeleton` over `points` from three directions into a PNG.
 
     Parameters
@@ -28,6 +29,7 @@ def render_preview(points: np.ndarray, skeleton: Skeleton, path: str | Path,
     path : output file; its suffix decides the encoding (``.png`` expected).
     panel_px : side of each square panel, pixels.
     max_points : at most this many cloud points are drawn (an even subsample).
+    highlight : (k, 3) float, mm, optional; drawn as large red discs (detected joints).
 
     Returns
     -------
@@ -63,9 +65,24 @@ def render_preview(points: np.ndarray, skeleton: Skeleton, path: str | Path,
             for p, d in zip(npx, degree):
                 colour = (0, 170, 0) if d == 1 else (220, 80, 0) if d > 2 else (0, 0, 120)
                 cv2.circle(img, tuple(map(int, p)), 4 if d != 2 else 2, colour, -1, cv2.LINE_AA)
+        if highlight is not None and len(highlight):
+            for p in to_px(np.asarray(highlight, np.float64)):
+                cv2.circle(img, tuple(map(int, p)), 8, (0, 0, 255), -1, cv2.LINE_AA)
         cv2.putText(img, name, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (0, 0, 0), 1, cv2.LINE_AA)
         panels.append(img)
     out = Path(path)
     if not cv2.imwrite(str(out), np.hstack(panels)):
         raise InputError(f"preview: could not write image to {out}")
     return out
+
+
+def render_joints_preview(joints, path: str | Path, panel_px: int = 600) -> Path:
+    """The union skeleton of a `skeleton.joints.Joints` in its reference pose, with the
+    joints as red discs, from three directions."""
+    union = joints.union
+    keep = union.shared()
+    index = np.cumsum(keep) - 1
+    nodes = union.positions[union.reference][keep]
+    edges = np.array([(index[a], index[b]) for a, b in union.edges if keep[a] and keep[b]], np.int64)
+    skel = Skeleton(nodes=nodes, edges=edges.reshape(-1, 2), root=int(index[union.root]))
+    return render_preview(nodes, skel, path, panel_px, highlight=joints.xyz())

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from skeleton.branches import CollapsedGraph, central_key_node, collapse
+from skeleton.branches import CollapsedGraph, central_key_node, collapse, merge_junctions
 from skeleton.matching import UNMATCHED, Match, match_skeletons
 
 
@@ -166,7 +166,8 @@ def add_skeleton(branches: list[_UnionBranch], key_images: dict[int, int], index
 
 
 def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
-                   merge_threshold: float = 0.02, **match_options) -> UnionSkeleton:
+                   merge_threshold: float = 0.02, junction_merge: float | None = 0.15,
+                   **match_options) -> UnionSkeleton:
     """Bring several skeletons of one figure to one topology (section 5.3).
 
     Parameters
@@ -175,6 +176,10 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         The same figure in different poses, in a common world frame.
     merge_threshold : float
         Two nodes closer than this fraction of their branch's length are one union node.
+    junction_merge : float or None
+        Branch nodes closer along the skeleton than this fraction of the reference's largest
+        extent are merged first (`skeleton.branches.merge_junctions`), so that a junction
+        split in one scan matches its single counterpart in another. None turns it off.
     match_options
         Passed to `match_skeletons`.
 
@@ -184,6 +189,9 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
     """
     if len(skeletons) < 1:
         raise ValueError("union_skeleton needs at least one skeleton")
+    if junction_merge is not None:
+        extent = max(float(np.ptp(np.asarray(n, float), axis=0).max()) for n, _ in skeletons)
+        skeletons = [merge_junctions(n, e, junction_merge * extent) for n, e in skeletons]
     ref = int(np.argmin([len(n) for n, _ in skeletons]))
     ref_nodes, ref_edges = (np.asarray(x) for x in skeletons[ref])
     ref_graph = collapse(ref_nodes, ref_edges)

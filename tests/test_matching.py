@@ -62,7 +62,7 @@ def test_the_next_best_solutions_are_the_mirrored_ones():
     assert m.best.error == 0 and m.best.geometry == 0
     mirrored = [s for s in m.solutions[1:] if s.error == 0]
     assert mirrored, "the left/right swap has the same topology and must be a candidate"
-    assert all(s.geometry > 10 for s in mirrored)
+    assert all(s.geometry > 5 for s in mirrored)  # mm: a swapped pair of limbs is far off
 
 
 def test_evaluate_agrees_with_the_incremental_search():

@@ -1,0 +1,93 @@
+"""The `scanrig` command line: each stage runs alone from files, errors are one line."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from api.cli import main
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def run(capsys, *argv) -> tuple[int, dict | None, str]:
+    with pytest.raises(SystemExit) as e:
+        main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    last = out.strip().splitlines()[-1] if out.strip() else ""
+    return e.value.code, (json.loads(last) if last.startswith(("{", "[")) else None), err
+
+
+@pytest.fixture(scope="module")
+def figures(tmp_path_factory):
+    from sim.figures import make_figure
+    root = tmp_path_factory.mktemp("figs")
+    for pose in ("rest", "walk"):
+        make_figure("humanoid", pose, resolution_mm=4).save(root / pose)
+    return root
+
+
+def test_sim_figure_and_render(capsys, tmp_path):
+    code, listing, _ = run(capsys, "sim", "figure", "--list")
+    assert code == 0 and "hand_on_hip" in listing["humanoid"]
+    code, out, _ = run(capsys, "sim", "figure", "--body", "quadruped", "--pose", "walk", "--out", tmp_path / "dog")
+    assert code == 0 and {p.name for p in (tmp_path / "dog").iterdir()} == {"mesh.ply", "skeleton.json", "weights.npz"}
+    code, out, _ = run(capsys, "sim", "render", "--mesh", tmp_path / "dog" / "mesh.ply", "--turntable", 30,
+                       "--elevation", 20, "--scale", 0.25, "--out", tmp_path / "view.png")
+    import cv2
+    img = cv2.imread(str(tmp_path / "view.png"), cv2.IMREAD_GRAYSCALE)
+    assert code == 0 and img.shape == (270, 480) and out["object_pixels"] > 1000 and img.max() > 100
+
+
+def test_rig_commands_on_a_simulated_rig(capsys, tmp_path):
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text("[arm]\ndriver = \"sim\"\nlimits_deg = [0, 80]\n")
+    code, pos, _ = run(capsys, "rig", "move", "--config", cfg, "--turntable", 45, "--elevation", 30)
+    assert code == 0 and pos == pytest.approx({"turntable": 45.0, "elevation": 30.0}, abs=1e-6)
+    code, status, _ = run(capsys, "rig", "status", "--config", cfg)
+    assert code == 0 and set(status) == {"projector", "camera", "turntable", "arm"}
+    code, _, err = run(capsys, "rig", "move", "--config", cfg, "--elevation", 95)
+    assert code == 1 and "soft limits" in err and err.count("\n") == 1
+
+
+def test_skeleton_match_and_joints(capsys, tmp_path, figures):
+    import open3d as o3d
+    from sim.figures import make_figure, sample_cloud
+    pts, _ = sample_cloud(make_figure("humanoid", "rest", resolution_mm=4), 4000, seed=2)
+    o3d.io.write_point_cloud(str(tmp_path / "cloud.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+    code, out, _ = run(capsys, "skeleton", tmp_path / "cloud.ply", "--out", tmp_path / "s.json",
+                       "--preview", tmp_path / "s.png")
+    assert code == 0 and out["ends"] == 5 and (tmp_path / "s.png").stat().st_size > 1000
+    code, out, _ = run(capsys, "match", figures / "rest" / "skeleton.json", figures / "walk" / "skeleton.json",
+                       "--out", tmp_path / "m.json")
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert code == 0 and m["format"] == "scanrig.match/v1" and len(m["node_pairs"]) == 7
+    code, out, _ = run(capsys, "joints", figures / "rest" / "skeleton.json", figures / "walk" / "skeleton.json",
+                       "--out", tmp_path / "j.json", "--preview", tmp_path / "j.png")
+    j = json.loads((tmp_path / "j.json").read_text())
+    assert code == 0 and j["format"] == "scanrig.joints/v1" and len(j["joints"]) >= 4
+    assert (tmp_path / "j.png").stat().st_size > 1000
+
+
+def test_transfer_to_bvh_and_glb(capsys, tmp_path, figures):
+    target = figures / "rest" / "skeleton.json"
+    code, out, _ = run(capsys, "transfer", "--animation", DATA / "bvh" / "131_03.bvh", "--target", target,
+                       "--out", tmp_path / "o.bvh")
+    assert code == 0 and out["frames"] > 100 and out["driven_bones"] >= 20
+    code, out, _ = run(capsys, "transfer", "--animation", DATA / "bvh" / "131_03.bvh", "--target", target,
+                       "--mesh", figures / "rest" / "mesh.ply", "--out", tmp_path / "o.glb")
+    assert code == 0 and (tmp_path / "o.glb").read_bytes()[:4] == b"glTF"
+    code, _, err = run(capsys, "transfer", "--animation", DATA / "bvh" / "131_03.bvh", "--target", target,
+                       "--out", tmp_path / "o.glb")
+    assert code == 1 and "--mesh" in err
+
+
+def test_decode_a_real_opencv_gray_code_capture(capsys, tmp_path):
+    code, out, _ = run(capsys, "decode", DATA / "procam-chessboard" / "capture_0", "--layout", "opencv-graycode",
+                       "--projector", "1024x768", "--out", tmp_path / "dec")
+    assert code == 0 and 0.2 < out["decoded_fraction"] <= 1.0
+    corr = np.load(tmp_path / "dec" / "correspondence.npz")
+    assert corr["u"].shape == (1024, 1280)
+    assert np.nanmax(corr["u"]) < 1024 and np.nanmax(corr["v"]) < 768
+    code, _, err = run(capsys, "decode", DATA / "procam-chessboard" / "capture_0", "--out", tmp_path / "x")
+    assert code == 1 and "opencv-graycode" in err
