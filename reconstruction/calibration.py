@@ -29,7 +29,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from reconstruction.board import Chessboard
+from reconstruction.board import Board, parse_board
 from reconstruction.decode import Correspondence, decode_capture
 from reconstruction.errors import ReconstructionError
 from reconstruction.patterns import OpenCVGrayCodeSet, opencv_graycode_layout
@@ -395,13 +395,13 @@ def project_corners(corners: np.ndarray, corr: Correspondence, half_window: int 
     return proj, ok
 
 
-def calibrate_procam(views: Sequence[ProcamView], board: Chessboard | str,
+def calibrate_procam(views: Sequence[ProcamView], board: Board | str,
                      projector_size: tuple[int, int], *, half_window: int = 15,
                      min_fraction: float = 0.25, ransac_px: float | None = 1.5,
                      refine_intrinsics: bool = True, calib_flags: int = cv2.CALIB_FIX_K3) -> Calibration:
     """Calibrate camera, projector and their relative pose (Moreno & Taubin 2012).
 
-    1. Chessboard corners in each view's white image (`Chessboard.find_corners`).
+    1. Board corners in each view's white image (`Chessboard.detect`, `CharucoBoard.detect`).
     2. Each corner mapped into the projector by a local homography (`project_corners`).
     3. `cv2.calibrateCamera` for the camera (all corners) and for the projector (the corners
        that mapped), separately.
@@ -414,8 +414,8 @@ def calibrate_procam(views: Sequence[ProcamView], board: Chessboard | str,
     ----------
     views : sequence of ProcamView
         At least 3 board poses.
-    board : Chessboard or str
-        The board, or its description (``"chessboard:9x7:75"``).
+    board : Chessboard, CharucoBoard or str
+        The board, or its description (``"chessboard:9x7:75"``, see `parse_board`).
     projector_size : (int, int)
         Projector (width, height).
     half_window, min_fraction, ransac_px
@@ -432,7 +432,7 @@ def calibrate_procam(views: Sequence[ProcamView], board: Chessboard | str,
     Calibration
     """
     if isinstance(board, str):
-        board = Chessboard.parse(board)
+        board = parse_board(board)
     if len(views) < 3:
         raise CalibrationError(f"need at least 3 board poses, got {len(views)}")
     pw, ph = int(projector_size[0]), int(projector_size[1])
@@ -453,16 +453,18 @@ def calibrate_procam(views: Sequence[ProcamView], board: Chessboard | str,
             cam_size = size
         elif size != cam_size:
             raise CalibrationError(f"{name}: camera image is {size}, earlier views {cam_size}")
-        corners = board.find_corners(img)
-        if corners is None:
+        found = board.detect(img)
+        if found is None:
             raise CalibrationError(f"{name}: {board} not found in the white image")
+        corners, ids = found
+        view_obj = obj[ids]
         proj, ok = project_corners(corners, view.correspondence, half_window, min_fraction, ransac_px)
         if ok.sum() < 6:
             raise CalibrationError(f"{name}: only {int(ok.sum())} of {len(corners)} corners lie on "
                                    "decoded pixels; is the board lit by the projector?")
-        cam_obj.append(obj)
+        cam_obj.append(view_obj)
         cam_pts.append(corners)
-        st_obj.append(obj[ok])
+        st_obj.append(view_obj[ok])
         st_cam.append(corners[ok])
         st_proj.append(proj[ok])
         names.append(name)
@@ -548,7 +550,7 @@ def load_view(directory: str | Path, layout: str, projector_size: tuple[int, int
 
 def calibrate_from_dirs(dirs: Sequence[str | Path], layout: str = "opencv-graycode",
                         projector_size: tuple[int, int] = (1024, 768),
-                        board: Chessboard | str = "chessboard:9x7:75", **kwargs) -> Calibration:
+                        board: Board | str = "chessboard:9x7:75", **kwargs) -> Calibration:
     """`calibrate_procam` on capture directories (one board pose each, see `load_view`).
 
     Extra keyword arguments go to `calibrate_procam`.

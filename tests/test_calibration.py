@@ -34,7 +34,7 @@ def test_board_string_parses_and_prints_back():
     assert np.allclose(pts[1], [75, 0, 0]) and np.allclose(pts[9], [0, 75, 0]) and np.all(pts[:, 2] == 0)
 
 
-@pytest.mark.parametrize("text", ["chessboard:9x7", "charuco:9x7:75", "chessboard:9x7:-3",
+@pytest.mark.parametrize("text", ["chessboard:9x7", "checkers:9x7:75", "chessboard:9x7:-3",
                                   "chessboard:1x7:75", "chessboard:9by7:75", ""])
 def test_bad_board_string_is_named(text):
     with pytest.raises(BoardError, match="chessboard"):
@@ -240,3 +240,83 @@ def test_capture_dir_errors_are_named(tmp_path):
         load_view(tmp_path, "phase", (1024, 768))
     with pytest.raises(CalibrationError, match="at least 3 capture directories, got 2"):
         calibrate_from_dirs([tmp_path, tmp_path], "opencv-graycode", (1024, 768), "chessboard:9x7:75")
+
+
+# -- ChArUco --------------------------------------------------------------------------------
+
+CHARUCO = "charuco:10x8:30:22:DICT_5X5_100"
+K_CAM = np.array([[900.0, 0, 400.0], [0, 900.0, 300.0], [0, 0, 1]])
+K_PROJ = np.array([[800.0, 0, 320.0], [0, 800.0, 330.0], [0, 0, 1]])
+R_PC = cv2.Rodrigues(np.array([0.0, 0.15, 0.0]))[0]
+T_PC = np.array([-150.0, 0.0, 20.0])
+
+
+def _charuco_view(board, rvec, tvec, hide_right: float = 0.0) -> tuple[ProcamView, np.ndarray]:
+    """A distortion-free camera's view of the printed board in a given pose (board mm → camera
+    px is the homography K [r1 r2 t]) and its whole-pixel projector coordinates. Returns the
+    view and the true camera pixel of every corner."""
+    R = cv2.Rodrigues(np.asarray(rvec, float))[0]
+    t = np.asarray(tvec, float)
+    H_cam = K_CAM @ np.column_stack([R[:, 0], R[:, 1], t])
+    H_proj = K_PROJ @ np.column_stack([(R_PC @ R)[:, 0], (R_PC @ R)[:, 1], R_PC @ t + T_PC])
+    px_per_mm = 8.0
+    printed = board.image((int(board.squares_x * board.square_mm * px_per_mm),
+                           int(board.squares_y * board.square_mm * px_per_mm)))
+    # Printed pixel centre i sits at (i + 0.5) / px_per_mm on the board.
+    mm_from_printed = np.array([[1 / px_per_mm, 0, 0.5 / px_per_mm], [0, 1 / px_per_mm, 0.5 / px_per_mm], [0, 0, 1]])
+    image = cv2.warpPerspective(cv2.GaussianBlur(printed, (0, 0), 2.0), H_cam @ mm_from_printed, (800, 600),
+                                flags=cv2.INTER_LINEAR, borderValue=90)
+    if hide_right:
+        image[:, int(800 * (1 - hide_right)):] = 90
+    yy, xx = np.mgrid[0:600, 0:800].astype(np.float64)
+    q = (H_proj @ np.linalg.inv(H_cam)) @ np.stack([xx.ravel(), yy.ravel(), np.ones(xx.size)])
+    uv = np.rint((q[:2] / q[2]).T.reshape(600, 800, 2))
+    mask = (image > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < 640) & (uv[..., 1] >= 0) & (uv[..., 1] < 480)
+    u = np.where(mask, uv[..., 0], np.nan).astype(np.float32)
+    v = np.where(mask, uv[..., 1], np.nan).astype(np.float32)
+    corr = Correspondence(u, v, mask, mask.astype(np.float32), (640, 480))
+    obj = board.object_points().astype(np.float64)
+    truth = H_cam @ np.column_stack([obj[:, :2], np.ones(len(obj))]).T
+    return ProcamView(image, corr, f"charuco {tvec}"), (truth[:2] / truth[2]).T
+
+
+CHARUCO_POSES = [((0.3, -0.25, 0.05), (-150, -110, 560)), ((-0.35, 0.2, -0.1), (-140, -120, 600)),
+                 ((0.1, 0.4, 0.1), (-120, -110, 540)), ((-0.2, -0.4, 0.0), (-160, -100, 620)),
+                 ((0.4, 0.1, -0.2), (-130, -130, 580))]
+
+
+def test_charuco_corners_are_found_with_their_ids_even_when_part_is_hidden():
+    board = parse_board(CHARUCO)
+    assert str(board) == CHARUCO and board.n_corners == 63
+    for hide in (0.0, 0.35):
+        view, truth = _charuco_view(board, *CHARUCO_POSES[0], hide_right=hide)
+        corners, ids = board.detect(view.image)
+        err = np.linalg.norm(corners - truth[ids], axis=1)
+        # ChArUco corners come from cornerSubPix: 0.1 px RMS here; a wrong id would be 30+ px.
+        assert np.sqrt(np.mean(err ** 2)) < 0.15 and err.max() < 0.4
+        if hide:
+            assert 15 <= len(ids) < 63 and np.all(truth[ids, 0] < 800 * (1 - hide))
+        else:
+            assert len(ids) == 63
+
+
+def test_charuco_views_calibrate():
+    board = parse_board(CHARUCO)
+    views = [_charuco_view(board, rv, t, hide_right=0.3 if k == 1 else 0.0)[0]
+             for k, (rv, t) in enumerate(CHARUCO_POSES)]
+    zero = cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
+    calib = calibrate_procam(views, CHARUCO, (640, 480), calib_flags=zero)
+    assert calib.points_per_view[1] < 63 <= calib.points_per_view.max()
+    assert np.allclose(np.diag(calib.camera_K)[:2], 900.0, rtol=3e-3)
+    assert np.allclose(np.diag(calib.projector_K)[:2], 800.0, rtol=3e-3)
+    assert np.linalg.norm(calib.T) == pytest.approx(np.linalg.norm(T_PC), rel=3e-3)
+    assert calib.board == CHARUCO
+
+
+def test_bad_charuco_string_is_named():
+    with pytest.raises(BoardError, match="charuco"):
+        parse_board("charuco:10x8:30")
+    with pytest.raises(BoardError, match="smaller than the square"):
+        parse_board("charuco:10x8:30:35")
+    with pytest.raises(BoardError, match="not an OpenCV ArUco dictionary"):
+        parse_board("charuco:10x8:30:22:DICT_NOPE")
