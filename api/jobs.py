@@ -271,7 +271,8 @@ class JobTable:
             if r["host"] == host and r["pid"] is not None and not pid_alive(r["pid"]):
                 why = f"worker {r['worker']} (pid {r['pid']}) died"
             elif now - (r["heartbeat"] or 0) > stale_after_s:
-                why = f"worker {r['worker']} on {r['host']} sent no heartbeat for {now - r['heartbeat']:.0f} s"
+                why = (f"worker {r['worker']} on {r['host']} sent no heartbeat for "
+                       f"{now - (r['heartbeat'] or 0):.0f} s")
             else:
                 continue
             why += f" during attempt {r['attempts']} of {r['max_attempts']}"

@@ -65,7 +65,7 @@ class JobQueue:
         self.huey = make_huey(settings)
         self._task = self.huey.task(name=TASK_NAME)(self.execute)
         self.host = socket.gethostname()
-        self._sweeps = 0
+        self._next_lost_check = 0.0
 
     # -- producer side ------------------------------------------------------------------------
     def enqueue(self, job_id: str) -> None:
@@ -89,16 +89,16 @@ class JobQueue:
         return lost
 
     def supervise(self) -> list[str]:
-        """One sweep: re-queue the jobs of dead workers, and (every tenth sweep, as it reads
-        the whole queue) the jobs the queue lost."""
+        """One sweep: re-queue the jobs of dead workers, and (every `lost_after_s` / 2, as it
+        reads the whole queue) the jobs the queue lost."""
         again = self.table.sweep(self.settings.stale_after_s, self.host)
         for j in again:
             log.warning("job %s: its worker died; queued again", j)
             self.enqueue(j)
-        self._sweeps += 1
         lost = []
-        if self._sweeps % 10 == 1:
-            lost = self.requeue_lost(min_age_s=max(5.0, 5 * self.settings.supervise_s))
+        if time.monotonic() >= self._next_lost_check:
+            self._next_lost_check = time.monotonic() + self.settings.lost_after_s / 2
+            lost = self.requeue_lost(min_age_s=self.settings.lost_after_s)
             for j in lost:
                 log.warning("job %s: queued but missing from the queue; enqueued again", j)
         return again + lost

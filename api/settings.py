@@ -28,7 +28,7 @@ def is_loopback(host: str) -> bool:
 class Settings(BaseSettings):
     """Configuration of the scanrig service (API process and workers alike)."""
 
-    model_config = SettingsConfigDict(env_prefix="SCANRIG_", extra="forbid")
+    model_config = SettingsConfigDict(env_prefix="SCANRIG_", extra="forbid", env_ignore_empty=True)
 
     data_dir: Path = Field(Path("scanrig-data"), description="artefacts, job table, SQLite queue")
     redis_url: str | None = Field(None, description="redis://host:port/db; SqliteHuey when unset")
@@ -50,7 +50,9 @@ class Settings(BaseSettings):
     job_max_attempts: int = Field(3, ge=1, le=20, description="runs of one job before it fails")
     heartbeat_s: float = Field(1.0, gt=0, description="how often a running job proves its worker lives")
     stale_after_s: float = Field(15.0, gt=0, description="a heartbeat older than this means a dead worker")
-    supervise_s: float = Field(1.0, gt=0, description="period of the dead-worker / lost-job sweep")
+    supervise_s: float = Field(1.0, gt=0, description="period of the dead-worker sweep")
+    lost_after_s: float = Field(
+        30.0, gt=0, description="a job queued this long but in no queue is enqueued again")
     shutdown_timeout_s: float = Field(10.0, ge=0)
     sqlite_journal: Literal["wal", "delete"] = Field(
         "wal", description="'delete' only for a data dir on a network file system")

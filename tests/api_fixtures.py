@@ -34,7 +34,7 @@ def free_port() -> int:
 
 def settings(data_dir: Path, **kw) -> Settings:
     base = dict(data_dir=data_dir, supervise_s=0.2, heartbeat_s=0.2, stale_after_s=5.0,
-                job_plugins=[PLUGIN])
+                lost_after_s=1.0, job_plugins=[PLUGIN])
     base.update(kw)
     return Settings(**base)
 
@@ -82,12 +82,13 @@ def redis_binary() -> str | None:
 
 
 @contextlib.contextmanager
-def redis_server(tmp: Path) -> Iterator[str]:
+def redis_server(tmp: Path, port: int | None = None) -> Iterator[str]:
+    """A redis-server on a loopback port (without persistence: a restart loses the queue)."""
     binary = redis_binary()
     if binary is None:
         import pytest
         pytest.skip("redis-server is not installed and apt-get install redis-server is not possible here")
-    port = free_port()
+    port = port or free_port()
     proc = subprocess.Popen([binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "",
                              "--appendonly", "no", "--dir", str(tmp)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -250,3 +250,15 @@ def test_a_restart_keeps_every_queued_job(tmp_path):
     with TestClient(create_app(s, q2)) as c, running_workers(q2, 2):
         assert all(_done(c, j)["state"] == "succeeded" for j in ids)
         assert all(c.get(f"/api/v1/jobs/{j}").json()["attempts"] == 1 for j in ids)
+
+
+def test_openapi_documents_every_job_kind_under_v1(tmp_path):
+    with TestClient(create_app(settings(tmp_path / "data"))) as c:
+        doc = c.get("/api/v1/openapi.json").json()
+    assert doc["openapi"].startswith("3.")
+    assert all(p.startswith("/api/v1/") for p in doc["paths"])
+    body = doc["paths"]["/api/v1/jobs"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    mapping = body["discriminator"]["mapping"]
+    assert {"skeleton", "match", "joints", "wait"} <= set(mapping)
+    assert "HTTPBearer" in doc["components"]["securitySchemes"]
+    assert doc["paths"]["/api/v1/rig/move"]["post"]["responses"]["409"]["content"]["application/json"]

@@ -6,13 +6,18 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 
+import httpx
 import pytest
 
 from api.client import ScanrigClient
-from api_fixtures import (live_server, redis_server, settings, skeleton_doc, start_worker, stop_process,
-                          wait_for)
+from api.db import Database
+from api.jobs import JobTable
+from api_fixtures import (ROOT, free_port, live_server, redis_server, settings, skeleton_doc, start_worker,
+                          stop_process, wait_for)
 
 
 @pytest.fixture
@@ -91,40 +96,80 @@ def test_many_clients_at_once_lose_no_job_and_run_none_twice(cluster):
     assert len(tags) == len(set(tags)) == sum(1 for r in results if r["kind"] == "wait")
 
 
+def _serve(data_dir, port):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), SCANRIG_JOB_PLUGINS='["tests.api_test_kinds"]',
+               SCANRIG_SUPERVISE_S="0.2", SCANRIG_HEARTBEAT_S="0.2")
+    proc = subprocess.Popen([sys.executable, "-c", "from api.server import serve; "
+                             f"serve('127.0.0.1', {port}, {str(data_dir)!r}, None, 1)"],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+
+    def up():
+        try:
+            return httpx.get(url + "/api/v1/health", timeout=1).json()
+        except httpx.HTTPError:
+            return None
+    assert wait_for(up, 30)["queue"] == "sqlite"
+    return proc, ScanrigClient(url)
+
+
 def test_serve_runs_the_api_and_its_workers_in_one_process(tmp_path):
     """`api.server.serve` (what `scanrig serve` calls): SQLite queue, workers inside, and a
-    clean exit on SIGINT."""
-    import subprocess
-    import sys
-
-    import httpx
-
-    from api_fixtures import ROOT, free_port
-    port = free_port()
-    env = dict(os.environ, PYTHONPATH=str(ROOT), SCANRIG_JOB_PLUGINS='["tests.api_test_kinds"]')
-    proc = subprocess.Popen([sys.executable, "-c", "from api.server import serve; "
-                             f"serve('127.0.0.1', {port}, {str(tmp_path / 'data')!r}, None, 1)"],
-                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    clean exit on SIGINT that lets the running job finish."""
+    proc, c = _serve(tmp_path / "data", free_port())
     try:
-        url = f"http://127.0.0.1:{port}"
-
-        def up():
-            try:
-                return httpx.get(url + "/api/v1/health", timeout=1).json()
-            except httpx.HTTPError:
-                return None
-        assert wait_for(up, 30)["queue"] == "sqlite"
-        c = ScanrigClient(url)
         assert c.wait(c.submit("wait", steps=2, step_s=0.05)["id"], 20)["state"] == "succeeded"
         assert (tmp_path / "data" / "queue.sqlite3").exists()
-        # Ctrl-C while a job runs: the API stops, the running job is finished, then exit
-        # (uvicorn re-raises SIGINT once it has shut down, hence -SIGINT).
+        # uvicorn re-raises SIGINT once it has shut down, hence -SIGINT as well as 0.
         last = c.submit("wait", steps=10, step_s=0.1)["id"]
         wait_for(lambda: c.job(last)["state"] == "running", 10)
         proc.send_signal(signal.SIGINT)
         assert proc.wait(20) in (0, -signal.SIGINT)
-        from api.db import Database
-        from api.jobs import JobTable
         assert JobTable(Database(tmp_path / "data" / "scanrig.sqlite3")).get(last).state == "succeeded"
     finally:
         stop_process(proc)
+
+
+def test_serve_killed_mid_job_resumes_every_job_after_a_restart(tmp_path):
+    port = free_port()
+    proc, c = _serve(tmp_path / "data", port)
+    try:
+        long = c.submit("wait", steps=40, step_s=0.05, tag="long")["id"]
+        behind = c.submit("wait", steps=1, step_s=0.0, tag="behind")["id"]
+        wait_for(lambda: c.job(long)["state"] == "running", 10)
+        proc.kill()
+        proc.wait()
+    finally:
+        stop_process(proc)
+    proc, c = _serve(tmp_path / "data", port)
+    try:
+        a, b = c.wait(long, 30), c.wait(behind, 30)
+        assert a["state"] == "succeeded" and a["attempts"] == 2
+        assert "died during attempt 1 of 3" in a["history"][2]["reason"]
+        assert b["state"] == "succeeded" and b["attempts"] == 1
+    finally:
+        stop_process(proc)
+
+
+def test_redis_losing_its_queue_loses_no_job(tmp_path):
+    """Redis restarted without persistence (queue emptied), and down while a job is submitted:
+    every job is still run, once."""
+    port = free_port()
+    first = redis_server(tmp_path, port)
+    redis_url = first.__enter__()
+    s = settings(tmp_path / "data", redis_url=redis_url, workers=0)
+    with live_server(s) as url:
+        c = ScanrigClient(url)
+        queued = [c.submit("wait", steps=1, step_s=0.0, tag=f"q{i}")["id"] for i in range(3)]
+        first.__exit__(None, None, None)
+        during = c.submit("wait", steps=1, step_s=0.0, tag="down")  # Redis is down now
+        assert during["state"] == "queued"
+        with redis_server(tmp_path, port):
+            worker = start_worker(s)
+            try:
+                done = [c.wait(j, 30) for j in queued + [during["id"]]]
+            finally:
+                stop_process(worker)
+    assert all(j["state"] == "succeeded" and j["attempts"] == 1 for j in done)
+    ends = [r["tag"] for r in _runs(s.data_dir) if r["event"] == "end"]
+    assert sorted(ends) == ["down", "q0", "q1", "q2"]
