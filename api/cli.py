@@ -218,6 +218,19 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- demo -------------------------------------------------------------------------------
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from api.demo import DemoPlan, run_demo
+    plan = DemoPlan()
+    if args.quick:
+        plan = DemoPlan(poses=("tpose", "walk"), turntable_deg=(0.0, 90.0, 180.0, 270.0),
+                        elevations_deg=(30.0,), resolution_scale=0.25, skeleton_points=8000)
+    report = run_demo(args.out, plan, say=lambda msg: print(msg, flush=True))
+    print(json.dumps({"out": args.out, "joints_found": report["joints"]["true_found_within_3pct"]}))
+    return 0
+
+
 # -- parser ---------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
@@ -303,6 +316,11 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--unit-mm", type=float, help="mm per animation file unit (BVH default 10, glTF 1000)")
     x.add_argument("--out", required=True, help="OUT.bvh or OUT.glb")
     x.set_defaults(run=cmd_transfer)
+
+    e = sub.add_parser("demo", help="scan -> skeleton -> joints -> animation on the simulated rig")
+    e.add_argument("--out", default="demo-out")
+    e.add_argument("--quick", action="store_true", help="fewer poses and views at low resolution")
+    e.set_defaults(run=cmd_demo)
     return p
 
 
