@@ -4,14 +4,16 @@ open3d reads PLY leniently (a truncated file gives fewer points, a bad header an
 and a warning), so what reaches the store is checked here first: the header is sane, the
 first element is ``vertex`` with float ``x, y, z``, the declared counts fit in the bytes that
 follow (a 10^8-vertex header on a small body is refused before anything is read), the body
-has exactly the declared size, and every float value is finite. Only fixed-size elements are
-accepted: a point cloud holds vertices, not faces.
+has exactly the declared size (ascii: the declared number of lines), and every vertex value
+is finite (and integral where its type is). Only fixed-size elements are accepted: a point cloud
+holds vertices, not faces; the values of other elements are not read.
 
 Format: Paul Bourke, "PLY - Polygon File Format" (ascii 1.0, binary_little_endian 1.0,
 binary_big_endian 1.0).
 """
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -180,25 +182,29 @@ def check_ply(path: str | Path, max_points: int) -> PlyInfo:
 
 def _read_ascii(path: Path, header_bytes: int, body: int, elements: list[Element]) -> np.ndarray:
     vertex = elements[0]
-    # The shortest vertex line is one digit per property plus separators.
-    shortest = 2 * len(vertex.properties)
-    if vertex.count * shortest > body:
+    # The shortest vertex line is one digit per property, separated, with a line end (but
+    # the last line may lack it).
+    if vertex.count * 2 * len(vertex.properties) - 1 > body:
         raise PlyError(f"body: header declares {vertex.count} vertices but {body} bytes cannot hold "
                        "that many lines (truncated file or false count)")
     with open(path, "rb") as f:
         f.seek(header_bytes)
-        lines = f.read().split(b"\n")
-    lines = [ln for ln in (ln.strip() for ln in lines) if ln]
+        data = f.read().rstrip()
+    # Line ends located with numpy, not a list of lines: memory stays a small multiple of the
+    # (size-limited) body.
+    ends = np.flatnonzero(np.frombuffer(data, np.uint8) == 10)
     total = sum(el.count for el in elements)
-    if len(lines) != total:
-        raise PlyError(f"body: header declares {total} data lines but the body has {len(lines)}")
-    dtype = np.dtype([(n, t) for n, t in vertex.properties])
+    if len(ends) + 1 != total:
+        raise PlyError(f"body: header declares {total} data lines but the body has {len(ends) + 1}")
+    block = data[:ends[vertex.count - 1]] if vertex.count < total else data
     try:
-        values = np.loadtxt(lines[:vertex.count], dtype=np.float64, ndmin=2)
+        values = np.loadtxt(io.BytesIO(block), dtype=np.float64, ndmin=2, comments=None)
     except ValueError as e:
         raise PlyError(f"body: vertex lines: {e}") from None
-    if values.shape[1] != len(vertex.properties):
-        raise PlyError(f"body: vertex lines hold {values.shape[1]} values, expected {len(vertex.properties)}")
+    if values.shape != (vertex.count, len(vertex.properties)):
+        raise PlyError(f"body: vertex lines hold {values.shape[0]} x {values.shape[1]} values, expected "
+                       f"{vertex.count} x {len(vertex.properties)} (blank or broken lines)")
+    dtype = np.dtype([(n, t) for n, t in vertex.properties])
     rows = np.empty(vertex.count, dtype)
     for k, (name, t) in enumerate(vertex.properties):
         col = values[:, k]

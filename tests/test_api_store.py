@@ -75,6 +75,12 @@ def _binary_ply(n_declared: int, rows: np.ndarray, extra: bytes = b"") -> bytes:
      b"end_header\n10 20 30\n40 50\n", "vertex lines"),
     (b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
      b"end_header\n1 2 3\n4 nan 6\n", "not a finite"),
+    (b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+     b"end_header\n1 2 3\n\n4 5 6\n", "2 data lines but the body has 3"),
+    (b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty uchar z\n"
+     b"end_header\n1 2 3\n4 5 6\n", "'z' must be float"),
+    (b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+     b"property uchar red\nend_header\n1 2 3 4\n4 5 6 300\n", "'red' is not a u1 integer"),
     (b"ply\nformat binary_little_endian 1.0\nelement vertex 1\n" + b"comment " + b"a" * 70000, "end_header"),
 ])
 def test_ply_reader_names_the_problem(tmp_path, data, words):
