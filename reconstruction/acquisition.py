@@ -7,15 +7,20 @@ before the projector switched (projector-camera latency) gives a copy of the pre
 pattern's image; the checks catch it from relations that hold whatever the scene is:
 
 - white and black: white must exceed black on lit surface;
-- each Gray bit and its inverse (also the complementary bit): on well-lit pixels where both
-  frames are clearly above or below the white/black midpoint, one must be above and the other
-  below (a late inverse repeats the pattern, a late pattern repeats the previous frame);
+- each Gray bit and its inverse (also the complementary bit): on the pixels the decoder takes
+  as lit, where both frames are clearly above or below the white/black midpoint, one must be
+  above and the other below (a late inverse repeats the pattern, a late pattern repeats the
+  previous frame);
 - each phase-shifted frame must differ from the frame captured before it on most well-lit
   pixels (consecutive phase steps differ nearly everywhere; a late frame is a copy).
 
-A frame that fails is recaptured: the pattern is shown and captured twice and the second
-frame kept, so a camera that is always one frame late still ends with the right images. After
-`max_recaptures` failed attempts `AcquisitionError` names the frame.
+The frames of the weight-map measurement are checked by their level relative to white: a
+uniform frame must be uniform and dimmer than the one before; a weighted white must be at
+full white where the weight is 1 (a late copy of the dim uniform frame before it would hide
+saturation; a late copy of the previous weighted white is not caught and only makes the map
+one refinement step darker). A frame that fails is recaptured: the pattern is shown and captured twice and
+the second frame kept, so a camera that is always one frame late still ends with the right
+images. After `max_recaptures` failed attempts `AcquisitionError` names the frame.
 
 The stack is written (`reconstruction.stack.save_stack`) as soon as it is complete, with its
 metadata (exposure, gain, bit depth, saturation level, encoder positions, per-frame
@@ -32,6 +37,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable
 
@@ -41,7 +47,8 @@ from reconstruction.decode import (Correspondence, decode, decode_capture,
                                    decode_opencv_graycode)
 from reconstruction.errors import DecodeError, ReconstructionError
 from reconstruction.hdr import (WeightMap, apply_weights, full_light_signal, fuse_exposures,
-                                linear_levels, reduce_saturated, splat_max, weights_from_signal)
+                                linear_levels, reduce_saturated, splat_max, weight_at_camera,
+                                weights_from_signal)
 from reconstruction.patterns import FrameLayout, OpenCVGrayCodeSet, PatternSet, generate
 from reconstruction.response import ProjectorResponse, correct_pattern
 from reconstruction.stack import CaptureStack, save_stack
@@ -179,23 +186,25 @@ class _Capturer:
                 "camera_resolution": list(cam.resolution),
                 "projector_resolution": list(self.rig.projector.resolution)}
 
-    def uniform(self, image: np.ndarray, name: str, previous_ratio: float | None,
-                white: np.ndarray, black: np.ndarray) -> tuple[np.ndarray, float]:
-        """One uniform frame, dimmer than the uniform frame before it (if any).
-
-        Its level relative to white, ``(frame - black) / (white - black)``, must be the same
-        on every well-lit pixel (a late copy of a pattern frame varies across the image) and
-        below `previous_ratio` (a late copy of the previous, brighter uniform frame is not),
-        whatever the projector's response.
-
-        Returns the frame and its median relative level."""
+    def level_checked(self, image: np.ndarray, name: str, white: np.ndarray, black: np.ndarray,
+                      check: Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[str | None, float]]
+                      ) -> tuple[np.ndarray, float]:
+        """One frame checked by `check(relative_level, well_lit_mask, frame)`, where the
+        relative level is ``(frame - black) / (white - black)``; returns the frame and what
+        `check` measured."""
+        signal = white - black
+        well = (signal >= _WELL_LIT * self.max_dn) & (white < self.saturation_dn)
         attempts = 0
         while True:
             frame, _ = self.shoot(image)
             if attempts:
                 frame, _ = self.shoot(image)
-            reason, ratio = self._uniform_level(frame, previous_ratio, white, black)
-            if reason is None or not self.checks.enabled:
+            if not self.checks.enabled or int(well.sum()) < self.checks.min_pixels:
+                reason, value = None, float("nan")
+            else:
+                rel = (frame.astype(np.float32) - black) / np.maximum(signal, 1.0)
+                reason, value = check(rel, well, frame)
+            if reason is None:
                 break
             attempts += 1
             if attempts > self.checks.max_recaptures:
@@ -203,23 +212,7 @@ class _Capturer:
                                        f"{self.checks.max_recaptures} recaptures: {reason}; "
                                        "check the projector-camera latency")
         self.tick(name)
-        return frame, ratio
-
-    def _uniform_level(self, frame: np.ndarray, previous_ratio: float | None, white: np.ndarray,
-                       black: np.ndarray) -> tuple[str | None, float]:
-        signal = white - black
-        well = (signal >= _WELL_LIT * self.max_dn) & (white < self.saturation_dn)
-        if int(well.sum()) < self.checks.min_pixels:
-            return None, float("nan")
-        r = (frame.astype(np.float32)[well] - black[well]) / signal[well]
-        q25, ratio, q75 = (float(x) for x in np.percentile(r, [25, 50, 75]))
-        if q75 - q25 > 0.2:
-            return (f"not uniform: its level relative to white spans {q25:.2f}..{q75:.2f} "
-                    "(interquartile) over the well-lit pixels, a pattern frame's image"), ratio
-        if previous_ratio is not None and np.isfinite(previous_ratio) and ratio >= 0.8 * previous_ratio:
-            return (f"relative level {ratio:.3f} is not below the previous, brighter uniform "
-                    f"frame's {previous_ratio:.3f}: a copy of it"), ratio
-        return None, ratio
+        return frame, value
 
     # -- the checked stack ---------------------------------------------------------------
 
@@ -338,6 +331,33 @@ class _Capturer:
             return None
         return (f"differs from the previous frame on only {changed:.0%} of {n} well-lit pixels "
                 f"(need {c.changed_fraction:.0%}): a copy of the previous pattern's image")
+
+
+def _uniform_level(rel: np.ndarray, well: np.ndarray, frame: np.ndarray, *, previous: float
+                   ) -> tuple[str | None, float]:
+    """A uniform frame is uniform relative to white, and dimmer than the uniform frame before
+    (`previous`, NaN for none), whatever the projector's response."""
+    q25, ratio, q75 = (float(x) for x in np.percentile(rel[well], [25, 50, 75]))
+    if q75 - q25 > 0.2:
+        return (f"not uniform: its level relative to white spans {q25:.2f}..{q75:.2f} "
+                "(interquartile) over the well-lit pixels, a pattern frame's image"), ratio
+    if np.isfinite(previous) and ratio >= 0.8 * previous:
+        return (f"relative level {ratio:.3f} is not below the previous, brighter uniform "
+                f"frame's {previous:.3f}: a copy of it"), ratio
+    return None, ratio
+
+
+def _full_where_unweighted(rel: np.ndarray, well: np.ndarray, frame: np.ndarray, *,
+                           full: np.ndarray, min_pixels: int) -> tuple[str | None, float]:
+    """A weighted white is at white's level where the weight is (nearly) 1."""
+    sel = well & full
+    if int(sel.sum()) < min_pixels:
+        return None, float("nan")
+    level = float(np.median(rel[sel]))
+    if level < 0.8:
+        return (f"only {level:.0%} of white where the weight is 1: a copy of the dimmer frame "
+                "before it"), level
+    return None, level
 
 
 def _projected(frames: np.ndarray, response: ProjectorResponse | None) -> np.ndarray:
@@ -459,10 +479,11 @@ def _acquire_weighted(rig, patterns: PatternSet, layout: FrameLayout, base: np.n
     black = probe_frames[layout.black].astype(np.float32)
     h, w = base.shape[1:]
     uniform = []
-    ratio = None
+    previous = float("nan")
     for level in sorted(opt.probe_levels, reverse=True):
         image = np.full((h, w), linear_levels(np.array([level]), response)[0], np.uint8)
-        frame, ratio = cap.uniform(image, f"uniform_{level:g}", ratio, white, black)
+        frame, previous = cap.level_checked(image, f"uniform_{level:g}", white, black,
+                                            partial(_uniform_level, previous=previous))
         uniform.append(frame)
     signal, _ = full_light_signal(white, black, np.stack(uniform) if uniform else None,
                                   tuple(sorted(opt.probe_levels, reverse=True)), cap.saturation_dn)
@@ -477,8 +498,11 @@ def _acquire_weighted(rig, patterns: PatternSet, layout: FrameLayout, base: np.n
     fractions: list[float] = []
     white_pattern = base[layout.white]
     for k in range(opt.max_iterations):
-        frame, _ = cap.shoot(apply_weights(white_pattern, weights, response))
-        cap.tick(f"weighted_white_{k}")
+        full = weight_at_camera(corr, weights) >= 0.95
+        frame, _ = cap.level_checked(apply_weights(white_pattern, weights, response),
+                                     f"weighted_white_{k}", white, black,
+                                     partial(_full_where_unweighted, full=full,
+                                             min_pixels=checks.min_pixels))
         weights, frac = reduce_saturated(weights, corr, frame, black, cap.saturation_dn, target,
                                          w_min=opt.w_min, spread_px=opt.spread_px)
         fractions.append(frac)

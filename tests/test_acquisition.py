@@ -6,6 +6,7 @@ or never delivers one chosen pattern (the projector dropped it) — faults a rea
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -16,6 +17,7 @@ from reconstruction.acquisition import (AcquisitionError, acquire_view, decode_v
                                         reconstruct_view)
 from reconstruction.calibration import Calibration
 from reconstruction.decode import Correspondence
+from reconstruction.hdr import WeightMap
 from reconstruction.patterns import OpenCVGrayCodeSet, PatternSet, generate
 from reconstruction.stack import load_stack
 from rig.config import HeadConfig, RigDescription, SimSceneConfig
@@ -215,3 +217,31 @@ def test_opencv_graycode_stacks_are_captured_and_checked_too(box_ply):
     err = np.hypot(corr.u - view.proj_uv[..., 0], corr.v - view.proj_uv[..., 1])[m]
     # 1-px stripes at 1.5 camera pixels per projector pixel: many pixels straddle a stripe edge.
     assert m.sum() > 0.5 * lit.sum() and np.percentile(err, 99) < 1.0
+
+
+def test_weight_maps_survive_a_camera_always_one_frame_late(box_ply, tmp_path):
+    # At 25 ms the faces turned to the projector saturate; the weight map brings them back.
+    # An uncorrected projector gamma of 2.2 makes the first map too bright (the uniform
+    # levels are darker than assumed), so the refinement must see the weighted white right.
+    def run(rig, out):
+        rig.camera.exposure_ms = 25.0
+        world = rig.camera.world
+        world.settings = dataclasses.replace(world.settings, gamma=2.2)
+        return acquire_view(rig, patterns_for(rig), out, hdr="weights")
+
+    with box_rig(box_ply) as rig:
+        clean = run(rig, tmp_path / "clean")
+    with box_rig(box_ply, late="all") as rig:
+        late = run(rig, tmp_path / "late")
+    first = clean.meta["hdr"]["saturated_fraction"][0]
+    assert first > 0.1 and clean.meta["hdr"]["iterations"] >= 2
+    # A late copy of the dim uniform frame would show no saturation and stop the refinement
+    # at once; it is caught, and the late camera's first weighted white shows what the clean
+    # one did.
+    assert late.meta["hdr"]["saturated_fraction"][0] == pytest.approx(first)
+    assert late.meta["hdr"]["saturated_fraction"][-1] < 0.002
+    # A late copy of the previous weighted white is not caught: it costs one more cut, so
+    # the map may come out darker, never brighter.
+    w_clean = WeightMap.load(tmp_path / "clean" / "hdr_weights.npz").weights
+    w_late = WeightMap.load(tmp_path / "late" / "hdr_weights.npz").weights
+    assert np.all(w_late <= w_clean + 1e-6) and w_late.min() < 0.9
