@@ -9,7 +9,8 @@ can take a lease on the rig: while it lasts, only the holder may move it.
 `stop` takes neither the operation lock nor the lease: it latches the emergency stop (no
 operation starts until `reset`), then calls `Rig.stop` in a fresh thread and waits at most
 `stop_timeout_s` for it, so the answer comes at once even when a device hangs; the running move
-sees its axis stopped and fails.
+sees its axis stopped and fails. Until that operation has ended the stop is repeated every
+50 ms, so a move sent in the instant between its latch check and the stop is stopped too.
 """
 from __future__ import annotations
 
@@ -24,6 +25,8 @@ from api.errors import ApiError, Conflict
 from rig.rig import Rig
 
 log = logging.getLogger(__name__)
+
+_RESTOP_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -135,7 +138,7 @@ class RigControl:
         """Emergency stop: latch, make safe, answer within `stop_timeout_s` whatever happens."""
         with self._state:
             interrupted = asdict(self.operation) if self.operation else None
-            self.latched = {"by": by, "at": time.time()}
+            self.latched = latch = {"by": by, "at": time.time()}
         loop = asyncio.get_running_loop()
         done = asyncio.Event()
         outcome: dict = {}
@@ -149,6 +152,12 @@ class RigControl:
                 loop.call_soon_threadsafe(done.set)
             except RuntimeError:  # the request already answered (timeout) and its loop is gone
                 pass
+            # An operation that passed its latch check just before the stop may send its move
+            # just after it: stop again until the operation has ended.
+            while self._op_lock.locked() and self.latched is latch:
+                time.sleep(_RESTOP_S)
+                if self._op_lock.locked() and self.latched is latch:
+                    self.rig.stop()
 
         # A thread of its own: the threadpool may be full of waiting moves.
         threading.Thread(target=make_safe, name="rig-estop", daemon=True).start()
