@@ -87,10 +87,22 @@ def real_data() -> None:
          "1024x768 projector pixels; peer intrinsics fixed (projector halved), R, T refit")
     emit("stereo_rms_fixed_intrinsics", round(fixed.stereo_rms, 4), "px", "peer model refit on our corners",
          round(peer_rms, 4))
+    # What the local homographies buy: the decoded projector pixel under each corner, taken as is.
+    nearest = []
+    for v, corners in zip(views, cam_pts):
+        xi, yi = np.rint(corners[:, 0]).astype(int), np.rint(corners[:, 1]).astype(int)
+        nearest.append(np.stack([v.correspondence.u[yi, xi], v.correspondence.v[yi, xi]], 1))
+    keep = [np.all(np.isfinite(n), axis=1) for n in nearest]
+    naive_rms = cv2.calibrateCamera([o[k] for o, k in zip(obj, keep)],
+                                    [n[k].astype(np.float32) for n, k in zip(nearest, keep)],
+                                    (1024, 768), None, None, flags=cv2.CALIB_FIX_K3)[0]
+    emit("projector_rms", round(joint.projector_rms, 4), "px", "nearest decoded pixel per corner",
+         round(naive_rms, 4), f"naive: {sum(int(k.sum()) for k in keep)} corners on a decoded pixel, "
+         f"ours {int(joint.points_per_view.sum())}")
     emit("camera_rms", round(joint.camera_rms, 4), "px")
-    emit("projector_rms", round(joint.projector_rms, 4), "px")
     for name, i, j in (("fx", 0, 0), ("fy", 1, 1), ("cx", 0, 2), ("cy", 1, 2)):
-        emit(f"camera_{name}", round(float(joint.camera_K[i, j]), 2), "px", PEER, round(float(ref.camera_K[i, j]), 2),
+        emit(f"camera_{name}", round(float(joint.camera_K[i, j]), 2), "px", PEER,
+             round(float(ref.camera_K[i, j]), 2),
              f"our 1-sigma {joint.camera_std[['fx', 'fy', 'cx', 'cy'].index(name)]:.1f} px")
     emit("projector_fx", round(float(joint.projector_K[0, 0]), 2), "px", PEER + " / 2",
          round(float(ref.projector_K[0, 0]) / 2, 2))
@@ -115,7 +127,8 @@ def simulator() -> None:
     emit("sim_render_8_views_1920x1080", round(t1 - t0, 2), "s")
     cam, proj, _ = calib.to_head_models()
     for dev, est, true in (("camera", cam, head.camera), ("projector", proj, head.projector)):
-        emit(f"sim_{dev}_focal_error", round(100 * max(abs(est.fx / true.fx - 1), abs(est.fy / true.fy - 1)), 4), "%",
+        focal = max(abs(est.fx / true.fx - 1), abs(est.fy / true.fy - 1))
+        emit(f"sim_{dev}_focal_error", round(100 * focal, 4), "%",
              note="against the rendered truth")
         emit(f"sim_{dev}_principal_point_error", round(math.hypot(est.cx - true.cx, est.cy - true.cy), 3), "px",
              note="against the rendered truth")

@@ -234,7 +234,8 @@ def test_capture_dir_errors_are_named(tmp_path):
         load_view(tmp_path / "missing", "opencv-graycode", (1024, 768))
     for i in range(3):
         cv2.imwrite(str(tmp_path / f"graycode_{i:02d}.png"), np.zeros((8, 8), np.uint8))
-    with pytest.raises(CalibrationError, match="3 PNG files, the OpenCV Gray-code layout for a 1024x768 projector has 42"):
+    with pytest.raises(CalibrationError,
+                       match="3 PNG files, the OpenCV Gray-code layout for a 1024x768 projector has 42"):
         load_view(tmp_path, "opencv-graycode", (1024, 768))
     with pytest.raises(CalibrationError, match="layout 'phase'"):
         load_view(tmp_path, "phase", (1024, 768))
@@ -263,7 +264,8 @@ def _charuco_view(board, rvec, tvec, hide_right: float = 0.0) -> tuple[ProcamVie
     printed = board.image((int(board.squares_x * board.square_mm * px_per_mm),
                            int(board.squares_y * board.square_mm * px_per_mm)))
     # Printed pixel centre i sits at (i + 0.5) / px_per_mm on the board.
-    mm_from_printed = np.array([[1 / px_per_mm, 0, 0.5 / px_per_mm], [0, 1 / px_per_mm, 0.5 / px_per_mm], [0, 0, 1]])
+    s = 1.0 / px_per_mm
+    mm_from_printed = np.array([[s, 0, 0.5 * s], [0, s, 0.5 * s], [0, 0, 1]])
     image = cv2.warpPerspective(cv2.GaussianBlur(printed, (0, 0), 2.0), H_cam @ mm_from_printed, (800, 600),
                                 flags=cv2.INTER_LINEAR, borderValue=90)
     if hide_right:
