@@ -510,6 +510,7 @@ def _acquire_weighted(rig, patterns: PatternSet, layout: FrameLayout, base: np.n
             break
     wmap = WeightMap(weights, target + black_level, opt.w_min, len(fractions),
                      len(opt.probe_levels) + len(fractions), fractions)
+    cap.planned = cap.done + n          # the refinement may have ended early
     frames, meta = cap.stack(apply_weights(base, weights, response), layout, "HDR weighted stack")
     meta.update({"response_corrected": response is not None, "hdr": {
         "mode": "weights", "weights_file": "hdr_weights.npz", "probe_dir": "hdr_probe",
