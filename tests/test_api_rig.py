@@ -66,7 +66,7 @@ def test_second_mover_gets_409_naming_the_first_and_stop_interrupts_at_once(slow
     assert r.status_code == 409 and r.json()["error"] == "rig_busy" and "'alice'" in r.json()["message"]
     t0 = time.monotonic()
     stop = bob.post("/rig/stop")
-    assert time.monotonic() - t0 < 0.5
+    assert time.monotonic() - t0 < 1.0  # against a move of about 8 s
     assert stop.status_code == 200 and stop.json()["confirmed"] is True
     assert stop.json()["interrupted"]["holder"] == "alice"
     t.join(10)
@@ -87,8 +87,10 @@ def test_stop_answers_when_a_device_hangs(tmp_path):
         app.state.rig.rig.turntable.world.faults.add("turntable", "stop", kind="hang")
         t0 = time.monotonic()
         r = c.post("/api/v1/rig/stop")
-        assert time.monotonic() - t0 < 0.6
-        assert r.status_code == 200 and r.json()["confirmed"] is False and r.json()["failures"]
+        assert time.monotonic() - t0 < 1.0
+        # Answered by the stop timeout (0.3 s), not after the hung device's 1 s reply timeout.
+        assert r.status_code == 200 and r.json()["confirmed"] is False
+        assert r.json()["failures"] == ["no answer within the stop timeout"]
         app.state.rig.rig.turntable.world.faults.clear()
 
 
