@@ -1,12 +1,13 @@
-"""Projector-camera calibration with a chessboard and structured light.
+"""Projector-camera calibration with a planar board and structured light.
 
-The projector is calibrated as an inverse camera. Each view shows a planar chessboard under
-white light and under a structured-light stack; the decoded stack tells, for every camera
-pixel, which projector pixel lights it. Around each chessboard corner a local homography is
-fitted from camera pixels to their decoded projector coordinates and maps the corner into the
-projector with sub-pixel accuracy (the board is planar, so camera → projector is a homography
-up to lens distortion, which is negligible over a small window). With the corners known in
-both devices, OpenCV calibrates each device's intrinsics and then the pair's extrinsics.
+The projector is calibrated as an inverse camera. Each view shows a planar board (chessboard
+or ChArUco, `reconstruction.board`) under white light and under a structured-light stack;
+the decoded stack tells, for every camera pixel, which projector pixel lights it. Around
+each board corner a local homography is fitted from camera pixels to their decoded projector
+coordinates and maps the corner into the projector with sub-pixel accuracy (the board is
+planar, so camera → projector is a homography up to lens distortion, which is negligible over
+a small window). With the corners known in both devices, OpenCV calibrates each device's
+intrinsics and then the pair's extrinsics.
 
 Frames and units: camera and projector frames are OpenCV's (x right, y down, z forward);
 ``X_p = R X_c + T`` in millimetres; pixel i's centre at coordinate i.
