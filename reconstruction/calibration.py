@@ -546,7 +546,9 @@ def load_view(directory: str | Path, layout: str, projector_size: tuple[int, int
             raise CalibrationError(f"{directory}: {len(files)} PNG files, the OpenCV Gray-code layout "
                                    f"for a {pw}x{ph} projector has {expected}")
         stack = CaptureStack(_read_frames(files), pat)
-    return ProcamView(stack.frames[pat.layout().white], decode_capture(stack), directory.name)
+    # A copy, so the view does not keep the whole stack alive.
+    white = stack.frames[pat.layout().white].copy()
+    return ProcamView(white, decode_capture(stack), directory.name)
 
 
 def calibrate_from_dirs(dirs: Sequence[str | Path], layout: str = "opencv-graycode",
