@@ -52,7 +52,7 @@ from reconstruction.hdr import (WeightMap, apply_weights, full_light_signal, fus
 from reconstruction.patterns import FrameLayout, OpenCVGrayCodeSet, PatternSet, generate
 from reconstruction.response import ProjectorResponse, correct_pattern
 from reconstruction.stack import CaptureStack, save_stack
-from reconstruction.triangulate import TriangulatedCloud, triangulate
+from reconstruction.triangulate import TriangulatedCloud, to_world, triangulate
 from rig.head import HeadGeometry, PinholeModel
 
 #: ``progress(frames_done, frames_planned, frame_name)`` after every captured frame.
@@ -635,24 +635,32 @@ def head_models(models: Any) -> Models:
                            f"got {type(models).__name__}")
 
 
-def reconstruct_view(stack: CaptureStack, models: Any, *, max_reproj_px: float = 1.0,
-                     normals_knn: int | None = 24) -> TriangulatedCloud:
-    """Decode a stack and triangulate it: the camera-frame cloud of one viewpoint.
+def reconstruct_view(stack: CaptureStack, models: Any, *, world_from_camera: np.ndarray | None = None,
+                     max_reproj_px: float = 1.0, normals_knn: int | None = 24) -> TriangulatedCloud:
+    """Decode a stack and triangulate it: the cloud of one viewpoint.
+
+    What ``scanrig reconstruct STACK_DIR --calib calib.yml --out cloud.ply`` does::
+
+        reconstruct_view(load_stack(STACK_DIR), Calibration.load("calib.yml")).save_ply("cloud.ply")
 
     Parameters
     ----------
     stack : CaptureStack
         As `acquire_view` returns or `reconstruction.stack.load_stack` reads.
     models : Calibration, HeadGeometry or (camera, projector, proj_from_cam)
+    world_from_camera : (4, 4) float, optional
+        Camera-to-world transform (mm), e.g. a marker-field pose or, for a known head,
+        ``HeadGeometry.world_from_camera(**stack.meta["positions_deg"])``; the cloud is then
+        returned in the world frame.
     max_reproj_px, normals_knn
         As `reconstruction.triangulate.triangulate`.
 
     Returns
     -------
     TriangulatedCloud
-        Camera frame, mm; colours are the white-minus-black signal normalised to its 99.9th
-        percentile over decoded pixels (relative reflectance; under a weight map, of the
-        weighted light).
+        Camera frame (or world frame), mm; colours are the white-minus-black signal
+        normalised to its 99.9th percentile over decoded pixels (relative reflectance; under
+        a weight map, of the weighted light).
     """
     camera, projector, proj_from_cam = head_models(models)
     corr = decode_view(stack)
@@ -660,5 +668,6 @@ def reconstruct_view(stack: CaptureStack, models: Any, *, max_reproj_px: float =
     signal = stack.frames[layout.white].astype(np.float32) - stack.frames[layout.black].astype(np.float32)
     top = float(np.percentile(signal[corr.mask], 99.9)) if corr.mask.any() else 1.0
     colour = np.clip(signal / max(top, 1e-6), 0.0, 1.0)
-    return triangulate(corr, camera, projector, proj_from_cam, white=colour,
-                       max_reproj_px=max_reproj_px, normals_knn=normals_knn)
+    cloud = triangulate(corr, camera, projector, proj_from_cam, white=colour,
+                        max_reproj_px=max_reproj_px, normals_knn=normals_knn)
+    return cloud if world_from_camera is None else to_world(cloud, world_from_camera)

@@ -124,6 +124,12 @@ def test_a_stored_stack_decodes_and_reconstructs_without_the_rig(box_ply, tmp_pa
                         np.zeros(5), head.projector.size, T[:3, :3], T[:3, 3])
     again = reconstruct_view(loaded, calib, normals_knn=None)
     assert np.allclose(again.points, cloud.points)
+    # In the world frame from the encoder positions stored with the stack.
+    pose = head.world_from_camera(meta["positions_deg"]["turntable"], meta["positions_deg"]["elevation"])
+    world_cloud = reconstruct_view(loaded, head, world_from_camera=pose, normals_knn=None)
+    assert world_cloud.frame == "world"
+    assert np.allclose(world_cloud.points[on], view.points_world[cloud.pixels[on, 1], cloud.pixels[on, 0]],
+                       atol=1.0)
     with pytest.raises(AcquisitionError, match="Calibration, a HeadGeometry"):
         reconstruct_view(loaded, "calib.yml")
 
