@@ -18,6 +18,7 @@ from reconstruction.acquisition import (AcquisitionError, acquire_view, decode_v
 from reconstruction.calibration import Calibration
 from reconstruction.decode import Correspondence
 from reconstruction.hdr import WeightMap
+from reconstruction.response import ProjectorResponse
 from reconstruction.patterns import OpenCVGrayCodeSet, PatternSet, generate
 from reconstruction.stack import load_stack
 from rig.config import HeadConfig, RigDescription, SimSceneConfig
@@ -251,3 +252,24 @@ def test_weight_maps_survive_a_camera_always_one_frame_late(box_ply, tmp_path):
     w_clean = WeightMap.load(tmp_path / "clean" / "hdr_weights.npz").weights
     w_late = WeightMap.load(tmp_path / "late" / "hdr_weights.npz").weights
     assert np.all(w_late <= w_clean + 1e-6) and w_late.min() < 0.9
+
+
+def test_a_measured_projector_response_linearises_the_patterns(box_ply):
+    gamma = ProjectorResponse(np.linspace(0, 1, 5), np.linspace(0, 1, 5) ** 2.2, 2.2, model="gamma")
+    errors = {}
+    with box_rig(box_ply) as rig:
+        world = rig.camera.world
+        world.settings = dataclasses.replace(world.settings, gamma=2.2)
+        view = world.view()
+        lit = view.mask & (view.surface == OBJECT) & (view.irradiance > 0.25)
+        for label, response in (("raw", None), ("corrected", gamma)):
+            stack = acquire_view(rig, patterns_for(rig), response=response)
+            corr = decode_view(stack)
+            m = corr.mask & lit
+            assert m.sum() > 0.98 * lit.sum()
+            err = np.hypot(corr.u - view.proj_uv[..., 0], corr.v - view.proj_uv[..., 1])[m]
+            errors[label] = float(np.sqrt(np.mean(err ** 2)))
+            assert stack.meta["response_corrected"] is (response is not None)
+    # Sinusoids through x ** 2.2 gain harmonics that shift the phase; sent through the
+    # inverse response they are sinusoids again.
+    assert errors["corrected"] < 0.75 * errors["raw"]
