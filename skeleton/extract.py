@@ -39,7 +39,7 @@ from skeleton.contraction import ContractionParams, ContractionResult, contract
 from skeleton.errors import ComponentsError, InputError
 from skeleton.model import Skeleton
 from skeleton.neighbourhood import default_k, local_delaunay_one_rings
-from skeleton.simplification import (SimplificationParams, cluster_contracted, collapse_to_skeleton,
+from skeleton.simplification import (SimplificationParams, break_spurious_cycles, cluster_contracted, collapse_to_skeleton,
                                      merge_close_branch_nodes, node_means, point_to_skeleton_distances,
                                      prune_short_branches, refine_embedding, refine_junctions)
 
@@ -270,6 +270,13 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
                    kedges, count)
     labels, kedges = prune_short_branches(anchors, kedges, radii, labels, sparams.prune_factor)
     labels, kedges, count = _compact(labels, kedges)
+    anchors = node_means(C, labels, count)
+    nodes = refine_embedding(P, normals, labels, anchors, sparams.anchor_weight)
+    radii = _radii(P, labels, nodes, kedges, count)
+    labels, opened = break_spurious_cycles(nodes, kedges, radii, labels, sparams.cycle_factor)
+    if len(opened) != len(kedges):
+        labels, kedges = prune_short_branches(anchors, opened, radii, labels, sparams.prune_factor)
+        labels, kedges, count = _compact(labels, kedges)
     anchors = node_means(C, labels, count)
     nodes = refine_embedding(P, normals, labels, anchors, sparams.anchor_weight)
     radii = _radii(P, labels, nodes, kedges, count)

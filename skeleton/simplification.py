@@ -66,6 +66,8 @@ class SimplificationParams:
         A leaf branch shorter than this × the junction's radius is removed (step 4).
     merge_factor : float
         Branch nodes closer than this × their larger radius along the skeleton are merged.
+    cycle_factor : float
+        A cycle whose radius is below this × the mean radius of its nodes is opened.
     """
 
     cell_factor: float = 0.4
@@ -75,6 +77,7 @@ class SimplificationParams:
     anchor_weight: float = 0.05
     prune_factor: float = 2.0
     merge_factor: float = 2.0
+    cycle_factor: float = 2.5
 
 
 # --------------------------------------------------------------------------------------
@@ -432,6 +435,101 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     kept_edges = np.array(sorted({(min(a, b), max(a, b)) for a in range(n_nodes) for b in adj[a]}),
                           np.int64).reshape(-1, 2)
     return owner[labels], kept_edges
+
+
+def _fundamental_cycles(count: int, adj: list[set[int]]) -> list[list[int]]:
+    """Node lists of the fundamental cycles of a BFS spanning forest."""
+    parent = np.full(count, -1)
+    depth = np.full(count, -1)
+    cycles = []
+    seen_edges = set()
+    for root in range(count):
+        if depth[root] >= 0 or not adj[root]:
+            continue
+        depth[root] = 0
+        queue = [root]
+        for u in queue:
+            for v in adj[u]:
+                if depth[v] < 0:
+                    depth[v], parent[v] = depth[u] + 1, u
+                    queue.append(v)
+        for u in queue:
+            for v in adj[u]:
+                e = (min(u, v), max(u, v))
+                if parent[v] == u or parent[u] == v or e in seen_edges:
+                    continue
+                seen_edges.add(e)
+                a, b, left, right = u, v, [u], [v]
+                while a != b:
+                    if depth[a] >= depth[b]:
+                        a = parent[a]
+                        left.append(a)
+                    else:
+                        b = parent[b]
+                        right.append(b)
+                cycles.append(left + right[-2::-1])
+    return cycles
+
+
+def break_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, labels: np.ndarray,
+                          cycle_factor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Open the cycles that encircle a hole in the sampling rather than a hole in the shape.
+
+    A surface patch with a hole in its sampling contracts to a ring around the hole, on
+    the body's axis, as wide as the body is thick. A true handle (an arm resting on the
+    hip) encloses empty space that is much wider than the limbs around it. A cycle is
+    taken for spurious when its radius (mean distance of its nodes to their centroid) is
+    below `cycle_factor` × the mean local radius of its nodes. It is opened by removing
+    the shortest of its segments between branch nodes (the two sides of the ring around the
+    hole are two such segments); the points of the removed nodes go to the nearer end of
+    the segment. A cycle with fewer than two branch nodes loses its longest edge instead.
+    Repeated until no spurious cycle is left.
+
+    Returns
+    -------
+    labels : (n,) int64, node of each point (indices into the N nodes)
+    edges : (E', 2) int64
+    """
+    adj = _adjacency_lists(len(nodes), edges)
+    owner = np.arange(len(nodes))
+    while True:
+        worst = None
+        for cyc in _fundamental_cycles(len(nodes), adj):
+            p = nodes[cyc]
+            loop_radius = float(np.linalg.norm(p - p.mean(0), axis=1).mean())
+            score = loop_radius / max(float(radii[cyc].mean()), 1e-12)
+            if score < cycle_factor and (worst is None or score < worst[0]):
+                worst = (score, cyc)
+        if worst is None:
+            break
+        cyc = worst[1]
+        ring = len(cyc)
+        branch = [i for i in range(ring) if len(adj[cyc[i]]) > 2]
+        if len(branch) < 2:
+            pairs = list(zip(cyc, cyc[1:] + cyc[:1]))
+            a, b = max(pairs, key=lambda e: float(np.linalg.norm(nodes[e[0]] - nodes[e[1]])))
+            adj[a].discard(b)
+            adj[b].discard(a)
+            continue
+        segments = []
+        for k, i in enumerate(branch):
+            j = branch[(k + 1) % len(branch)]
+            seg = [cyc[(i + t) % ring] for t in range(((j - i) % ring) + 1)]
+            segments.append((float(np.linalg.norm(np.diff(nodes[seg], axis=0), axis=1).sum()), seg))
+        _, seg = min(segments, key=lambda x: x[0])
+        inner = seg[1:-1]
+        if not inner:
+            adj[seg[0]].discard(seg[1])
+            adj[seg[1]].discard(seg[0])
+            continue
+        for t, v in enumerate(inner):
+            owner[v] = seg[0] if t < len(inner) / 2 else seg[-1]
+            for x in adj[v]:
+                adj[x].discard(v)
+            adj[v] = set()
+    kept = np.array(sorted({(min(a, b), max(a, b)) for a in range(len(nodes)) for b in adj[a]}),
+                    np.int64).reshape(-1, 2)
+    return owner[labels], kept
 
 
 def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,

@@ -1,0 +1,245 @@
+"""Benchmark of curve-skeleton extraction (skeleton.extract) against pc-skeletor 1.0.0.
+
+Clouds are sampled from the procedural figures of `sim.figures` (humanoid in six poses,
+quadruped at rest) clean, with Gaussian noise of 0.3 % of the height, and with 10 % of
+the surface missing in patches. Both systems get the same points. Figures, per case:
+
+- topology: ends, branch nodes and independent cycles equal to the ground truth's
+  (the bones plus the loop-closing edges of the pose) — 1 or 0;
+- node error: distance of the skeleton nodes to the nearest true bone, mean and 95th
+  percentile, % of the figure's height;
+- junction error: for each true branch joint, the distance to the nearest skeleton branch
+  node, the largest over the joints, % of height (100 when there is no branch node);
+- end error: the same for the true end joints and the skeleton's ends;
+- time, s.
+Then our time against n (5k…100k, humanoid at rest) with the fitted exponent, and our peak
+memory at 100k points, each run in a fresh process.
+
+pc-skeletor runs as a subprocess in its own virtualenv (bench/.venv-pcskeletor, see
+shared/PEERS.md). Its weights are tuned for metre-scale input and it drops contracted
+points near the origin, so it is given the cloud scaled to a 1.8 m tall figure (the scale
+at which the issue measured it) and shifted by 2 m on each axis; its nodes are mapped back.
+
+Run: ``.venv/bin/python bench/bench_skeleton.py [--n 20000] [--quick] [--no-peer]``.
+Prints one JSON object per line.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sim.figures import make_figure, sample_cloud  # noqa: E402
+from skeleton.extract import run_extraction  # noqa: E402
+
+PEER = "pc-skeletor 1.0.0"
+PEER_PYTHON = ROOT / "bench" / ".venv-pcskeletor" / "bin" / "python"
+PEER_HEIGHT_M = 1.8
+PEER_SHIFT_M = 2.0
+CACHE = ROOT / "bench" / "out"
+
+PEER_SCRIPT = r"""
+import json, sys, time
+import numpy as np, open3d as o3d
+from pc_skeletor import LBC
+pts = np.load(sys.argv[1])
+pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+t = time.perf_counter()
+lbc = LBC(point_cloud=pcd, down_sample=-1)
+lbc.extract_skeleton()
+lbc.extract_topology()
+seconds = time.perf_counter() - t
+json.dump({"seconds": seconds, "nodes": np.asarray(lbc.skeleton.points).tolist(),
+           "edges": [[int(a), int(b)] for a, b in lbc.skeleton_graph.edges()]}, open(sys.argv[2], "w"))
+"""
+
+MEMORY_SCRIPT = r"""
+import resource, sys, time
+sys.path.insert(0, sys.argv[1])
+from sim.figures import make_figure, sample_cloud
+from skeleton.extract import run_extraction
+pts, _ = sample_cloud(make_figure("humanoid", "rest"), int(sys.argv[2]), seed=3)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+t = time.perf_counter()
+run_extraction(pts)
+print(time.perf_counter() - t, before / 1024.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+"""
+
+
+def emit(figure: str, value: float, unit: str, peer_value: float | None = None) -> None:
+    ratio = None
+    if peer_value is not None and peer_value != 0 and np.isfinite(peer_value):
+        ratio = round(float(value) / float(peer_value), 4)
+    print(json.dumps({"figure": figure, "value": round(float(value), 4), "unit": unit,
+                      "peer": PEER if peer_value is not None else None,
+                      "peer_value": None if peer_value is None else round(float(peer_value), 4),
+                      "ratio": ratio}), flush=True)
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n,) distance of points p (n, 3) to the nearest of the segments a[i]–b[i]."""
+    ab = b - a
+    t = np.clip(np.einsum("nsk,sk->ns", p[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-12), 0, 1)
+    foot = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(p[:, None] - foot, axis=2).min(1)
+
+
+def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
+    """Quality figures of a skeleton graph against the figure's ground truth (module doc)."""
+    gt_edges = np.array(list(fig.bones) + list(fig.extra_edges))
+    gdeg = np.bincount(gt_edges.ravel(), minlength=len(fig.joints))
+    height = fig.height_mm
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
+    deg = np.bincount(edges.ravel(), minlength=len(nodes)) if len(nodes) else np.zeros(0, int)
+    used = deg > 0
+    if len(nodes):
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import connected_components
+        n = len(nodes)
+        g = csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+        comps = connected_components(g, directed=False)[1]
+        n_comp = len(np.unique(comps[used])) if used.any() else 0
+    else:
+        n_comp = 0
+    cycles = len(edges) - int(used.sum()) + n_comp
+    ends, branches = np.nonzero(deg == 1)[0], np.nonzero(deg > 2)[0]
+    d = _segment_distance(nodes[used], fig.joints[gt_edges[:, 0]], fig.joints[gt_edges[:, 1]])
+
+    def worst_gap(true_idx: np.ndarray, ours: np.ndarray) -> float:
+        if len(true_idx) == 0:
+            return 0.0
+        if len(ours) == 0:
+            return 100.0
+        gap = np.linalg.norm(fig.joints[true_idx][:, None] - nodes[ours][None], axis=2).min(1)
+        return float(100 * gap.max() / height)
+
+    true_ends, true_branches = np.nonzero(gdeg == 1)[0], np.nonzero(gdeg > 2)[0]
+    return {
+        "ends": len(ends), "true_ends": len(true_ends),
+        "branch_nodes": len(branches), "true_branch_nodes": len(true_branches),
+        "cycles": cycles, "true_cycles": len(fig.extra_edges),
+        "topology_ok": int(len(ends) == len(true_ends) and len(branches) == len(true_branches)
+                           and cycles == len(fig.extra_edges) and n_comp == 1),
+        "node_err_mean_pct": float(100 * d.mean() / height),
+        "node_err_p95_pct": float(100 * np.percentile(d, 95) / height),
+        "junction_err_pct": worst_gap(true_branches, branches),
+        "end_err_pct": worst_gap(true_ends, ends),
+    }
+
+
+def run_peer(pts_mm: np.ndarray, height_mm: float) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """pc-skeletor's skeleton graph of a cloud: nodes (mm), edges and its own run time (s).
+
+    Results are cached in bench/out/ (git-ignored) by a hash of the input, since the peer
+    takes tens of seconds per cloud and does not change between runs.
+    """
+    if not PEER_PYTHON.exists():
+        return None
+    scale = PEER_HEIGHT_M / height_mm          # metres per mm for a 1.8 m figure
+    scaled = pts_mm * scale + PEER_SHIFT_M
+    key = hashlib.sha256(np.ascontiguousarray(scaled).tobytes()).hexdigest()[:20]
+    cache = CACHE / f"pcskeletor-{key}.json"
+    if cache.exists():
+        out = json.loads(cache.read_text())
+    else:
+        with tempfile.TemporaryDirectory() as tmp:
+            src, dst = Path(tmp) / "in.npy", Path(tmp) / "out.json"
+            np.save(src, scaled)
+            proc = subprocess.run([str(PEER_PYTHON), "-c", PEER_SCRIPT, str(src), str(dst)],
+                                  capture_output=True, text=True, timeout=1800)
+            if proc.returncode != 0:
+                print(json.dumps({"peer_error": proc.stderr.strip().splitlines()[-1:]}), file=sys.stderr)
+                return None
+            out = json.loads(dst.read_text())
+        CACHE.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps(out))
+    nodes = (np.asarray(out["nodes"], float).reshape(-1, 3) - PEER_SHIFT_M) / scale
+    return nodes, np.asarray(out["edges"], np.int64).reshape(-1, 2), float(out["seconds"])
+
+
+def quality(args: argparse.Namespace) -> None:
+    poses = [("humanoid", "rest"), ("humanoid", "hand_on_hip")] if args.quick else \
+        [("humanoid", p) for p in ("rest", "tpose", "walk", "wave", "hand_on_hip", "crouch")] + \
+        [("quadruped", "rest")]
+    conditions = [("clean", 0.0, 0.0), ("noise0.3%", 0.003, 0.0), ("missing10%", 0.0, 0.1)]
+    totals: dict[str, list] = {}
+    for body, pose in poses:
+        fig = make_figure(body, pose)
+        for cname, noise, missing in conditions:
+            pts, _ = sample_cloud(fig, args.n, noise_mm=noise * fig.height_mm, missing_fraction=missing, seed=1)
+            if args.peer_only:
+                run_peer(pts, fig.height_mm)
+                continue
+            t = time.perf_counter()
+            res = run_extraction(pts)
+            ours_t = time.perf_counter() - t
+            ours = score(fig, res.skeleton.nodes, res.skeleton.edges)
+            ours["seconds"] = ours_t
+            peer = None
+            if args.peer:
+                out = run_peer(pts, fig.height_mm)
+                if out is not None:
+                    peer = score(fig, out[0], out[1])
+                    peer["seconds"] = out[2]
+            case = f"{body}/{pose}/{cname}/n={args.n}"
+            for key, unit in (("topology_ok", "bool"), ("ends", "count"), ("branch_nodes", "count"),
+                              ("cycles", "count"), ("node_err_mean_pct", "% height"),
+                              ("node_err_p95_pct", "% height"), ("junction_err_pct", "% height"),
+                              ("end_err_pct", "% height"), ("seconds", "s")):
+                emit(f"skeleton/{case}/{key}", ours[key], unit, None if peer is None else peer[key])
+                totals.setdefault(key, []).append((ours[key], None if peer is None else peer[key]))
+            emit(f"skeleton/{case}/true_ends_branch_cycles",
+                 100 * ours["true_ends"] + 10 * ours["true_branch_nodes"] + ours["true_cycles"], "code")
+    for key, pairs in totals.items():
+        ours_v = float(np.mean([p[0] for p in pairs]))
+        peer_vals = [p[1] for p in pairs if p[1] is not None]
+        emit(f"skeleton/all/{key}_mean", ours_v, "mean over cases",
+             float(np.mean(peer_vals)) if len(peer_vals) == len(pairs) else None)
+
+
+def scaling(args: argparse.Namespace) -> None:
+    sizes = [5000, 20000] if args.quick else [5000, 10000, 20000, 50000, 100000]
+    times = []
+    for n in sizes:
+        proc = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT, str(ROOT), str(n)],
+                              capture_output=True, text=True, timeout=1800, check=True)
+        seconds, rss_before, rss_peak = map(float, proc.stdout.split())
+        times.append(seconds)
+        peer_t = None
+        if args.peer and n in (15000, 20000, 30000):
+            fig = make_figure("humanoid", "rest")
+            pts, _ = sample_cloud(fig, n, seed=3)
+            out = run_peer(pts, fig.height_mm)
+            peer_t = None if out is None else out[2]
+        emit(f"skeleton/time/humanoid/rest/n={n}", seconds, "s", peer_t)
+        emit(f"skeleton/peak_rss/humanoid/rest/n={n}", rss_peak, "MiB")
+    slope = np.polyfit(np.log(sizes), np.log(times), 1)[0]
+    emit("skeleton/time_exponent", slope, "d log t / d log n")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=20000, help="points per cloud for the quality figures")
+    ap.add_argument("--quick", action="store_true", help="two poses, two sizes")
+    ap.add_argument("--no-peer", dest="peer", action="store_false", help="skip pc-skeletor")
+    ap.add_argument("--only", choices=("quality", "scaling"), default=None)
+    ap.add_argument("--peer-only", action="store_true", help="only fill the peer cache")
+    args = ap.parse_args()
+    if args.only in (None, "quality"):
+        quality(args)
+    if args.only in (None, "scaling") and not args.peer_only:
+        scaling(args)
+
+
+if __name__ == "__main__":
+    main()
