@@ -91,3 +91,46 @@ def test_decode_a_real_opencv_gray_code_capture(capsys, tmp_path):
     assert np.nanmax(corr["u"]) < 1024 and np.nanmax(corr["v"]) < 768
     code, _, err = run(capsys, "decode", DATA / "procam-chessboard" / "capture_0", "--out", tmp_path / "x")
     assert code == 1 and "opencv-graycode" in err
+
+
+def test_calibrate_the_real_captures(capsys, tmp_path):
+    dirs = sorted((DATA / "procam-chessboard").glob("capture_*"))
+    code, out, _ = run(capsys, "calibrate", *dirs, "--layout", "opencv-graycode", "--projector", "1024x768",
+                       "--board", "chessboard:9x7:75", "--out", tmp_path / "calib.yml")
+    assert code == 0 and out["stereo_rms"] < 0.857  # the reference tool's figure on these captures
+    assert (tmp_path / "calib.yml").read_text().startswith("%YAML")
+
+
+def test_reconstruct_a_simulated_stack(capsys, tmp_path):
+    import open3d as o3d
+    from reconstruction.acquisition import acquire_view
+    from reconstruction.calibration import Calibration
+    from reconstruction.patterns import PatternSet
+    from rig.config import HeadConfig, RigDescription, SimSceneConfig
+    from rig.rig import Rig
+    from sim.figures import make_figure
+
+    fig = make_figure("humanoid", "rest", resolution_mm=4)
+    fig.save(tmp_path / "fig")
+    desc = RigDescription(head=HeadConfig(resolution_scale=0.25),
+                          sim=SimSceneConfig(mesh=str(tmp_path / "fig" / "mesh.ply"), noise=False))
+    head = desc.head.geometry()
+    with Rig.from_description(desc) as rig:
+        rig.move_to(0.0, 20.0)
+        w, h = head.projector.size
+        acquire_view(rig, PatternSet(width=w, height=h, period_px=4), tmp_path / "stack")
+    calib = Calibration(camera_K=head.camera.K, camera_dist=np.zeros(5), camera_size=head.camera.size,
+                        projector_K=head.projector.K, projector_dist=np.zeros(5),
+                        projector_size=head.projector.size, R=head.proj_from_cam[:3, :3],
+                        T=head.proj_from_cam[:3, 3])
+    calib.save(tmp_path / "calib.yml")
+    code, out, _ = run(capsys, "reconstruct", tmp_path / "stack", "--calib", tmp_path / "calib.yml",
+                       "--out", tmp_path / "cloud.ply")
+    assert code == 0 and out["points"] > 3000
+    cloud = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "cloud.ply")).points)
+    world = cloud @ head.world_from_camera(0.0, 20.0)[:3, :3].T + head.world_from_camera(0.0, 20.0)[:3, 3]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(fig.vertices.astype(np.float32)), o3d.core.Tensor(fig.faces.astype(np.uint32)))
+    on_figure = world[world[:, 2] > 2.0]
+    d = scene.compute_distance(o3d.core.Tensor(on_figure.astype(np.float32))).numpy()
+    assert np.sqrt(np.mean(d ** 2)) < 0.3
