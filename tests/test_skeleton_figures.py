@@ -1,0 +1,88 @@
+"""Skeletons of the simulator's articulated figures against their ground-truth bones.
+
+Small clouds (5–6k points) keep this fast; bench/bench_skeleton.py measures the same
+figures at 20k points and more, against pc-skeletor, with the issue's tighter targets.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim.figures import make_figure, sample_cloud
+from skeleton.extract import run_extraction
+from skeleton.simplification import SimplificationParams
+
+from skeleton_shapes import segment_distance
+
+
+def _truth(fig):
+    edges = np.array(list(fig.bones) + list(fig.extra_edges))
+    deg = np.bincount(edges.ravel(), minlength=len(fig.joints))
+    segments = [(fig.joints[a], fig.joints[b]) for a, b in edges]
+    return segments, np.nonzero(deg == 1)[0], np.nonzero(deg > 2)[0]
+
+
+def _check(fig, skel, node_mean, node_p95, junction, end):
+    """Node, junction and end errors within the given fractions of the figure's height."""
+    segments, ends, branches = _truth(fig)
+    h = fig.height_mm
+    d = segment_distance(skel.nodes, segments)
+    assert d.mean() < node_mean * h, d.mean() / h
+    assert np.percentile(d, 95) < node_p95 * h
+    gap_j = np.linalg.norm(fig.joints[branches][:, None] - skel.nodes[skel.branch_nodes()][None], axis=2).min(1)
+    assert (gap_j < junction * h).all(), gap_j / h
+    gap_e = np.linalg.norm(fig.joints[ends][:, None] - skel.nodes[skel.ends()][None], axis=2).min(1)
+    assert (gap_e < end * h).all(), gap_e / h
+
+
+@pytest.fixture(scope="module")
+def humanoid_rest():
+    return make_figure("humanoid", "rest")
+
+
+def test_humanoid_rest_has_five_ends_two_junctions_no_cycle(humanoid_rest):
+    fig = humanoid_rest
+    pts, _ = sample_cloud(fig, 5000, seed=1)
+    skel = run_extraction(pts).skeleton
+    assert len(skel.ends()) == 5
+    assert sorted(skel.degrees()[skel.branch_nodes()].tolist()) == [3, 4]   # pelvis, chest
+    assert skel.cycle_count() == 0 and skel.component_count() == 1
+    _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.04, end=0.07)
+
+
+def test_humanoid_with_noise_of_0_3_percent(humanoid_rest):
+    fig = humanoid_rest
+    pts, _ = sample_cloud(fig, 5000, noise_mm=0.003 * fig.height_mm, seed=1)
+    skel = run_extraction(pts).skeleton
+    assert len(skel.ends()) == 5 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
+    _check(fig, skel, node_mean=0.006, node_p95=0.015, junction=0.08, end=0.07)
+
+
+def test_hand_on_hip_keeps_its_loop():
+    fig = make_figure("humanoid", "hand_on_hip")
+    pts, _ = sample_cloud(fig, 5000, seed=1)
+    skel = run_extraction(pts).skeleton
+    assert skel.cycle_count() == 1 == len(fig.extra_edges)
+    assert len(skel.ends()) == 4
+    _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.07, end=0.07)
+
+
+def test_missing_patches_do_not_make_cycles(humanoid_rest):
+    # With 10 % of the surface gone in patches, the chest ring around a hole contracts to a
+    # loop; the cycle rule opens it (and without the rule the loop is there).
+    fig = humanoid_rest
+    pts, _ = sample_cloud(fig, 6000, missing_fraction=0.1, seed=1)
+    skel = run_extraction(pts).skeleton
+    assert skel.cycle_count() == 0 and len(skel.ends()) == 5
+    raw = run_extraction(pts, simplification=SimplificationParams(cycle_factor=0.0)).skeleton
+    assert raw.cycle_count() == 1
+    segments, _, _ = _truth(fig)
+    assert segment_distance(skel.nodes, segments).mean() < 0.006 * fig.height_mm
+
+
+def test_quadruped_has_six_ends():
+    fig = make_figure("quadruped", "rest")
+    pts, _ = sample_cloud(fig, 5000, seed=1)
+    skel = run_extraction(pts).skeleton
+    assert len(skel.ends()) == 6 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
+    _check(fig, skel, node_mean=0.01, node_p95=0.025, junction=0.1, end=0.12)
