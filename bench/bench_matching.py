@@ -47,7 +47,25 @@ def timed(fn, repeat: int = 3) -> tuple[float, object]:
         best = min(best, time.perf_counter() - t0)
     return best, out
 
+def humanoid_pair() -> None:
+    """Two humanoid skeletons extracted from clouds of different poses."""
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import extract_skeleton
+    skels = []
+    for pose in ("rest", "walk"):
+        pts, _ = sample_cloud(make_figure("humanoid", pose), 20000, noise_mm=0.9, seed=0)
+        skels.append(extract_skeleton(pts))
+    (a, b) = skels
+    t, m = timed(lambda: match_skeletons(a.nodes, a.edges, b.nodes, b.edges))
+    te, me = timed(lambda: match_skeletons(a.nodes, a.edges, b.nodes, b.edges, exhaustive=True), repeat=1)
+    print(json.dumps({"figure": "match_time_humanoid_extracted", "value": round(t * 1e3, 2), "unit": "ms",
+                      "target": "under 20", "nodes": [len(a.nodes), len(b.nodes)], "searched": m.searched,
+                      "peer": "exhaustive backtracking (paper)", "peer_value": round(te * 1e3, 2),
+                      "ratio": round(te / t, 1), "same_best": me.best.assignment == m.best.assignment}), flush=True)
+
+
 if __name__ == "__main__":
+    humanoid_pair()
     rng = np.random.default_rng(1)
     for n_branch in (2, 3, 5, 10, 20, 30):
         na, ea = random_tree(n_branch, rng)
