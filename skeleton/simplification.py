@@ -326,6 +326,59 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     return out
 
 
+def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
+                radii: np.ndarray) -> np.ndarray:
+    """Put each end node one local radius below the tip of its branch.
+
+    An end node centred on its own points sits at their mean position along the branch,
+    short of the end by about half its extent. The end of a limb (the centre of its end cap,
+    where a rig puts the end joint) lies one radius r below the tip of the surface: the
+    tip is found among the points of the end node and its neighbour that lie within r/2 of
+    the branch axis (the 90th percentile of their distance along the axis, robust to
+    noise), and the node is moved along the axis to tip − r. The axis is the direction from
+    the node at ≈ 2 r back along the branch to the end node. Moves of more than 2 r are
+    not made.
+
+    Parameters
+    ----------
+    points : (n, 3) mm ; labels : (n,) node of each point ; nodes : (N, 3) mm ;
+    edges : (E, 2) ; radii : (N,) mm
+
+    Returns
+    -------
+    nodes : (N, 3) mm, end nodes moved
+    """
+    adj = _adjacency_lists(len(nodes), edges)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(len(nodes) + 1))
+    out = nodes.copy()
+    for e in [v for v in range(len(nodes)) if len(adj[v]) == 1]:
+        r = float(radii[e])
+        prev, cur, dist = e, next(iter(adj[e])), 0.0
+        first = cur
+        while True:
+            dist += float(np.linalg.norm(nodes[cur] - nodes[prev]))
+            if dist >= 2 * r or len(adj[cur]) != 2:
+                break
+            nxt = [x for x in adj[cur] if x != prev][0]
+            prev, cur = cur, nxt
+        axis = nodes[e] - nodes[cur]
+        if not r > 0 or np.linalg.norm(axis) == 0:
+            continue
+        axis /= np.linalg.norm(axis)
+        ids = np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (e, first)])
+        rel = points[ids] - nodes[e]
+        along = rel @ axis
+        lateral = np.linalg.norm(rel - along[:, None] * axis, axis=1)
+        near = along[(lateral < 0.5 * r) & (along > 0)]
+        if len(near) < 3:
+            continue
+        shift = float(np.percentile(near, 90)) - r
+        if abs(shift) <= 2 * r:
+            out[e] = nodes[e] + shift * axis
+    return out
+
+
 def node_means(values: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:
     """Mean of `values` (n, 3) over the points of each node, (count, 3)."""
     sizes = np.maximum(np.bincount(labels, minlength=count), 1).astype(np.float64)
