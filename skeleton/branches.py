@@ -125,6 +125,8 @@ def collapse(nodes: np.ndarray, edges: np.ndarray) -> CollapsedGraph:
     adj = adjacency(len(nodes), edges)
     valence = np.array([len(a) for a in adj])
     is_key = valence != 2
+    if len(edges):
+        is_key &= valence > 0  # nodes left without edges (merged away) are not part of it
     # A ring has no key node: promote one of its nodes per ring-only component.
     seen = np.zeros(len(nodes), bool)
     for start in range(len(nodes)):
@@ -139,6 +141,8 @@ def collapse(nodes: np.ndarray, edges: np.ndarray) -> CollapsedGraph:
                 if not seen[w]:
                     seen[w] = True
                     stack.append(w)
+        if len(edges) and len(comp) == 1 and valence[comp[0]] == 0:
+            continue  # a node merged away
         if not is_key[comp].any():
             is_key[min(comp)] = True
     key_nodes = np.flatnonzero(is_key)
@@ -207,8 +211,9 @@ def merge_junctions(nodes: np.ndarray, edges: np.ndarray, max_length: float) -> 
     both arms and the neck leave the spine, becomes two valence-3 nodes a few centimetres
     apart in one pose and one valence-4 node in another). Matching requires equal or higher
     valence, so such a pair would never match its single counterpart. Each short
-    junction-to-junction path, shortest first, is contracted into one node at the path's
-    centroid. Nodes left without edges are dropped; the result is renumbered.
+    junction-to-junction path, shortest first, is contracted into its first node, moved to
+    the path's centroid. Node ids are kept: the other nodes of the path are left without
+    edges, and `collapse` ignores such nodes.
     """
     nodes = np.asarray(nodes, float).copy()
     edges = np.asarray(edges, int).reshape(-1, 2)
@@ -217,19 +222,11 @@ def merge_junctions(nodes: np.ndarray, edges: np.ndarray, max_length: float) -> 
         short = [b for b in g.branches if b.ends[0] != b.ends[1] and b.length < max_length
                  and g.valence[b.ends[0]] > 2 and g.valence[b.ends[1]] > 2]
         if not short:
-            break
+            return nodes, edges
         b = min(short, key=lambda x: x.length)
         group = np.array(b.path)
-        rep = group[0]
-        nodes[rep] = nodes[group].mean(axis=0)
+        nodes[group[0]] = nodes[group].mean(axis=0)
         remap = np.arange(len(nodes))
-        remap[group] = rep
+        remap[group] = group[0]
         e = remap[edges]
-        e = e[e[:, 0] != e[:, 1]]
-        edges = np.unique(np.sort(e, axis=1), axis=0)
-        used = np.zeros(len(nodes), bool)
-        used[edges.ravel()] = True
-        used[rep] = True
-        new_index = np.cumsum(used) - 1
-        nodes, edges = nodes[used], new_index[edges]
-    return nodes, edges
+        edges = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0)

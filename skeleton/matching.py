@@ -396,7 +396,7 @@ def geometry_sort(a: CollapsedGraph, b: CollapsedGraph, solutions: list[Solution
 
 def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarray,
                     edges_b: np.ndarray, *, length_weight: float = 0.5, tolerance: float = 1.0,
-                    exhaustive: bool = False, merge_junctions_mm: float | None = None) -> Match:
+                    exhaustive: bool = False, junction_merge: float | None = 0.15) -> Match:
     """Algorithm 1 (MatchSkeletons): match skeleton A onto skeleton B.
 
     Parameters
@@ -407,19 +407,22 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
         Undirected edges.
     length_weight, tolerance, exhaustive
         See `match_graphs`.
-    merge_junctions_mm : float, optional
-        Merge branch nodes joined by a branch shorter than this first
-        (`skeleton.branches.merge_junctions`); node ids then refer to the merged skeletons,
-        whose nodes are ``match.a.nodes`` and ``match.b.nodes``.
+    junction_merge : float or None
+        First merge branch nodes joined by a branch shorter than this fraction of the larger
+        skeleton's largest extent (`skeleton.branches.merge_junctions`: a junction that
+        extraction split in one skeleton matches its single counterpart in the other). Node
+        ids stay those of the inputs; a merged junction sits at ``match.a.nodes[id]``. None
+        turns it off.
 
     Returns
     -------
     Match
         Solutions best first; ``match.node_pairs()`` gives the key-node pairs.
     """
-    if merge_junctions_mm is not None:
-        nodes_a, edges_a = merge_junctions(nodes_a, edges_a, merge_junctions_mm)
-        nodes_b, edges_b = merge_junctions(nodes_b, edges_b, merge_junctions_mm)
+    if junction_merge is not None:
+        extent = max(float(np.ptp(np.asarray(n, float), axis=0).max()) for n in (nodes_a, nodes_b))
+        nodes_a, edges_a = merge_junctions(nodes_a, edges_a, junction_merge * extent)
+        nodes_b, edges_b = merge_junctions(nodes_b, edges_b, junction_merge * extent)
     a, b = collapse(nodes_a, edges_a), collapse(nodes_b, edges_b)
     root_a = central_key_node(a)
     solutions, visited = match_graphs(a, b, root_a, length_weight=length_weight,
