@@ -18,9 +18,14 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-#: Bound on a single cotangent. Contracted rings degenerate into slivers whose cotangents
-#: diverge; bounding them keeps the system well conditioned (Cao et al. cap at 10^4 too).
+#: Upper bound of a single cotangent (angles below ≈ 5.7°). Contracted rings degenerate
+#: into slivers along the curves whose cotangents diverge; unbounded (or bounded at 10⁴)
+#: they make the curves themselves stiff and limbs shrink lengthwise into the body.
 COT_BOUND = 10.0
+#: Lower bound of a single cotangent. Negative cotangents (obtuse angles) break the
+#: maximum principle and let points overshoot during contraction; a Delaunay edge has
+#: cot α + cot β ≥ 0 anyway, so flooring each term changes little.
+COT_FLOOR = 1.0e-6
 
 
 def _cot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -29,7 +34,9 @@ def _cot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     cross = np.linalg.norm(np.cross(u, v), axis=1)
     scale = np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1)
     cot = dot / np.maximum(cross, 1e-12 * np.maximum(scale, 1e-300))
-    return np.clip(cot, 0.0, COT_BOUND)
+    # Not exactly 0: an exact zero would drop out of the sparse pattern and force a new
+    # symbolic factorisation in every contraction step.
+    return np.clip(cot, COT_FLOOR, COT_BOUND)
 
 
 def cotangent_laplacian(positions: np.ndarray, triangles: np.ndarray) -> sp.csr_matrix:
