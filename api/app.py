@@ -12,9 +12,10 @@ import logging
 import threading
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 from starlette.concurrency import run_in_threadpool
 
+from api.deps import reject_unknown_query
 from api.errors import install_error_handlers
 from api.queue import JobQueue
 from api.rig_control import RigControl
@@ -38,17 +39,22 @@ class Supervisor:
     def __init__(self, queue: JobQueue, period_s: float) -> None:
         self.queue, self.period_s = queue, period_s
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="job-supervisor", daemon=True)
+        self._thread: threading.Thread | None = None
 
     def start(self) -> None:
+        # A fresh thread each time: one app may go through its lifespan more than once.
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, args=(self._stop,), name="job-supervisor",
+                                        daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join()
+        if self._thread is not None:
+            self._thread.join()
 
-    def _loop(self) -> None:
-        while not self._stop.wait(self.period_s):
+    def _loop(self, stop: threading.Event) -> None:
+        while not stop.wait(self.period_s):
             try:
                 self.queue.supervise()
             except Exception:  # the next sweep tries again; a sweep must never end the thread
@@ -91,6 +97,7 @@ def create_app(settings: Settings | None = None, queue: JobQueue | None = None,
             await run_in_threadpool(rig.close)
 
     app = FastAPI(title="scanrig", version="1.0.0", lifespan=lifespan,
+                  dependencies=[Depends(reject_unknown_query)],
                   description="Structured-light scanner rig: devices, artefacts and the job queue.",
                   openapi_url=f"{PREFIX}/openapi.json", docs_url=f"{PREFIX}/docs", redoc_url=None)
     app.state.settings, app.state.queue, app.state.rig = settings, queue, rig

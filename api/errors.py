@@ -16,6 +16,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from rig.errors import ConfigError, DeviceError, DeviceTimeout, LimitError, NotConnected
 
@@ -78,6 +79,15 @@ def _loc(loc: tuple) -> str:
     return ".".join(str(p) for p in loc)
 
 
+def _allowed(request: Request) -> set[str]:
+    methods: set[str] = set()
+    for route in request.app.routes:
+        match, _ = route.matches({**request.scope, "method": "GET"})
+        if match != Match.NONE and getattr(route, "methods", None):
+            methods |= route.methods
+    return methods
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Register the exception → response mapping on `app`."""
 
@@ -93,8 +103,14 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 400 and "parsing the body" in str(exc.detail):
+            return _respond(422, "invalid_json", "the body is not valid JSON", "body")
+        if exc.status_code == 405:
+            # Starlette names only the first route of the path; list every route's methods.
+            headers["Allow"] = ", ".join(sorted(_allowed(request)))
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return _respond(exc.status_code, code, str(exc.detail), None, getattr(exc, "headers", None))
+        return _respond(exc.status_code, code, str(exc.detail), None, headers or None)
 
     @app.exception_handler(LimitError)
     async def _limit(request: Request, exc: LimitError) -> JSONResponse:

@@ -31,7 +31,7 @@ class ErrorBody(BaseModel):
     fields: list[FieldError] = []
 
 
-ERRORS = {code: {"model": ErrorBody} for code in (401, 404, 409, 413, 422)}
+ERRORS = {code: {"model": ErrorBody} for code in (401, 404, 405, 409, 413, 422)}
 
 
 class Page(BaseModel):
@@ -162,7 +162,7 @@ class RigStatus(BaseModel):
 
 
 class MoveRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     turntable_deg: float | None = Field(None, description="absolute turntable angle, degrees")
     elevation_deg: float | None = Field(None, description="absolute arm elevation, degrees")
 
@@ -187,7 +187,7 @@ class Positions(BaseModel):
 
 
 class LeaseRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     purpose: str = Field("manual", max_length=200)
     ttl_s: float = Field(300.0, gt=0, le=86400)
 

@@ -22,6 +22,7 @@ from api.db import Database
 from api.errors import InvalidInput, NotFound, TooLarge
 
 ID_PATTERN = r"^[0-9a-f]{64}$"
+KIND_PATTERN = r"^[a-z][a-z0-9_]{0,31}$"
 _ID = re.compile(ID_PATTERN)
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._ -]{0,127}$")
 
@@ -32,7 +33,7 @@ MEDIA_TYPES = {"cloud": "application/octet-stream", "skeleton": "application/jso
 
 
 def register_artefact_kind(kind: str, media_type: str) -> None:
-    if not re.match(r"^[a-z][a-z0-9_]{0,31}$", kind):
+    if not re.match(KIND_PATTERN, kind):
         raise ValueError(f"artefact kind {kind!r} must be a short lowercase identifier")
     MEDIA_TYPES[kind] = media_type
 

@@ -4,7 +4,7 @@ A kind is a pydantic model of its parameters (its ``kind`` field is the discrimi
 submit request, so each kind appears in the OpenAPI schema) and a function that runs it::
 
     class MatchParams(JobParams):
-        kind: Literal["match"] = "match"
+        kind: Literal["match"]
         skeleton_a: ArtefactRef
         ...
 
@@ -21,7 +21,7 @@ from __future__ import annotations
 import importlib
 import json
 from dataclasses import dataclass
-from typing import Annotated, Callable, Literal
+from typing import Annotated, Callable, Literal, get_args
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -36,7 +36,8 @@ class JobFailed(Exception):
 
 
 class JobParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # Strict: `false` is not a number of seconds, "3" is not a count.
+    model_config = ConfigDict(extra="forbid", strict=True)
     kind: str
 
 
@@ -70,8 +71,8 @@ KINDS: dict[str, JobKind] = {}
 
 
 def job_kind(params: type[JobParams], inputs: dict[str, str]):
-    """Register `run` as the job kind named by `params`' ``kind`` default."""
-    name = params.model_fields["kind"].default
+    """Register `run` as the job kind named by `params`' ``kind`` literal."""
+    (name,) = get_args(params.model_fields["kind"].annotation)
 
     def register(run: Callable) -> Callable:
         KINDS[name] = JobKind(name, params, inputs, run)
@@ -97,7 +98,7 @@ def _skeleton_arrays(store: ArtefactStore, ident: str) -> tuple[np.ndarray, np.n
 class SkeletonParams(JobParams):
     """Curve skeleton of an uploaded cloud (paper section 4)."""
 
-    kind: Literal["skeleton"] = "skeleton"
+    kind: Literal["skeleton"]
     cloud: ArtefactRef
     k: int | None = Field(None, ge=4, le=64, description="kNN size; default 0.02 n clamped to [8, 12]")
     components: Literal["largest", "all", "error"] = "largest"
@@ -128,7 +129,7 @@ def run_skeleton(ctx: JobContext, p: SkeletonParams) -> Artefact:
 class MatchParams(JobParams):
     """Match skeleton A onto skeleton B (paper section 5, Algorithm 1)."""
 
-    kind: Literal["match"] = "match"
+    kind: Literal["match"]
     skeleton_a: ArtefactRef
     skeleton_b: ArtefactRef
     length_weight: float = Field(0.5, ge=0, le=1)
@@ -159,7 +160,7 @@ def run_match(ctx: JobContext, p: MatchParams) -> Artefact:
 class JointsParams(JobParams):
     """Union skeleton of one figure in several poses, and its joints."""
 
-    kind: Literal["joints"] = "joints"
+    kind: Literal["joints"]
     skeletons: list[ArtefactRef] = Field(min_length=2, max_length=64)
     threshold_deg: float = Field(20.0, gt=0, lt=180)
     symmetric: bool = True

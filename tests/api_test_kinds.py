@@ -23,7 +23,7 @@ register_artefact_kind("report", "application/json")
 class WaitParams(JobParams):
     """Wait `steps` × `step_s` seconds, reporting progress after each step."""
 
-    kind: Literal["wait"] = "wait"
+    kind: Literal["wait"]
     steps: int = Field(10, ge=1, le=1000)
     step_s: float = Field(0.1, ge=0, le=10)
     tag: str = ""

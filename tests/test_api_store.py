@@ -202,4 +202,5 @@ def test_listing_paginates(service):
     assert page["total"] == 5 and [a["id"] for a in page["items"]] == ids[2:4]
     r = client.get("/api/v1/skeletons", params={"limit": 0})
     assert r.status_code == 422 and r.json()["fields"][0]["field"] == "query.limit"
-    assert client.get("/api/v1/artefacts", params={"kind": "bogus"}).status_code == 422
+    assert client.get("/api/v1/artefacts", params={"kind": "Bogus!"}).status_code == 422
+    assert client.get("/api/v1/artefacts", params={"kind": "bogus"}).json()["total"] == 0

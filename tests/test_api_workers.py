@@ -113,30 +113,17 @@ def _serve(data_dir, port):
     return proc, ScanrigClient(url)
 
 
-def test_serve_runs_the_api_and_its_workers_in_one_process(tmp_path):
-    """`api.server.serve` (what `scanrig serve` calls): SQLite queue, workers inside, and a
-    clean exit on SIGINT that lets the running job finish."""
-    proc, c = _serve(tmp_path / "data", free_port())
-    try:
-        assert c.wait(c.submit("wait", steps=2, step_s=0.05)["id"], 20)["state"] == "succeeded"
-        assert (tmp_path / "data" / "queue.sqlite3").exists()
-        # uvicorn re-raises SIGINT once it has shut down, hence -SIGINT as well as 0.
-        last = c.submit("wait", steps=10, step_s=0.1)["id"]
-        wait_for(lambda: c.job(last)["state"] == "running", 10)
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(20) in (0, -signal.SIGINT)
-        assert JobTable(Database(tmp_path / "data" / "scanrig.sqlite3")).get(last).state == "succeeded"
-    finally:
-        stop_process(proc)
-
-
-def test_serve_killed_mid_job_resumes_every_job_after_a_restart(tmp_path):
+def test_serve_killed_mid_job_resumes_every_job_and_stops_cleanly_on_sigint(tmp_path):
+    """`api.server.serve` (what `scanrig serve` calls): API and workers in one process over the
+    SQLite queue. Killed -9 mid-job, a restart resumes every job; Ctrl-C lets the running job
+    finish before it exits."""
     port = free_port()
     proc, c = _serve(tmp_path / "data", port)
     try:
-        long = c.submit("wait", steps=40, step_s=0.05, tag="long")["id"]
+        long = c.submit("wait", steps=30, step_s=0.05, tag="long")["id"]
         behind = c.submit("wait", steps=1, step_s=0.0, tag="behind")["id"]
         wait_for(lambda: c.job(long)["state"] == "running", 10)
+        assert (tmp_path / "data" / "queue.sqlite3").exists()
         proc.kill()
         proc.wait()
     finally:
@@ -147,6 +134,12 @@ def test_serve_killed_mid_job_resumes_every_job_after_a_restart(tmp_path):
         assert a["state"] == "succeeded" and a["attempts"] == 2
         assert "died during attempt 1 of 3" in a["history"][2]["reason"]
         assert b["state"] == "succeeded" and b["attempts"] == 1
+        last = c.submit("wait", steps=10, step_s=0.1)["id"]
+        wait_for(lambda: c.job(last)["state"] == "running", 10)
+        proc.send_signal(signal.SIGINT)
+        # uvicorn re-raises SIGINT once it has shut down, hence -SIGINT as well as 0.
+        assert proc.wait(20) in (0, -signal.SIGINT)
+        assert JobTable(Database(tmp_path / "data" / "scanrig.sqlite3")).get(last).state == "succeeded"
     finally:
         stop_process(proc)
 

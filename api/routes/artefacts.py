@@ -6,16 +6,16 @@ named ``file`` (``-F file=@scan.ply``); ``?name=`` overrides the stored name. Jo
 """
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Path, Query, Request
 from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
 from api.auth import Caller, get_caller
 from api.deps import get_settings, get_store
-from api.errors import ApiError, InvalidInput
+from api.errors import ApiError
 from api.schemas import ERRORS, ArtefactList, ArtefactOut
 from api.settings import Settings
-from api.storage import MEDIA_TYPES, ArtefactStore, check_name
+from api.storage import ID_PATTERN, KIND_PATTERN, ArtefactStore, check_name
 from api.upload import name_from_filename, receive
 from api.validate import CHECKS
 
@@ -47,9 +47,10 @@ def _list(kind: str | None, limit: int, offset: int, store: ArtefactStore) -> Ar
     return ArtefactList(items=[ArtefactOut.of(a) for a in items], total=total, limit=limit, offset=offset)
 
 
+_ID = Path(pattern=ID_PATTERN, description="artefact id: sha256 of the content, 64 lowercase hex digits")
 _NAME_Q = Query(None, description="stored name (default: the multipart file name)")
 _LIMIT_Q = Query(50, ge=1, le=1000)
-_OFFSET_Q = Query(0, ge=0)
+_OFFSET_Q = Query(0, ge=0, le=2**53)
 
 
 @router.post("/clouds", response_model=ArtefactOut, status_code=201,
@@ -86,23 +87,22 @@ def list_skeletons(limit: int = _LIMIT_Q, offset: int = _OFFSET_Q, store: Artefa
 
 
 @router.get("/artefacts", response_model=ArtefactList, summary="List artefacts of any kind")
-def list_artefacts(kind: str | None = Query(None, max_length=32), limit: int = _LIMIT_Q,
-                   offset: int = _OFFSET_Q, store: ArtefactStore = Depends(get_store),
+def list_artefacts(kind: str | None = Query(None, pattern=KIND_PATTERN, description="cloud, skeleton, match, "
+                                             "joints, or a kind a job plugin registered"),
+                   limit: int = _LIMIT_Q, offset: int = _OFFSET_Q, store: ArtefactStore = Depends(get_store),
                    caller: Caller = Depends(get_caller)) -> ArtefactList:
-    if kind is not None and kind not in MEDIA_TYPES:
-        raise InvalidInput(f"kind {kind!r} is not one of {sorted(MEDIA_TYPES)}", "query.kind")
     return _list(kind, limit, offset, store)
 
 
 @router.get("/artefacts/{artefact_id}", response_model=ArtefactOut, summary="An artefact's metadata")
-def get_artefact(artefact_id: str, store: ArtefactStore = Depends(get_store),
+def get_artefact(artefact_id: str = _ID, store: ArtefactStore = Depends(get_store),
                  caller: Caller = Depends(get_caller)) -> ArtefactOut:
     return ArtefactOut.of(store.get(artefact_id))
 
 
 @router.get("/artefacts/{artefact_id}/content", summary="Download an artefact",
             response_class=FileResponse)
-def download(artefact_id: str, store: ArtefactStore = Depends(get_store),
+def download(artefact_id: str = _ID, store: ArtefactStore = Depends(get_store),
              caller: Caller = Depends(get_caller)) -> FileResponse:
     art = store.get(artefact_id)
     return FileResponse(store.path(art.id), media_type=art.media_type, filename=art.name,

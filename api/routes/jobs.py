@@ -74,7 +74,7 @@ def build_router() -> APIRouter:
 
     @router.get("", response_model=JobList, summary="List jobs, oldest first")
     def list_jobs(kind: str | None = Query(None, max_length=64), state: JobState | None = None,
-                  limit: int = Query(50, ge=1, le=1000), offset: int = Query(0, ge=0),
+                  limit: int = Query(50, ge=1, le=1000), offset: int = Query(0, ge=0, le=2**53),
                   table: JobTable = Depends(get_table), caller: Caller = Depends(get_caller)) -> JobList:
         items, total = table.list(kind, state, limit, offset)
         return JobList(items=[JobOut.of(j) for j in items], total=total, limit=limit, offset=offset)
