@@ -4,7 +4,7 @@ Paper section 4.1: once the cloud is contracted, the skeleton is built by simpli
 global triangulation D (the union of local one-ring Delaunay edges) with a modified QEM
 edge collapse (Au et al. 2008, section 5), rather than by grouping contracted points by
 Euclidean distance as Cao et al. (2010) do, so that branches which lie close together but
-are not connected on the surface stay apart. Four steps:
+are not connected on the surface stay apart. The steps:
 
 1. `cluster_contracted` — contracted points coincide in large numbers, so they are first
    merged per grid cell of the contracted space, and within a cell only along edges of D
@@ -21,14 +21,20 @@ are not connected on the surface stay apart. Four steps:
    tube meet on its axis and those of an end cap at its centre, so this centres a node even
    when part of the cross-section is missing, where a plain centroid is pulled towards the
    sampled side. (Au et al. shift nodes towards the centre of their local cross-section;
-   this is our way of finding that centre on a cloud.)
-4. `prune_short_branches` — a leaf branch (leaf to the first node of valence ≠ 2) is
-   spurious if it is shorter than `prune_factor` × the local radius at its junction; it is
-   removed and its points given to the junction. Lengths are measured between the nodes'
-   contracted positions (a strip of surface that the collapse left hanging sits on the axis
-   there, but on the surface once refined); the local radius is the largest radius among
-   the junction and its other neighbours. The rule is scale free. Then branch nodes
-   closer than `merge_factor` × their radius along the skeleton are merged into one.
+   this is our way of finding that centre on a cloud.) Two more corrections follow at the
+   places where the cross-sections are not tubes: `refine_junctions` puts each branch node
+   where the axes of its branches meet, and `refine_ends` puts each end node one local
+   radius below the tip of its branch.
+4. Clean-up rules, all scale free (lengths compared with the local radius):
+   `prune_short_branches` removes a leaf branch (leaf to the first node of valence ≠ 2)
+   shorter than `prune_factor` × the local radius at its junction and gives its points to
+   the junction. Lengths are measured between the nodes' contracted positions (a strip of
+   surface that the collapse left hanging sits on the axis there, but on the surface once
+   refined); the local radius is the largest radius among the junction and its other
+   neighbours. `break_spurious_cycles` opens a cycle whose own radius is below
+   `cycle_factor` × the radius of the body around it (the ring that a hole in the sampling
+   contracts to). `merge_close_branch_nodes` merges branch nodes closer than
+   `merge_factor` × their radius along the skeleton (one junction split in two).
 
 References
 ----------
@@ -43,8 +49,6 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
-
-from skeleton.model import Skeleton
 
 
 @dataclass(frozen=True)
