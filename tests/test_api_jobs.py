@@ -262,3 +262,25 @@ def test_openapi_documents_every_job_kind_under_v1(tmp_path):
     assert {"skeleton", "match", "joints", "wait"} <= set(mapping)
     assert "HTTPBearer" in doc["components"]["securitySchemes"]
     assert doc["paths"]["/api/v1/rig/move"]["post"]["responses"]["409"]["content"]["application/json"]
+
+
+def test_client_uploads_submits_waits_downloads(tmp_path):
+    from api.client import ApiClientError, ScanrigClient
+    s = settings(tmp_path / "data")
+    queue = JobQueue(s)
+    src = tmp_path / "pose.json"
+    src.write_text(json.dumps(skeleton_doc(10.0)))
+    with live_server(s, queue) as url, running_workers(queue, 1), ScanrigClient(url, client_name="cli") as c:
+        sk = c.upload("skeleton", src)
+        assert sk["name"] == "pose.json" and c.artefacts("skeleton")["total"] == 1
+        job = c.wait(c.submit("match", skeleton_a=sk["id"], skeleton_b=sk["id"])["id"], 20)
+        assert job["state"] == "succeeded" and job["owner"] == "cli"
+        out = c.download(job["result"], tmp_path / "match.json")
+        assert json.loads(out.read_text())["format"] == "scanrig.match/v1"
+        assert [j["id"] for j in c.jobs(kind="match")["items"]] == [job["id"]]
+        with pytest.raises(ApiClientError) as e:
+            c.cancel(job["id"])
+        assert e.value.status == 409 and "succeeded" in e.value.message
+        with pytest.raises(ApiClientError) as e:
+            c.download("0" * 64, tmp_path / "x")
+        assert e.value.status == 404 and not (tmp_path / "x").exists()
