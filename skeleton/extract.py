@@ -177,6 +177,8 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
     t = time.perf_counter()
     rings = local_delaunay_one_rings(upts, int(k))
     timings["neighbourhood"] = time.perf_counter() - t
+    if len(rings.triangles) == 0:
+        raise InputError("point cloud: no neighbourhood spans a surface (all points collinear?)")
     n = len(upts)
     g = sp.csr_matrix((np.ones(len(rings.edges)), (rings.edges[:, 0], rings.edges[:, 1])), shape=(n, n))
     n_comp, comp = connected_components(g, directed=False)
@@ -185,7 +187,7 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
     big = [int(c) for c in order if sizes[c] >= MIN_POINTS]
     if not big:
         raise InputError(f"point cloud: no connected piece has {MIN_POINTS} points "
-                         f"(largest {int(sizes.max())}); the cloud is too sparse for k={k}")
+                         f"(largest {int(sizes.max())}); the cloud is too sparse or degenerate for k={k}")
     if components == "error" and n_comp > 1:
         raise ComponentsError([int(sizes[c]) for c in order])
     chosen = big[:1] if components == "largest" else big

@@ -144,6 +144,12 @@ def test_all_copies_of_one_point_is_too_few():
         extract_skeleton(np.ones((200, 3)))
 
 
+def test_collinear_points_are_named():
+    line = np.column_stack([np.linspace(0, 100, 500), np.zeros(500), np.zeros(500)])
+    with pytest.raises(InputError, match="collinear"):
+        extract_skeleton(line)
+
+
 def test_bad_k():
     pts = capsule_union(Y_SHAPE, 500, seed=9)
     with pytest.raises(InputError, match="k=2"):
