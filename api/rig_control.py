@@ -15,6 +15,7 @@ sees its axis stopped and fails. Until that operation has ended the stop is repe
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import threading
 import time
@@ -22,6 +23,7 @@ from dataclasses import asdict, dataclass
 from typing import Any, Callable
 
 from api.errors import ApiError, Conflict
+from api.storage import json_default
 from rig.rig import Rig
 
 log = logging.getLogger(__name__)
@@ -180,7 +182,9 @@ class RigControl:
 
     # -- state --------------------------------------------------------------------------------
     def status(self) -> dict:
-        devices = {name: asdict(s) for name, s in self.rig.status().items()}
+        # Drivers may report numpy scalars; the status must be plain JSON.
+        devices = json.loads(json.dumps({name: asdict(s) for name, s in self.rig.status().items()},
+                                        default=json_default))
         lease = self.current_lease()
         op = self.operation
         return {"devices": devices, "connect_error": self.connect_error,

@@ -65,7 +65,8 @@ def check_name(name: str, field: str = "query.name") -> str:
     return name
 
 
-def _plain(v: object) -> object:
+def json_default(v: object) -> object:
+    """`json.dumps` default: numpy scalars and arrays as plain numbers and lists."""
     import numpy as np
     if isinstance(v, np.generic):
         return v.item()
@@ -177,7 +178,7 @@ class ArtefactStore:
 
     def put_json(self, doc: dict, kind: str, name: str, meta: dict | None = None) -> Artefact:
         """Store `doc` as strict JSON (numpy scalars and arrays become numbers and lists)."""
-        return self.put_bytes(json.dumps(doc, allow_nan=False, default=_plain).encode(), kind, name, meta)
+        return self.put_bytes(json.dumps(doc, allow_nan=False, default=json_default).encode(), kind, name, meta)
 
     def _row(self, ident: str) -> Artefact | None:
         rows = self.db.read("SELECT * FROM artefacts WHERE id = ?", (ident,))

@@ -204,3 +204,18 @@ def test_listing_paginates(service):
     assert r.status_code == 422 and r.json()["fields"][0]["field"] == "query.limit"
     assert client.get("/api/v1/artefacts", params={"kind": "Bogus!"}).status_code == 422
     assert client.get("/api/v1/artefacts", params={"kind": "bogus"}).json()["total"] == 0
+
+
+def test_oversized_bodies_over_a_real_socket(tmp_path):
+    """Through uvicorn: a 20 MB body against a 200 kB limit is answered 413 (not a reset
+    connection) and the server goes on serving."""
+    import httpx
+
+    from api_fixtures import live_server
+    s = settings(tmp_path / "data", max_upload_bytes=200_000)
+    with live_server(s) as url:
+        r = httpx.post(url + "/api/v1/clouds", content=b"\0" * 20_000_000, timeout=20)
+        assert r.status_code == 413 and r.json()["error"] == "too_large"
+        r = httpx.post(url + "/api/v1/clouds", content=(b"\0" * 100_000 for _ in range(200)), timeout=20)
+        assert r.status_code == 413
+        assert httpx.get(url + "/api/v1/clouds").json()["total"] == 0
