@@ -6,8 +6,12 @@ directions from the node to the points `scale` mm back and ahead, so that a dens
 noisy skeleton gives the same answer as a sparse one). The change of rotation at the node
 between two poses is the angle between the outgoing bones once the incoming bones are brought
 onto each other by the smallest rotation; a node's score is the largest change over all pose
-pairs. Joints are the nodes whose score exceeds `threshold_deg` and is the largest within
-`scale` along the path.
+pairs; the union registers the poses only up to a few millimetres, so each pose's bend is
+compared with the most similar bend of the other pose within a small slack along the path.
+Joints are the nodes whose score exceeds `threshold_deg` and is the largest within `scale`
+along the path, away from branch nodes (where the curve skeleton turns by construction).
+Each joint is then placed at the centre its child bone turns about (`_on_child_axis`), not
+on the skeleton node, which runs a centimetre inside shoulders and hips.
 
 A figure seldom moves every joint in the poses it was scanned in. Symmetric limbs (sibling
 leaf branches of one branch node whose lengths agree within `symmetry_tolerance`) share their
@@ -40,17 +44,20 @@ class Joints:
     by_symmetry : (J,) bool ndarray
         Joints placed on a twin limb rather than detected.
     union : UnionSkeleton
+    positions : (P, J, 3) float ndarray
+        Joint positions in every pose, mm (the nodes' positions, or placed on the axis of
+        the bone leaving each joint, see `detect_joints`).
     """
 
     nodes: np.ndarray
     score_deg: np.ndarray
     by_symmetry: np.ndarray
     union: UnionSkeleton
+    positions: np.ndarray
 
     def xyz(self, pose: int | None = None) -> np.ndarray:
         """(J, 3) joint positions in `pose` (default the reference), mm."""
-        p = self.union.positions[self.union.reference if pose is None else pose]
-        return p[self.nodes]
+        return self.positions[self.union.reference if pose is None else pose]
 
     def to_json(self) -> dict:
         return {"format": "scanrig.joints/v1", "units": "mm",
@@ -107,38 +114,60 @@ def _smooth(poly: np.ndarray, s: np.ndarray, sigma: float) -> np.ndarray:
     return (w @ poly) / w.sum(axis=1, keepdims=True)
 
 
-def bend_change(union: UnionSkeleton, path: list[int], scale: float) -> np.ndarray:
+def _bones(poly: np.ndarray, s: np.ndarray, at: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Unit bones before and after arc positions `at` (any shape) of a polyline: towards the
+    points `scale` back and ahead."""
+    here = _points_at(poly, s, at.ravel())
+    back = _points_at(poly, s, at.ravel() - scale)
+    ahead = _points_at(poly, s, at.ravel() + scale)
+    shape = at.shape + (3,)
+    return _unit(here - back).reshape(shape), _unit(ahead - here).reshape(shape)
+
+
+def bend_change(union: UnionSkeleton, path: list[int], scale: float,
+                slack: float | None = None) -> np.ndarray:
     """Per node of `path`: the largest change of its bend between any two poses, degrees.
 
     Each pose's path is first smoothed along its arc length (σ = `scale` / 4), so that the
-    sampling noise of an extracted skeleton does not read as bending. Nodes closer than
-    `scale` to either end of the path score 0 (no bone on one side)."""
+    sampling noise of an extracted skeleton does not read as bending. The union registers
+    the poses only up to a few millimetres, and near a bend that never changes (where a limb
+    leaves the torso) such a shift alone reads as a change of bend: so the node's bend in one
+    pose is compared with the most similar bend of the other pose within `slack` mm along
+    the path (default `scale` / 2), both ways. Nodes closer than `scale` to either end of the
+    path score 0 (no bone on one side)."""
+    if slack is None:
+        slack = scale / 2.0
     P = union.n_poses
     poly = union.positions[:, path]                                # (P, L, 3)
     s = np.concatenate([np.zeros((P, 1)),
                         np.cumsum(np.linalg.norm(np.diff(poly, axis=1), axis=2), axis=1)], axis=1)
     poly = np.stack([_smooth(poly[p], s[p], scale / 4.0) for p in range(P)])
-    before, after = [], []
-    for p in range(P):
-        back = _points_at(poly[p], s[p], s[p] - scale)
-        ahead = _points_at(poly[p], s[p], s[p] + scale)
-        before.append(_unit(poly[p] - back))
-        after.append(_unit(ahead - poly[p]))
-    before, after = np.array(before), np.array(after)               # (P, L, 3)
-    valid = (s >= scale - 1e-9) & (s <= s[:, -1:] - scale + 1e-9)
+    shifts = np.linspace(-slack, slack, 2 * max(int(np.ceil(slack / (scale / 8.0))), 0) + 1)
+    at = s[:, :, None] + shifts[None, None, :]                      # (P, L, M)
+    bones = [_bones(poly[p], s[p], at[p], scale) for p in range(P)]
+    before = np.stack([b for b, _ in bones])                        # (P, L, M, 3)
+    after = np.stack([a for _, a in bones])
+    valid = (at >= scale - 1e-9) & (at <= s[:, -1:, None] - scale + 1e-9)
+    centre = len(shifts) // 2
     change = np.zeros(len(path))
+
+    def one_way(p: int, q: int) -> np.ndarray:
+        R = _minimal_rotation(np.broadcast_to(before[p][:, centre:centre + 1], before[q].shape), before[q])
+        moved = np.einsum("lmij,lj->lmi", R, after[p][:, centre])
+        ang = np.degrees(np.arccos(np.clip(np.einsum("lmi,lmi->lm", moved, after[q]), -1, 1)))
+        ang = np.where(valid[q], ang, np.inf).min(axis=1)
+        return np.where(valid[p][:, centre] & np.isfinite(ang), ang, 0.0)
+
     for p in range(P):
         for q in range(p + 1, P):
-            R = _minimal_rotation(before[p], before[q])
-            moved = np.einsum("lij,lj->li", R, after[p])
-            ang = np.degrees(np.arccos(np.clip(np.einsum("li,li->l", moved, after[q]), -1, 1)))
-            change = np.maximum(change, np.where(valid[p] & valid[q], ang, 0.0))
+            change = np.maximum(change, np.maximum(one_way(p, q), one_way(q, p)))
     return change
 
 
 def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
                   scale: float | None = None, symmetric: bool = True,
-                  symmetry_tolerance: float = 0.15) -> Joints:
+                  symmetry_tolerance: float = 0.15, junction_margin: float | None = None,
+                  localise: bool = True) -> Joints:
     """Joints of a union skeleton from the change of its bones' rotations between poses.
 
     Parameters
@@ -153,6 +182,13 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         Copy joints onto twin limbs (see the module docstring).
     symmetry_tolerance : float
         Relative length difference under which two sibling limbs are twins.
+    junction_margin : float, optional
+        Nodes closer than this along a path to a branch node are not joints, mm; default
+        `scale`. Where limbs leave the torso the curve skeleton turns by construction, and
+        the turn moves between poses with the junction itself.
+    localise : bool
+        Place each joint on the axis of the bone that leaves it (see `_on_child_axis`)
+        rather than on the skeleton node.
 
     Returns
     -------
@@ -165,18 +201,28 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
     if scale is None:
         extent = np.ptp(ref[shared], axis=0).max()
         scale = 0.04 * float(extent)
+    if junction_margin is None:
+        junction_margin = scale
     n = ref.shape[0]
+    adj = adjacency(n, union.edges)
+    valence = np.array([sum(bool(shared[w]) for w in a) for a in adj])
     score = np.zeros(n)
     peak = np.zeros(n, bool)
+    path_of: dict[int, list[int]] = {}
     paths = _paths_to_leaves(n, union.edges, union.root, shared)
     for path in paths:
         change = bend_change(union, path, scale)
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref[path], axis=0), axis=1))])
+        junctions = s[[k for k, u in enumerate(path) if valence[u] > 2]]
+        if junctions.size:
+            change = np.where(np.abs(s[:, None] - junctions[None]).min(axis=1) < junction_margin, 0.0, change)
         for k, node in enumerate(path):
             score[node] = max(score[node], change[k])
+            path_of.setdefault(node, path)
             near = np.abs(s - s[k]) <= scale
             if change[k] > threshold_deg and change[k] >= change[near].max():
                 peak[node] = True
+                path_of[node] = path
     nodes = list(np.flatnonzero(peak))
     # Two paths sharing a trunk can each report a peak a node apart: keep the stronger.
     nodes.sort(key=lambda u: -score[u])
@@ -190,7 +236,82 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         kept += added
         by_symmetry += [True] * len(added)
     kept_arr = np.array(kept, int)
-    return Joints(kept_arr, score[kept_arr], np.array(by_symmetry, bool), union)
+    located = union.positions[:, kept_arr].copy()
+    if localise:
+        for j, u in enumerate(kept):
+            located[:, j] = _on_child_axis(union, path_of[u], u, set(kept), scale)
+    return Joints(kept_arr, score[kept_arr], np.array(by_symmetry, bool), union, located)
+
+
+def _rigid(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation R and translation t with R @ src + t ≈ dst in least squares (Kabsch)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
+
+
+def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set[int],
+                   scale: float, prior: float = 0.05) -> np.ndarray:
+    """(P, 3) position of the joint at `node` in every pose, mm: the centre the bone leaving
+    it turns about.
+
+    A curve skeleton cuts the corner where a limb leaves the torso: it runs from the
+    junction straight to the limb, a centimetre or more inside the shoulder or the hip, so
+    the skeleton node is a poor joint position. The bone beyond the joint is rigid and its
+    axis passes through the joint in every pose. Each pose's child axis (a line fitted to
+    the path from `scale`/2 past the node up to 3 `scale`, or `scale`/2 before the next
+    joint) is brought into the reference pose by the rigid motion of the parent side (the
+    path up to `scale`/2 before the node, 4 `scale` long), and the joint is the point
+    nearest all these lines, with a weak pull (`prior`) towards the reference node's
+    projection on its own axis, which decides when the lines are parallel (a joint that
+    never moved). The result is carried back to every pose by the same parent motions."""
+    k = path.index(node)
+    P = union.n_poses
+    out = union.positions[:, node].copy()
+    ref_i = union.reference
+    ref = union.positions[ref_i][path]
+    s_ref = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref, axis=0), axis=1))])
+    later = [s_ref[i] for i in range(k + 1, len(path)) if path[i] in joints]
+    reach = min(3.0 * scale, (later[0] - s_ref[k]) - scale / 2.0) if later else 3.0 * scale
+    child = (s_ref >= s_ref[k] + scale / 2.0) & (s_ref <= s_ref[k] + reach)
+    parent = (s_ref <= s_ref[k] - scale / 2.0) & (s_ref >= s_ref[k] - 4.0 * scale)
+    if child.sum() < 2:
+        return out
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    motions: list[tuple[np.ndarray, np.ndarray] | None] = []
+    for p in range(P):
+        poly = union.positions[p][path]
+        if not np.isfinite(poly).all():
+            motions.append(None)
+            continue
+        if p == ref_i:
+            R, t = np.eye(3), np.zeros(3)
+        elif parent.sum() >= 2:
+            R, t = _rigid(poly[parent], ref[parent])
+        else:
+            motions.append(None)
+            continue
+        motions.append((R, t))
+        pts = poly[child] @ R.T + t
+        c = pts.mean(axis=0)
+        d = np.linalg.svd(pts - c, full_matrices=False)[2][0]
+        M = np.eye(3) - np.outer(d, d)
+        A += M
+        b += M @ c
+        if p == ref_i:
+            x0 = c + d * np.dot(ref[k] - c, d)
+    n_lines = sum(m is not None for m in motions)
+    A += prior * n_lines * np.eye(3)
+    b += prior * n_lines * x0
+    x = np.linalg.solve(A, b)
+    for p, m in enumerate(motions):
+        if m is not None:
+            R, t = m
+            out[p] = R.T @ (x - t)
+    return out
 
 
 def _mirror_joints(union: UnionSkeleton, joints: list[int], tolerance: float,

@@ -12,7 +12,8 @@ Algorithm 5 walks the two trees node by node with absolute distances along the b
 each branch is parametrised by its normalised arc length (0 at the end nearer the root, 1 at
 the other), which is the same walk with the two branches' lengths made equal; it keeps the
 union's nodes in step when a limb is longer in one scan (a straightened knee) than in
-another. The threshold is then a fraction of the branch (`merge_threshold`).
+another. The threshold is then a fraction of the branch (`merge_threshold`). Limbs may
+instead be registered from their leaf end in mm (``registration="leaf"``).
 
 After the union, every input has a position for every union node of the branches it shares
 with the reference, so the rotations of the union's bones can be compared between poses
@@ -79,18 +80,45 @@ class UnionSkeleton:
 
 @dataclass
 class _UnionBranch:
-    """A branch of the union: its key-node ends and the interior nodes' arc positions."""
+    """A branch of the union: its key-node ends, the interior nodes' arc positions and how
+    the inputs' paths are registered onto it."""
 
     ends: tuple[int, int]              # union node ids
-    arcs: list[float]                  # interior arc positions, sorted
+    arcs: list[float]                  # interior arc positions (normalised on the reference), sorted
+    length: float                      # the reference's branch length, mm
+    anchor: int | None                 # end (0 or 1) that is a leaf in the reference, if one is
     # For each input: that input's branch path oriented from ends[0], or None.
     paths: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def to_union(self, path: np.ndarray) -> np.ndarray:
+        """Union arc positions of the vertices of an input's `path` (oriented from ends[0])."""
+        s = _arc_lengths(path)
+        if self.anchor is None or self.length <= 0:
+            return _arc_params(path)
+        if self.anchor == 1:
+            return 1.0 - (s[-1] - s) / self.length
+        return s / self.length
+
+    def from_union(self, path: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Points of an input's `path` at union arc positions `t`."""
+        s = _arc_lengths(path)
+        if self.anchor is None or self.length <= 0:
+            return _at(path, t)
+        if self.anchor == 1:
+            target = s[-1] - (1.0 - t) * self.length
+        else:
+            target = t * self.length
+        return np.stack([np.interp(target, s, path[:, c]) for c in range(3)], axis=-1)
+
+
+def _arc_lengths(xyz: np.ndarray) -> np.ndarray:
+    """Cumulative arc length of a polyline's vertices, mm."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
 
 
 def _arc_params(xyz: np.ndarray) -> np.ndarray:
     """Normalised cumulative arc length of a polyline's vertices (0 … 1)."""
-    seg = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s = _arc_lengths(xyz)
     return s / s[-1] if s[-1] > 0 else np.linspace(0.0, 1.0, len(xyz))
 
 
@@ -150,7 +178,7 @@ def add_skeleton(branches: list[_UnionBranch], key_images: dict[int, int], index
         if br.ends[0] != image:
             path = path[::-1]
         ub.paths[index] = path
-        ub.arcs = _merge(ub.arcs, _arc_params(path)[1:-1], threshold)
+        ub.arcs = _merge(ub.arcs, ub.to_union(path)[1:-1], threshold)
         used.add(k)
     if match is None:
         return
@@ -165,9 +193,15 @@ def add_skeleton(branches: list[_UnionBranch], key_images: dict[int, int], index
                 break
 
 
+def _leaf_anchor(leaf: np.ndarray, ends: tuple[int, int]) -> int | None:
+    """The end of a branch that inputs are registered from: its only leaf end, if it has one."""
+    a, b = bool(leaf[ends[0]]), bool(leaf[ends[1]])
+    return 0 if a and not b else 1 if b and not a else None
+
+
 def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
                    merge_threshold: float = 0.02, junction_merge: float | None = 0.15,
-                   **match_options) -> UnionSkeleton:
+                   registration: str = "arc", **match_options) -> UnionSkeleton:
     """Bring several skeletons of one figure to one topology (section 5.3).
 
     Parameters
@@ -180,6 +214,14 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         Branch nodes closer along the skeleton than this fraction of the reference's largest
         extent are merged first (`skeleton.branches.merge_junctions`), so that a junction
         split in one scan matches its single counterpart in another. None turns it off.
+    registration : {"arc", "leaf"}
+        How an input's branch is laid onto the reference's: ``"arc"`` by normalised arc
+        length (both ends anchored); ``"leaf"`` by distance in mm from the branch's leaf end
+        for branches with one leaf end (a limb), so that a junction that moves between
+        poses (arms close to the body) does not stretch the limb's registration. On the
+        simulated humanoid the hands end within a millimetre of the true hand ends and the
+        elbows lie 69–70 mm from them in every pose, but a crouching figure's feet end near
+        the ankles, 26 mm short, which "leaf" cannot absorb (see bench/bench_joints.py).
     match_options
         Passed to `match_skeletons`.
 
@@ -189,6 +231,8 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
     """
     if len(skeletons) < 1:
         raise ValueError("union_skeleton needs at least one skeleton")
+    if registration not in ("arc", "leaf"):
+        raise ValueError(f"registration={registration!r}: expected 'arc' or 'leaf'")
     if junction_merge is not None:
         extent = max(float(np.ptp(np.asarray(n, float), axis=0).max()) for n, _ in skeletons)
         skeletons = [merge_junctions(n, e, junction_merge * extent) for n, e in skeletons]
@@ -208,7 +252,10 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
 
     # Union key nodes: the reference's key nodes, numbered first.
     key_of_ref = {u: u for u in range(len(ref_graph.key_nodes))}
-    branches = [_UnionBranch(br.ends, []) for br in ref_graph.branches]
+    leaf = ref_graph.valence == 1
+    branches = [_UnionBranch(br.ends, [], br.length,
+                             _leaf_anchor(leaf, br.ends) if registration == "leaf" else None)
+                for br in ref_graph.branches]
     extras: list[tuple[int, int, np.ndarray]] = []
     for i, (n, _) in enumerate(skeletons):
         m = matches[i]
@@ -236,7 +283,7 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
             ids.append(len(pos))
             p = np.full((P, 3), np.nan)
             for i, path in ub.paths.items():
-                p[i] = _at(path, np.array([tk]))[0]
+                p[i] = ub.from_union(path, np.array([tk]))[0]
             pos.append(p)
             branch_of.append(j)
             arc_of.append(float(tk))
