@@ -177,7 +177,8 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
     threshold_deg : float
         A node whose bend changes by more than this between some pair of poses is a joint.
     scale : float, optional
-        Bone length used to measure bends, mm; default 4 % of the reference's largest extent.
+        Bone length used to measure bends, mm; default 5.5 % of the largest extent of the
+        median pose (long enough to span an extracted skeleton's rounded elbow).
     symmetric : bool
         Copy joints onto twin limbs (see the module docstring).
     symmetry_tolerance : float
@@ -199,8 +200,9 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
     shared = union.shared()
     ref = union.positions[union.reference]
     if scale is None:
-        extent = np.ptp(ref[shared], axis=0).max()
-        scale = 0.04 * float(extent)
+        # The median pose's extent: a crouching reference would shrink the bones.
+        extent = np.median([np.ptp(p[shared], axis=0).max() for p in union.positions])
+        scale = 0.055 * float(extent)
     if junction_margin is None:
         junction_margin = scale
     n = ref.shape[0]
@@ -239,13 +241,24 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
     located = union.positions[:, kept_arr].copy()
     if localise:
         for j, u in enumerate(kept):
-            located[:, j] = _on_child_axis(union, path_of[u], u, set(kept), scale)
+            located[:, j] = _on_child_axis(union, path_of[u], u, set(kept), valence > 2, scale)
     return Joints(kept_arr, score[kept_arr], np.array(by_symmetry, bool), union, located)
 
 
-def _rigid(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation R and translation t with R @ src + t ≈ dst in least squares (Kabsch)."""
+def _rigid(src: np.ndarray, dst: np.ndarray, flat: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation R and translation t with R @ src + t ≈ dst in least squares (Kabsch), for
+    two corresponding point sequences. When the points are nearly collinear (second
+    principal spread under `flat` of the first) their roll is unknown: R is then the
+    smallest rotation between the two sequences' axes (oriented first to last point)."""
     cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    spread = np.linalg.svd(src - cs, compute_uv=False)
+    if len(spread) < 2 or spread[1] < flat * spread[0]:
+        axes = []
+        for pts in (src, dst):
+            d = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)[2][0]
+            axes.append(d if np.dot(d, pts[-1] - pts[0]) >= 0 else -d)
+        R = _minimal_rotation(axes[0], axes[1])
+        return R, cd - R @ cs
     U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T
@@ -253,7 +266,7 @@ def _rigid(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set[int],
-                   scale: float, prior: float = 0.05) -> np.ndarray:
+                   branch_nodes: np.ndarray, scale: float, prior: float = 0.05) -> np.ndarray:
     """(P, 3) position of the joint at `node` in every pose, mm: the centre the bone leaving
     it turns about.
 
@@ -262,8 +275,10 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
     the skeleton node is a poor joint position. The bone beyond the joint is rigid and its
     axis passes through the joint in every pose. Each pose's child axis (a line fitted to
     the path from `scale`/2 past the node up to 3 `scale`, or `scale`/2 before the next
-    joint) is brought into the reference pose by the rigid motion of the parent side (the
-    path up to `scale`/2 before the node, 4 `scale` long), and the joint is the point
+    joint) is brought into the reference pose by the rigid motion of the parent bone (the
+    path from the previous joint up to `scale`/2 before this one, at most 4 `scale`; for
+    the first joint of a limb, the 4 `scale` of trunk before the branch node the limb
+    leaves; `branch_nodes` (N,) bool marks the union's branch nodes), and the joint is the point
     nearest all these lines, with a weak pull (`prior`) towards the reference node's
     projection on its own axis, which decides when the lines are parallel (a joint that
     never moved). The result is carried back to every pose by the same parent motions."""
@@ -276,7 +291,19 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
     later = [s_ref[i] for i in range(k + 1, len(path)) if path[i] in joints]
     reach = min(3.0 * scale, (later[0] - s_ref[k]) - scale / 2.0) if later else 3.0 * scale
     child = (s_ref >= s_ref[k] + scale / 2.0) & (s_ref <= s_ref[k] + reach)
-    parent = (s_ref <= s_ref[k] - scale / 2.0) & (s_ref >= s_ref[k] - 4.0 * scale)
+    # The parent bone: from the previous joint of the limb, or, for the first joint of a
+    # limb, the trunk before the branch node the limb leaves (a limb's first stretch moves
+    # with the limb, the trunk does not).
+    end = s_ref[k] - scale / 2.0
+    junctions = [s_ref[i] for i in range(k) if branch_nodes[path[i]]]
+    earlier = [s_ref[i] for i in range(k) if path[i] in joints]
+    start = end - 4.0 * scale
+    if earlier and (not junctions or earlier[-1] > junctions[-1]):
+        start = max(start, earlier[-1] + scale / 2.0)
+    elif junctions:
+        end = junctions[-1]
+        start = end - 4.0 * scale
+    parent = (s_ref <= end) & (s_ref >= start)
     if child.sum() < 2:
         return out
     A = np.zeros((3, 3))
