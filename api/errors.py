@@ -79,6 +79,15 @@ def _loc(loc: tuple) -> str:
     return ".".join(str(p) for p in loc)
 
 
+def _field_error(e: dict) -> dict[str, str]:
+    if e.get("type") == "json_invalid":
+        # FastAPI puts the character offset where a field would be.
+        where = e["loc"][1] if len(e["loc"]) > 1 else "?"
+        detail = (e.get("ctx") or {}).get("error", "")
+        return {"field": "body", "reason": f"not valid JSON at character {where}: {detail}".rstrip(": ")}
+    return {"field": _loc(e["loc"]), "reason": e["msg"]}
+
+
 def _allowed(request: Request) -> set[str]:
     methods: set[str] = set()
     for route in request.app.routes:
@@ -97,7 +106,7 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
-        fields = [{"field": _loc(e["loc"]), "reason": e["msg"]} for e in exc.errors()]
+        fields = [_field_error(e) for e in exc.errors()]
         message = "; ".join(f"{f['field']}: {f['reason']}" for f in fields) or "invalid request"
         return JSONResponse(_body("invalid", message, fields), status_code=422)
 

@@ -6,7 +6,6 @@ types); times are ISO 8601 UTC.
 """
 from __future__ import annotations
 
-import math
 from datetime import datetime, timezone
 from typing import Any, Literal
 
@@ -162,7 +161,7 @@ class RigStatus(BaseModel):
 
 
 class MoveRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     turntable_deg: float | None = Field(None, description="absolute turntable angle, degrees")
     elevation_deg: float | None = Field(None, description="absolute arm elevation, degrees")
 
@@ -170,10 +169,6 @@ class MoveRequest(BaseModel):
     def _something(self) -> "MoveRequest":
         if self.turntable_deg is None and self.elevation_deg is None:
             raise ValueError("give turntable_deg and/or elevation_deg")
-        for name in ("turntable_deg", "elevation_deg"):
-            v = getattr(self, name)
-            if v is not None and not math.isfinite(v):
-                raise ValueError(f"{name} must be a finite number")
         return self
 
 
@@ -187,7 +182,7 @@ class Positions(BaseModel):
 
 
 class LeaseRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     purpose: str = Field("manual", max_length=200)
     ttl_s: float = Field(300.0, gt=0, le=86400)
 

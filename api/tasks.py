@@ -36,8 +36,8 @@ class JobFailed(Exception):
 
 
 class JobParams(BaseModel):
-    # Strict: `false` is not a number of seconds, "3" is not a count.
-    model_config = ConfigDict(extra="forbid", strict=True)
+    # Strict: `false` is not a number of seconds, "3" is not a count, NaN is not a tolerance.
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     kind: str
 
 

@@ -179,6 +179,12 @@ def test_submit_is_validated_field_by_field(service, tmp_path):
         r = c.post("/api/v1/jobs", json=body)
         assert r.status_code == 422, (body, r.text)
         assert r.json()["fields"][0]["field"].startswith(field), (body, r.json())
+    # Literals that Python's JSON reader takes but JSON does not.
+    for raw, field in ((f'{{"kind": "match", "skeleton_a": "{sk}", "skeleton_b": "{sk}", "tolerance": Infinity}}',
+                        "body.match.tolerance"), ('{"kind": "wait", "step_s": NaN}', "body.wait.step_s"),
+                       ('{"kind": "wait", "steps": false}', "body.wait.steps"), ("{kind", "body")):
+        r = c.post("/api/v1/jobs", content=raw, headers={"Content-Type": "application/json"})
+        assert r.status_code == 422 and r.json()["fields"][0]["field"] == field, r.text
     assert c.get("/api/v1/jobs").json()["total"] == 0
 
 

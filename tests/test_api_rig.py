@@ -51,8 +51,9 @@ def test_status_and_moves(tmp_path):
         assert c.get("/api/v1/rig").json()["devices"]["turntable"]["detail"]["position_deg"] == pytest.approx(45)
         r = c.post("/api/v1/rig/move", json={})
         assert r.status_code == 422 and "turntable_deg" in r.json()["message"]
-        r = c.post("/api/v1/rig/move", json={"turntable_deg": "fast"})
-        assert r.status_code == 422 and r.json()["fields"][0]["field"] == "body.turntable_deg"
+        for bad in ('{"turntable_deg": "fast"}', '{"turntable_deg": NaN}', '{"turntable_deg": true}'):
+            r = c.post("/api/v1/rig/move", content=bad, headers={"Content-Type": "application/json"})
+            assert r.status_code == 422 and r.json()["fields"][0]["field"] == "body.turntable_deg", r.text
         assert c.post("/api/v1/rig/home").json() == pytest.approx({"turntable_deg": 0, "elevation_deg": 0})
 
 
