@@ -257,17 +257,31 @@ class JobTable:
         return self.get(job_id)
 
     # -- supervision --------------------------------------------------------------------------
-    def sweep(self, stale_after_s: float, host: str | None = None) -> list[str]:
+    def sweep(self, stale_after_s: float, host: str | None = None,
+              timeout_s: float | None = None) -> list[str]:
         """Recover running jobs whose worker is gone; return the ids put back in the queue.
 
         A worker is gone when its heartbeat is older than `stale_after_s`, or, for a worker on
-        this host, when its process no longer exists."""
+        this host, when its process no longer exists. A job running longer than `timeout_s`
+        fails (not re-queued: a run that hangs would hang again); its worker's late result is
+        dropped by the lease."""
         now = time.time()
         host = socket.gethostname() if host is None else host
-        rows = self.db.read("SELECT id, worker, host, pid, heartbeat, attempts, max_attempts"
+        rows = self.db.read("SELECT id, worker, host, pid, heartbeat, started, attempts, max_attempts"
                             " FROM jobs WHERE state = 'running'")
         requeued = []
         for r in rows:
+            if timeout_s is not None and now - (r["started"] or now) > timeout_s:
+                with self.db.write() as conn:
+                    why = (f"ran longer than the job timeout of {timeout_s:g} s on worker {r['worker']} "
+                           f"(attempt {r['attempts']} of {r['max_attempts']})")
+                    cur = conn.execute(
+                        "UPDATE jobs SET state = 'failed', error = ?, finished = ?, updated = ?"
+                        " WHERE id = ? AND state = 'running' AND worker = ? AND attempts = ?",
+                        (why, now, now, r["id"], r["worker"], r["attempts"]))
+                    if cur.rowcount == 1:
+                        self._append(conn, r["id"], {"t": now, "event": "failed", "reason": why})
+                continue
             if r["host"] == host and r["pid"] is not None and not pid_alive(r["pid"]):
                 why = f"worker {r['worker']} (pid {r['pid']}) died"
             elif now - (r["heartbeat"] or 0) > stale_after_s:

@@ -91,7 +91,7 @@ class JobQueue:
     def supervise(self) -> list[str]:
         """One sweep: re-queue the jobs of dead workers, and (every `lost_after_s` / 2, as it
         reads the whole queue) the jobs the queue lost."""
-        again = self.table.sweep(self.settings.stale_after_s, self.host)
+        again = self.table.sweep(self.settings.stale_after_s, self.host, self.settings.job_timeout_s)
         for j in again:
             log.warning("job %s: its worker died; queued again", j)
             self.enqueue(j)

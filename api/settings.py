@@ -48,6 +48,7 @@ class Settings(BaseSettings):
     max_skeleton_nodes: int = Field(1_000_000, gt=0)
 
     job_max_attempts: int = Field(3, ge=1, le=20, description="runs of one job before it fails")
+    job_timeout_s: float = Field(6 * 3600.0, gt=0, description="a run longer than this fails")
     heartbeat_s: float = Field(1.0, gt=0, description="how often a running job proves its worker lives")
     stale_after_s: float = Field(15.0, gt=0, description="a heartbeat older than this means a dead worker")
     supervise_s: float = Field(1.0, gt=0, description="period of the dead-worker sweep")

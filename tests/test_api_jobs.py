@@ -290,3 +290,16 @@ def test_client_uploads_submits_waits_downloads(tmp_path):
         with pytest.raises(ApiClientError) as e:
             c.download("0" * 64, tmp_path / "x")
         assert e.value.status == 404 and not (tmp_path / "x").exists()
+
+
+def test_a_run_over_the_job_timeout_fails_and_its_late_result_is_dropped(table):
+    job = table.submit("wait", {}, "t", 3)
+    lease = table.claim(job.id, "slow", 1, "thishost")
+    assert table.sweep(stale_after_s=60, host="otherhost", timeout_s=10) == []
+    time.sleep(0.3)
+    table.heartbeat(lease)  # alive, but too slow
+    assert table.sweep(stale_after_s=60, host="otherhost", timeout_s=0.2) == []
+    j = table.get(job.id)
+    assert j.state == "failed" and "job timeout of 0.2 s" in j.error
+    with pytest.raises(LeaseLost):
+        table.finish(lease, "0" * 64)
