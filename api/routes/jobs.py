@@ -10,8 +10,8 @@ import logging
 from typing import Annotated, Union
 
 from fastapi import APIRouter, Body, Depends, Path, Query
-from pydantic import Field
 from fastapi.responses import StreamingResponse
+from pydantic import Field
 
 from api.auth import Caller, get_caller
 from api.deps import get_queue, get_settings, get_store, get_table
