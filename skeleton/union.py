@@ -1,7 +1,8 @@
 """Topological mapping and the union skeleton (the paper's section 5.3 and Algorithm 5).
 
 The skeletons of one figure scanned in several poses are brought to one topology: the input
-with the fewest nodes is the reference; it is matched with every other input
+with the fewest nodes is the reference (among those of the most common topology, see
+`_reference`); it is matched with every other input
 (`skeleton.matching.match_skeletons`); then every input is added into the union
 (`add_skeleton`), walking each matched pair of topological branches from the end nearer the
 root by distance along the branch and inserting a union node wherever an input has a node
@@ -43,7 +44,8 @@ class UnionSkeleton:
     root : int
         Union node of the reference's central branch node.
     reference : int
-        Index of the reference input (the one with the fewest nodes).
+        Index of the reference input (the one with the fewest nodes among the inputs of
+        the most common topology).
     branch : (N,) int ndarray
         Union branch each node lies on (key nodes: -1).
     arc : (N,) float ndarray
@@ -138,6 +140,17 @@ def _merge(arcs: list[float], new: np.ndarray, threshold: float) -> list[float]:
     return sorted(out)
 
 
+def _fill(arcs: list[float], gap: float) -> list[float]:
+    """`arcs` with evenly spaced positions added in every interval of (0, 1) longer than
+    `gap`."""
+    knots = [0.0] + list(arcs) + [1.0]
+    out = list(arcs)
+    for a, b in zip(knots[:-1], knots[1:]):
+        k = int(np.ceil((b - a) / gap)) if gap > 0 else 1
+        out += list(np.linspace(a, b, k + 1)[1:-1]) if k > 1 else []
+    return sorted(out)
+
+
 def add_skeleton(branches: list[_UnionBranch], key_images: dict[int, int], index: int,
                  graph: CollapsedGraph, nodes: np.ndarray, match: Match | None,
                  key_of_ref: dict[int, int], threshold: float,
@@ -199,9 +212,19 @@ def _leaf_anchor(leaf: np.ndarray, ends: tuple[int, int]) -> int | None:
     return 0 if a and not b else 1 if b and not a else None
 
 
+def _reference(skeletons: list[tuple[np.ndarray, np.ndarray]]) -> int:
+    """The reference input: the one with the fewest nodes (section 5.3) among those whose
+    topology (sorted key-node valences) is the most common, so that one scan whose
+    extraction lost a limb does not impose its topology on the others."""
+    shapes = [tuple(sorted(collapse(np.asarray(n, float), e).valence.tolist())) for n, e in skeletons]
+    common = max(set(shapes), key=lambda t: (shapes.count(t), -min(len(skeletons[i][0]) for i, x in enumerate(shapes) if x == t)))
+    return min((i for i, t in enumerate(shapes) if t == common), key=lambda i: len(skeletons[i][0]))
+
+
 def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
                    merge_threshold: float = 0.02, junction_merge: float | None = 0.15,
-                   registration: str = "arc", **match_options) -> UnionSkeleton:
+                   registration: str = "arc", node_spacing: float | None = 0.01,
+                   **match_options) -> UnionSkeleton:
     """Bring several skeletons of one figure to one topology (section 5.3).
 
     Parameters
@@ -214,6 +237,9 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         Branch nodes closer along the skeleton than this fraction of the reference's largest
         extent are merged first (`skeleton.branches.merge_junctions`), so that a junction
         split in one scan matches its single counterpart in another. None turns it off.
+    node_spacing : float or None
+        Union branches get extra nodes wherever their nodes would be further apart than
+        this fraction of the largest extent. None keeps only the inputs' nodes.
     registration : {"arc", "leaf"}
         How an input's branch is laid onto the reference's: ``"arc"`` by normalised arc
         length (both ends anchored); ``"leaf"`` by distance in mm from the branch's leaf end
@@ -233,10 +259,10 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         raise ValueError("union_skeleton needs at least one skeleton")
     if registration not in ("arc", "leaf"):
         raise ValueError(f"registration={registration!r}: expected 'arc' or 'leaf'")
+    extent = max(float(np.ptp(np.asarray(n, float), axis=0).max()) for n, _ in skeletons)
     if junction_merge is not None:
-        extent = max(float(np.ptp(np.asarray(n, float), axis=0).max()) for n, _ in skeletons)
         skeletons = [merge_junctions(n, e, junction_merge * extent) for n, e in skeletons]
-    ref = int(np.argmin([len(n) for n, _ in skeletons]))
+    ref = _reference(skeletons)
     ref_nodes, ref_edges = (np.asarray(x) for x in skeletons[ref])
     ref_graph = collapse(ref_nodes, ref_edges)
     matches: list[Match | None] = []
@@ -265,6 +291,12 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
                      merge_threshold, found)
         extras += [(i, hang, path) for hang, path in found]
 
+    if node_spacing is not None:
+        # An extracted skeleton spans a smooth stretch (the neck) with one long edge; the
+        # union needs nodes there to carry a joint.
+        gap = node_spacing * extent
+        for ub in branches:
+            ub.arcs = _fill(ub.arcs, gap / ub.length if ub.length > 0 else 1.0)
     n_key = len(ref_graph.key_nodes)
     P = len(skeletons)
     pos: list[np.ndarray] = [np.full((P, 3), np.nan) for _ in range(n_key)]
