@@ -22,12 +22,15 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from rig.errors import ConfigError
 from rig.head import HeadGeometry
+
+if TYPE_CHECKING:
+    from rig.markers import MarkerField
 
 
 class _Section(BaseModel):
@@ -153,6 +156,19 @@ class SimSceneConfig(_Section):
     figure: str | None = None        # "BODY:POSE" of a procedural figure
     noise: bool = True               # read and shot noise on
     seed: int = 0
+    print_markers: bool = False      # the table shows the rig's [markers] field (else plain grey)
+
+
+class MarkersConfig(_Section):
+    """The coded circle marker field printed on the turntable (`rig.markers`)."""
+
+    file: str | None = None          # a field JSON (MarkerField.save); None: the standard field
+
+    def field(self) -> "MarkerField":
+        """The `rig.markers.MarkerField` this section names."""
+        from rig.markers import MarkerField, standard_field
+
+        return standard_field() if self.file is None else MarkerField.load(self.file)
 
 
 TurntableConfig = Annotated[GrblTurntableConfig | SimAxisConfig, Field(discriminator="driver")]
@@ -162,13 +178,14 @@ ProjectorConfig = Annotated[FramebufferProjectorConfig | SimProjectorConfig, Fie
 
 
 class RigDescription(_Section):
-    """Everything known about a rig: its drivers, soft limits and head geometry."""
+    """Everything known about a rig: its drivers, soft limits, head geometry and marker field."""
 
     turntable: TurntableConfig = SimAxisConfig(driver="sim")
     arm: ArmConfig = SimArmConfig(driver="sim")
     camera: CameraConfig = SimCameraConfig(driver="sim")
     projector: ProjectorConfig = SimProjectorConfig(driver="sim")
     head: HeadConfig = HeadConfig()
+    markers: MarkersConfig = MarkersConfig()
     sim: SimSceneConfig = SimSceneConfig()
 
     @staticmethod

@@ -88,8 +88,9 @@ class SimWorld:
     @staticmethod
     def from_description(description: RigDescription) -> "SimWorld":
         """A world for `description`: its head geometry, its ``[sim]`` scene (a mesh file, a
-        procedural figure "BODY:POSE", or a bare table), noise and seed, and the camera
-        settings of a simulated ``[camera]``."""
+        procedural figure "BODY:POSE", or a bare table; the ``[markers]`` field printed on the
+        table with ``print_markers``), noise and seed, and the camera settings of a simulated
+        ``[camera]``."""
         sim = description.sim
         if sim.mesh and sim.figure:
             raise ConfigError("[sim] gives both mesh and figure; choose one")
@@ -109,6 +110,8 @@ class SimWorld:
             scene = Scene.from_arrays(fig.vertices, fig.faces, fig.albedo)
         else:
             scene = Scene.from_arrays(np.zeros((0, 3)), np.zeros((0, 3), np.int32))
+        if sim.print_markers:
+            scene.table_texture = description.markers.field().albedo
         settings = RenderSettings(noise=sim.noise)
         cam = description.camera
         if isinstance(cam, SimCameraConfig):
