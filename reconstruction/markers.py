@@ -43,14 +43,16 @@ least-square fitting of ellipses.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+import warnings
+import dataclasses
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from reconstruction.errors import ReconstructionError
 from rig.head import PinholeModel
-from rig.markers import MarkerField
+from rig.markers import MarkerField, standard_field
 
 
 class MarkerError(ReconstructionError, ValueError):
@@ -105,15 +107,23 @@ class MarkerPose:
         Covariance of (rotation about world x, y, z in rad, camera centre in mm).
     """
 
-    world_from_camera: np.ndarray = field(repr=False)
+    world_from_camera: np.ndarray = dataclasses.field(repr=False)
     rms_px: float
     n_markers: int
-    ids: np.ndarray = field(repr=False)
-    centres_px: np.ndarray = field(repr=False)
-    rejected_ids: np.ndarray = field(repr=False)
+    ids: np.ndarray = dataclasses.field(repr=False)
+    centres_px: np.ndarray = dataclasses.field(repr=False)
+    rejected_ids: np.ndarray = dataclasses.field(repr=False)
     rotation_std_deg: np.ndarray
     translation_std_mm: np.ndarray
-    covariance: np.ndarray = field(repr=False)
+    covariance: np.ndarray = dataclasses.field(repr=False)
+
+    def to_json(self) -> dict:
+        """JSON data of the pose (``"format": "scanrig.marker-pose/v1"``, mm and degrees)."""
+        return {"format": "scanrig.marker-pose/v1", "units": "mm",
+                "world_from_camera": self.world_from_camera.tolist(), "rms_px": self.rms_px,
+                "n_markers": self.n_markers, "ids": self.ids.tolist(), "rejected_ids": self.rejected_ids.tolist(),
+                "rotation_std_deg": self.rotation_std_deg.tolist(),
+                "translation_std_mm": self.translation_std_mm.tolist(), "covariance": self.covariance.tolist()}
 
 
 # Rays and samples of the sub-pixel edge search, in units of the rough dot ellipse.
@@ -255,8 +265,10 @@ def _refine_ellipses(img: np.ndarray, ell: np.ndarray) -> tuple[np.ndarray, np.n
     prof = _sample(img, ex, ey)
     inner = _EDGE_RHO < 0.6
     outer = _EDGE_RHO > 1.25
-    ink = np.nanmedian(prof[:, :, inner].reshape(len(ell), -1), axis=1)
-    paper = np.nanmedian(prof[:, :, outer].reshape(len(ell), -1), axis=1)
+    with warnings.catch_warnings():      # a candidate at the frame's edge has all-NaN rows
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ink = np.nanmedian(prof[:, :, inner].reshape(len(ell), -1), axis=1)
+        paper = np.nanmedian(prof[:, :, outer].reshape(len(ell), -1), axis=1)
     mid = (0.5 * (ink + paper))[:, None, None]
     above = prof >= mid
     # First sample outward that reaches the paper level side, and the one before it.
@@ -280,11 +292,11 @@ def _refine_ellipses(img: np.ndarray, ell: np.ndarray) -> tuple[np.ndarray, np.n
     return np.where(good[:, None], fine, ell), np.column_stack([ink, paper]), good
 
 
-def _read_codes(img: np.ndarray, ell: np.ndarray, levels: np.ndarray, field_: MarkerField) -> np.ndarray:
+def _read_codes(img: np.ndarray, ell: np.ndarray, levels: np.ndarray, field: MarkerField) -> np.ndarray:
     """Marker identity read from each candidate's code ring; -1 where unreadable or unknown."""
-    n_bits = field_.bits
-    r0 = field_.ring_inner_mm / field_.dot_radius_mm
-    r1 = field_.ring_outer_mm / field_.dot_radius_mm
+    n_bits = field.bits
+    r0 = field.ring_inner_mm / field.dot_radius_mm
+    r1 = field.ring_outer_mm / field.dot_radius_mm
     rho = r0 + (r1 - r0) * np.asarray(_RING_FRACTIONS)
     m = n_bits * _SECTOR_SAMPLES
     # World counter-clockwise is image clockwise (y down) for a camera above the table, and
@@ -292,8 +304,8 @@ def _read_codes(img: np.ndarray, ell: np.ndarray, levels: np.ndarray, field_: Ma
     t = -2.0 * np.pi * (np.arange(m) + 0.5) / m
     # A guard circle just outside the ring must be paper all round, or something (the
     # table's edge, the object, its shadow) reaches into the marker.
-    gap = 0.5 * (field_.min_spacing_mm - 2.0 * field_.ring_outer_mm)
-    guards = np.array([(field_.ring_outer_mm + 0.4 * gap) / field_.dot_radius_mm])
+    gap = 0.5 * (field.min_spacing_mm - 2.0 * field.ring_outer_mm)
+    guards = np.array([(field.ring_outer_mm + 0.4 * gap) / field.dot_radius_mm])
     radii = np.concatenate([rho, guards])
     ex, ey = _in_frame(ell, radii[:, None], t[None, :])             # (N, radii, m)
     vals = _sample(img, ex, ey)
@@ -313,11 +325,11 @@ def _read_codes(img: np.ndarray, ell: np.ndarray, levels: np.ndarray, field_: Ma
     sector = np.take_along_axis(means, best[:, None, None], axis=1)[:, 0, :]
     readable = ok & (margin[np.arange(len(ring)), best] >= _MIN_BIT_MARGIN)
     words = ((sector < 0.5).astype(np.int64) << np.arange(n_bits)).sum(axis=1)
-    ids = field_.code_lookup[words]
+    ids = field.code_lookup[words]
     return np.where(readable, ids, -1).astype(np.int32)
 
 
-def detect_markers(image: np.ndarray, camera: PinholeModel, field_: MarkerField, *,
+def detect_markers(image: np.ndarray, camera: PinholeModel, field: MarkerField, *,
                    min_distance_mm: float = 200.0, max_distance_mm: float = 2000.0) -> MarkerDetections:
     """Find and identify the field's dots in one frame (no pose yet, no identity check).
 
@@ -328,7 +340,7 @@ def detect_markers(image: np.ndarray, camera: PinholeModel, field_: MarkerField,
         resolution.
     camera : PinholeModel
         Used for the frame size and to bound the dots' image size.
-    field_ : MarkerField
+    field : MarkerField
     min_distance_mm, max_distance_mm : float
         Range of camera-to-dot distances to look for (bounds the blobs' size).
 
@@ -342,7 +354,7 @@ def detect_markers(image: np.ndarray, camera: PinholeModel, field_: MarkerField,
         raise MarkerError(f"marker detection: frame of shape {img.shape} does not match the camera's "
                           f"{camera.width}x{camera.height}")
     f = max(camera.fx, camera.fy)
-    r = field_.dot_radius_mm
+    r = field.dot_radius_mm
     max_axis = f * r / min_distance_mm
     min_axis = max(2.0, min(camera.fx, camera.fy) * r / max_distance_mm)
     kernel = 2 * int(math.ceil(1.2 * max_axis)) + 1
@@ -350,7 +362,7 @@ def detect_markers(image: np.ndarray, camera: PinholeModel, field_: MarkerField,
     if not len(rough):
         return MarkerDetections(np.zeros(0, np.int32), np.zeros((0, 2)), np.zeros((0, 2)), 0)
     ell, levels, good = _refine_ellipses(img, rough)
-    ids = np.where(good, _read_codes(img, ell, levels, field_), -1)
+    ids = np.where(good, _read_codes(img, ell, levels, field), -1)
     read = ids >= 0
     uniq, counts = np.unique(ids[read], return_counts=True)
     keep = read & np.isin(ids, uniq[counts == 1])
@@ -422,7 +434,7 @@ def _covariance(world: np.ndarray, obs: np.ndarray, rvec: np.ndarray, tvec: np.n
     return G @ cov_rt @ G.T
 
 
-def estimate_pose(image: np.ndarray, camera: PinholeModel, field_: MarkerField | None = None, *,
+def estimate_pose(image: np.ndarray, camera: PinholeModel, field: MarkerField | None = None, *,
                   min_markers: int = 6, ransac_px: float | None = None, bias_rounds: int = 2,
                   min_distance_mm: float = 200.0, max_distance_mm: float = 2000.0) -> MarkerPose:
     """The camera's pose in the marker-field frame from one frame of the table.
@@ -433,7 +445,7 @@ def estimate_pose(image: np.ndarray, camera: PinholeModel, field_: MarkerField |
         The camera frame under uniform projector light (the stack's white frame).
     camera : PinholeModel
         Intrinsics and distortion of the camera that took it.
-    field_ : MarkerField, optional
+    field : MarkerField, optional
         The printed field (default: `rig.markers.standard_field()`).
     min_markers : int
         Fewest consistent markers that make a pose (>= 4).
@@ -454,9 +466,7 @@ def estimate_pose(image: np.ndarray, camera: PinholeModel, field_: MarkerField |
     MarkerError
         Fewer than `min_markers` markers are identified, or fewer agree on a pose.
     """
-    from rig.markers import standard_field
-
-    fld = field_ if field_ is not None else standard_field()
+    fld = field if field is not None else standard_field()
     if min_markers < 4:
         raise MarkerError(f"estimate_pose: min_markers = {min_markers} must be >= 4")
     det = detect_markers(image, camera, fld, min_distance_mm=min_distance_mm, max_distance_mm=max_distance_mm)
