@@ -108,12 +108,6 @@ def _minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + K + K @ K * factor[..., None, None]
 
 
-def _smooth(poly: np.ndarray, s: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian smoothing of a polyline's vertices along its arc length `s` (mm)."""
-    w = np.exp(-0.5 * ((s[:, None] - s[None, :]) / sigma) ** 2)
-    return (w @ poly) / w.sum(axis=1, keepdims=True)
-
-
 def _bones(poly: np.ndarray, s: np.ndarray, at: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
     """Unit bones before and after arc positions `at` (any shape) of a polyline: towards the
     points `scale` back and ahead."""
@@ -128,8 +122,9 @@ def bend_change(union: UnionSkeleton, path: list[int], scale: float,
                 slack: float | None = None) -> np.ndarray:
     """Per node of `path`: the largest change of its bend between any two poses, degrees.
 
-    Each pose's path is first smoothed along its arc length (σ = `scale` / 4), so that the
-    sampling noise of an extracted skeleton does not read as bending. The union registers
+    Bones `scale` long average out the sampling noise of an extracted skeleton (smoothing
+    the path as well would round a sparse skeleton's corners differently from a dense
+    one's, so it is not done). The union registers
     the poses only up to a few millimetres, and near a bend that never changes (where a limb
     leaves the torso) such a shift alone reads as a change of bend: so the node's bend in one
     pose is compared with the most similar bend of the other pose within `slack` mm along
@@ -141,7 +136,6 @@ def bend_change(union: UnionSkeleton, path: list[int], scale: float,
     poly = union.positions[:, path]                                # (P, L, 3)
     s = np.concatenate([np.zeros((P, 1)),
                         np.cumsum(np.linalg.norm(np.diff(poly, axis=1), axis=2), axis=1)], axis=1)
-    poly = np.stack([_smooth(poly[p], s[p], scale / 4.0) for p in range(P)])
     shifts = np.linspace(-slack, slack, 2 * max(int(np.ceil(slack / (scale / 8.0))), 0) + 1)
     at = s[:, :, None] + shifts[None, None, :]                      # (P, L, M)
     bones = [_bones(poly[p], s[p], at[p], scale) for p in range(P)]
