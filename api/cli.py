@@ -218,6 +218,33 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- service ------------------------------------------------------------------------------
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from api.server import serve
+    serve(args.host, args.port, args.data, args.redis, args.workers)
+    return 0
+
+
+def cmd_jobs(args: argparse.Namespace) -> int:
+    import httpx
+    from api.client import ScanrigClient
+    if args.action != "list" and not args.id:
+        raise ValueError(f"jobs {args.action} needs a job id")
+    client = ScanrigClient(args.url, token=args.token)
+    try:
+        if args.action == "list":
+            out = client.jobs(kind=args.kind, state=args.state, limit=args.limit, offset=args.offset)
+        elif args.action == "show":
+            out = client.job(args.id)
+        else:
+            out = client.cancel(args.id)
+    except httpx.TransportError as e:
+        raise OSError(f"cannot reach the service at {args.url}: {e}") from None
+    print(json.dumps(out, default=str))
+    return 0
+
+
 # -- demo -------------------------------------------------------------------------------
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -317,6 +344,25 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--out", required=True, help="OUT.bvh or OUT.glb")
     x.set_defaults(run=cmd_transfer)
 
+    sv = sub.add_parser("serve", help="the REST service with its job workers")
+    sv.add_argument("--host", help="default 127.0.0.1 (any other address turns token auth on)")
+    sv.add_argument("--port", type=int, help="default 8000")
+    sv.add_argument("--data", help="artefacts, job table and queue (default $SCANRIG_DATA_DIR)")
+    sv.add_argument("--redis", help="redis://... to queue through Redis instead of SQLite")
+    sv.add_argument("--workers", type=int, help="worker threads in this process (default 2)")
+    sv.set_defaults(run=cmd_serve)
+
+    jb = sub.add_parser("jobs", help="jobs of a running service")
+    jb.add_argument("action", choices=["list", "show", "cancel"])
+    jb.add_argument("id", nargs="?")
+    jb.add_argument("--url", default="http://127.0.0.1:8000")
+    jb.add_argument("--token", help="bearer token (default $SCANRIG_TOKEN)")
+    jb.add_argument("--kind")
+    jb.add_argument("--state")
+    jb.add_argument("--limit", type=int, default=50)
+    jb.add_argument("--offset", type=int, default=0)
+    jb.set_defaults(run=cmd_jobs)
+
     e = sub.add_parser("demo", help="scan -> skeleton -> joints -> animation on the simulated rig")
     e.add_argument("--out", default="demo-out")
     e.add_argument("--quick", action="store_true", help="fewer poses and views at low resolution")
@@ -328,7 +374,8 @@ def _known_errors() -> tuple[type[BaseException], ...]:
     from rig.errors import RigError
     from reconstruction.errors import ReconstructionError
     from skeleton.errors import SkeletonError
-    return (RigError, ReconstructionError, SkeletonError, ValueError, OSError)
+    from api.client import ApiClientError
+    return (RigError, ReconstructionError, SkeletonError, ApiClientError, ValueError, OSError)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -134,3 +134,48 @@ def test_reconstruct_a_simulated_stack(capsys, tmp_path):
     on_figure = world[world[:, 2] > 2.0]
     d = scene.compute_distance(o3d.core.Tensor(on_figure.astype(np.float32))).numpy()
     assert np.sqrt(np.mean(d ** 2)) < 0.3
+
+
+def test_serve_and_jobs_commands(capsys, tmp_path):
+    """`scanrig serve` in a subprocess; `scanrig jobs` lists, shows and cancels through it."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from api.client import ScanrigClient
+    from sim.figures import make_figure
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    url = f"http://127.0.0.1:{port}"
+    proc = subprocess.Popen([sys.executable, "-c", "from api.cli import main; main()", "serve", "--port", str(port),
+                             "--data", str(tmp_path / "data"), "--workers", "1"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        client = ScanrigClient(url)
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                client.kinds()
+                break
+            except Exception:
+                assert proc.poll() is None and time.monotonic() < deadline, "service did not come up"
+                time.sleep(0.3)
+        fig = make_figure("humanoid", "rest", resolution_mm=5)
+        (tmp_path / "s.json").write_text(json.dumps(fig.skeleton_json()))
+        art = client.upload("skeleton", tmp_path / "s.json")
+        job = client.submit("match", skeleton_a=art["id"], skeleton_b=art["id"])
+        client.wait(job["id"])
+        code, listing, _ = run(capsys, "jobs", "list", "--url", url, "--kind", "match")
+        assert code == 0 and listing["total"] == 1 and listing["items"][0]["id"] == job["id"]
+        code, shown, _ = run(capsys, "jobs", "show", job["id"], "--url", url)
+        assert code == 0 and shown["state"] == "succeeded"
+        code, _, err = run(capsys, "jobs", "cancel", "--url", url)
+        assert code == 1 and "needs a job id" in err
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    code, _, err = run(capsys, "jobs", "list", "--url", url)
+    assert code == 1 and "cannot reach the service" in err
