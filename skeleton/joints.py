@@ -88,6 +88,33 @@ def _paths_to_leaves(n: int, edges: np.ndarray, root: int, keep: np.ndarray) -> 
     return paths
 
 
+def _through_trunk(paths: list[list[int]], n: int, edges: np.ndarray, root: int,
+                   keep: np.ndarray) -> list[list[int]]:
+    """Root-to-leaf `paths` with the trunk prepended to those that leave the root elsewhere.
+
+    A limb that leaves the root junction directly has no bone before its first joint on a
+    root-to-leaf path, so that joint could be neither measured nor placed. The trunk is the
+    longest skeleton path from the root to another branch node; the paths that do not
+    start along it are led in through it, from that branch node."""
+    adj = adjacency(n, edges)
+    valence = np.array([sum(bool(keep[w]) for w in a) for a in adj])
+    trunk: list[int] = []
+    for first in adj[root]:
+        if not keep[first]:
+            continue
+        walk, prev = [root, first], root
+        while valence[walk[-1]] == 2:
+            nxt = [w for w in adj[walk[-1]] if keep[w] and w != prev]
+            prev = walk[-1]
+            walk.append(nxt[0])
+        if valence[walk[-1]] > 2 and walk[-1] != root and len(walk) > len(trunk):
+            trunk = walk
+    if not trunk:
+        return paths
+    lead = trunk[::-1][:-1]
+    return [p if len(p) > 1 and p[1] == trunk[1] else lead + p for p in paths]
+
+
 def _points_at(poly: np.ndarray, s: np.ndarray, targets: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(targets, s, poly[:, c]) for c in range(3)], axis=-1)
 
@@ -205,7 +232,8 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
     score = np.zeros(n)
     peak = np.zeros(n, bool)
     path_of: dict[int, list[int]] = {}
-    paths = _paths_to_leaves(n, union.edges, union.root, shared)
+    paths = _through_trunk(_paths_to_leaves(n, union.edges, union.root, shared), n, union.edges,
+                           union.root, shared)
     for path in paths:
         change = bend_change(union, path, scale)
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref[path], axis=0), axis=1))])
