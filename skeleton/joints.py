@@ -298,8 +298,8 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
     axis passes through the joint in every pose. Each pose's child axis (a line fitted to
     the path from `scale`/2 past the node up to 3 `scale`, or `scale`/2 before the next
     joint) is brought into the reference pose by the rigid motion of the parent bone (the
-    path from the previous joint up to `scale`/2 before this one, at most 4 `scale`; for
-    the first joint of a limb, the 4 `scale` of trunk before the branch node the limb
+    path from the previous joint up to `scale`/2 before this one, at most 6 `scale`; for
+    the first joint of a limb, the 6 `scale` of trunk before the branch node the limb
     leaves; `branch_nodes` (N,) bool marks the union's branch nodes), and the joint is the point
     nearest all these lines, with a weak pull (`prior`) towards the reference node's
     projection on its own axis, which decides when the lines are parallel (a joint that
@@ -319,12 +319,12 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
     end = s_ref[k] - scale / 2.0
     junctions = [s_ref[i] for i in range(k) if branch_nodes[path[i]]]
     earlier = [s_ref[i] for i in range(k) if path[i] in joints]
-    start = end - 4.0 * scale
+    start = end - 6.0 * scale
     if earlier and (not junctions or earlier[-1] > junctions[-1]):
         start = max(start, earlier[-1] + scale / 2.0)
     elif junctions:
         end = junctions[-1]
-        start = end - 4.0 * scale
+        start = end - 6.0 * scale
     parent = (s_ref <= end) & (s_ref >= start)
     if child.sum() < 2:
         return out
