@@ -11,6 +11,9 @@ the surface missing in patches. Both systems get the same points. Figures, per c
 - junction error: for each true branch joint, the distance to the nearest skeleton branch
   node, the largest over the joints, % of height (100 when there is no branch node);
 - end error: the same for the true end joints and the skeleton's ends;
+- junction / end Hausdorff error: the larger of that and the distance from each skeleton
+  branch node (end) to the nearest true one, so that spurious branch nodes and ends count
+  too (a skeleton with dozens of them scores well on the one-sided error alone);
 - time, s.
 Then our time against n (5k…100k, humanoid at rest) with the fitted exponent, and our peak
 memory at 100k points, each run in a fresh process.
@@ -123,8 +126,18 @@ def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
         gap = np.linalg.norm(fig.joints[true_idx][:, None] - nodes[ours][None], axis=2).min(1)
         return float(100 * gap.max() / height)
 
+    def hausdorff(true_idx: np.ndarray, ours: np.ndarray) -> float:
+        if len(true_idx) == 0 and len(ours) == 0:
+            return 0.0
+        if len(true_idx) == 0 or len(ours) == 0:
+            return 100.0
+        gap = np.linalg.norm(fig.joints[true_idx][:, None] - nodes[ours][None], axis=2)
+        return float(100 * max(gap.min(0).max(), gap.min(1).max()) / height)
+
     true_ends, true_branches = np.nonzero(gdeg == 1)[0], np.nonzero(gdeg > 2)[0]
     return {
+        "junction_hausdorff_pct": hausdorff(true_branches, branches),
+        "end_hausdorff_pct": hausdorff(true_ends, ends),
         "ends": len(ends), "true_ends": len(true_ends),
         "branch_nodes": len(branches), "true_branch_nodes": len(true_branches),
         "cycles": cycles, "true_cycles": len(fig.extra_edges),
@@ -195,7 +208,8 @@ def quality(args: argparse.Namespace) -> None:
             for key, unit in (("topology_ok", "bool"), ("ends", "count"), ("branch_nodes", "count"),
                               ("cycles", "count"), ("node_err_mean_pct", "% height"),
                               ("node_err_p95_pct", "% height"), ("junction_err_pct", "% height"),
-                              ("end_err_pct", "% height"), ("seconds", "s")):
+                              ("end_err_pct", "% height"), ("junction_hausdorff_pct", "% height"),
+                              ("end_hausdorff_pct", "% height"), ("seconds", "s")):
                 emit(f"skeleton/{case}/{key}", ours[key], unit, None if peer is None else peer[key])
                 totals.setdefault(key, []).append((ours[key], None if peer is None else peer[key]))
             emit(f"skeleton/{case}/true_ends_branch_cycles",

@@ -191,6 +191,8 @@ def local_delaunay_one_rings(points: np.ndarray, k: int, rel_tol: float = 1e-9) 
     e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
     e = np.sort(e, axis=1)
     key = np.sort(e[:, 0] * n + e[:, 1])
-    key = key[np.r_[True, key[1:] != key[:-1]]]   # sort-based unique: 5x faster than np.unique here
+    first = np.ones(len(key), bool)                # sort-based unique: 5x faster than np.unique here
+    first[1:] = key[1:] != key[:-1]
+    key = key[first]
     edges = np.stack([key // n, key % n], axis=1)
     return OneRings(neighbours=nb, normals=frames[:, 2, :].copy(), triangles=triangles, edges=edges)

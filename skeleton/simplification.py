@@ -23,7 +23,7 @@ are not connected on the surface stay apart. The steps:
    sampled side. (Au et al. shift nodes towards the centre of their local cross-section;
    this is our way of finding that centre on a cloud.) Two more corrections follow at the
    places where the cross-sections are not tubes: `refine_junctions` puts each branch node
-   where the axes of its branches meet, and `refine_ends` puts each end node one local
+   where the axes of its branches meet, and `refine_ends` puts each end node one cap
    radius below the tip of its branch.
 4. Clean-up rules, all scale free (lengths compared with the local radius):
    `prune_short_branches` removes a leaf branch (leaf to the first node of valence ≠ 2)
@@ -336,12 +336,13 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
 
     An end node centred on its own points sits at their mean position along the branch,
     short of the end by about half its extent. The end of a limb (the centre of its end cap,
-    where a rig puts the end joint) lies one radius r below the tip of the surface: the
+    where a rig puts the end joint) lies one cap radius ρ below the tip of the surface: the
     tip is found among the points of the end node and its neighbour that lie within r/2 of
-    the branch axis (the 90th percentile of their distance along the axis, robust to
-    noise), and the node is moved along the axis to tip − r. The axis is the direction from
-    the node at ≈ 2 r back along the branch to the end node. Moves of more than 2 r are
-    not made.
+    the branch axis (r the node's radius; the 90th percentile of their distance along the
+    axis, robust to noise), ρ is fitted to the points of the cap (lateral² = 2ρδ − δ² at
+    depth δ < r below the tip, least squares, clamped to [r/4, r]), and the node is moved
+    along the axis to tip − ρ. The axis is the direction from the node at ≈ 2 r back along
+    the branch to the end node. Moves of more than 2 r are not made.
 
     Parameters
     ----------
@@ -377,7 +378,17 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         near = along[(lateral < 0.5 * r) & (along > 0)]
         if len(near) < 3:
             continue
-        shift = float(np.percentile(near, 90)) - r
+        apex = float(np.percentile(near, 90))
+        # radius of curvature of the tip: lateral² = 2 ρ δ − δ² at depth δ below the apex
+        depth = apex - along
+        cap = (depth > 0) & (depth < r)
+        if cap.sum() >= 6:
+            dd, ll = depth[cap], lateral[cap]
+            rho = float((dd * (ll * ll + dd * dd)).sum() / (2 * (dd * dd).sum()))
+            rho = min(max(rho, 0.25 * r), r)
+        else:
+            rho = r
+        shift = apex - rho
         if abs(shift) <= 2 * r:
             out[e] = nodes[e] + shift * axis
     return out
