@@ -22,7 +22,10 @@ With ``--area-pixels`` every frame is rendered at twice the resolution and avera
 pixels integrate light over their area as a real sensor does (the simulator samples one point
 per pixel, whose aliasing of the dots' edges dominates the error otherwise).
 
-Run: ``.venv/bin/python bench/bench_markers.py [--views 100] [--scale 1] [--seed 0] [--area-pixels]``.
+With ``--no-edges`` the pose rests on the dot centres alone (no refinement on the rims).
+
+Run: ``.venv/bin/python bench/bench_markers.py [--views 100] [--scale 1] [--seed 0] [--area-pixels]
+[--no-edges]``.
 """
 from __future__ import annotations
 
@@ -71,6 +74,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--encoder-sigma-deg", type=float, default=0.05)
     ap.add_argument("--area-pixels", action="store_true", help="render at 2x and average 2x2")
+    ap.add_argument("--no-edges", action="store_true", help="pose from the dot centres alone (no rim refinement)")
     args = ap.parse_args()
 
     from sim.figures import make_figure
@@ -93,7 +97,7 @@ def main() -> None:
         trans_peer.append(float(np.linalg.norm(peer[:3, 3] - truth[:3, 3])))
         t0 = time.perf_counter()
         try:
-            pose = estimate_pose(img, head.camera, field)
+            pose = estimate_pose(img, head.camera, field, edges=not args.no_edges)
         except MarkerError:
             failed += 1
             continue
@@ -111,7 +115,8 @@ def main() -> None:
         rejected += len(pose.rejected_ids)
 
     peer_name = f"encoder pose (HeadGeometry.world_from_camera, {args.encoder_sigma_deg:g} deg rms per axis)"
-    mode = f"{head.camera.width}x{head.camera.height}" + (", area pixels" if args.area_pixels else "")
+    mode = (f"{head.camera.width}x{head.camera.height}" + (", area pixels" if args.area_pixels else "")
+            + (", dot centres only" if args.no_edges else ", dots and rims"))
     r, t, rp, tp = stats(rot), stats(trans), stats(rot_peer), stats(trans_peer)
     for k in ("median", "p95", "max"):
         print(json.dumps({"figure": f"rotation_error_{k}", "value": r[k], "unit": "deg", "peer": peer_name,

@@ -28,9 +28,17 @@ Pipeline
    perspective. With the current pose, the centre of each dot's image conic (exact for the
    pinhole, then through the lens distortion) minus the image of the dot's centre is removed
    from the measurement, and the pose is refined again (two rounds).
-6. *Uncertainty*: the covariance of (rvec, tvec) is σ² (JᵀJ)⁻¹ with J the reprojection
-   Jacobian of `cv2.projectPoints` and σ² the residual variance; it is carried to the camera's
-   orientation (small rotations about the world axes) and centre in the world frame.
+6. *Rims*: the pose is refined on thousands of sub-pixel edge points of the dots' rims and
+   of the code rings' inner and outer rims where a sector is black (found along radial lines
+   projected with the current pose), each paired with the point of its printed circle that
+   it should image, alternating pairing and `cv2.solvePnPRefineLM` like ICP. The circles'
+   images are exact conics, so no centre bias enters; three rims per marker instead of one
+   average down the error a pixel grid puts on any one edge (`_refine_on_edges`).
+7. *Uncertainty*: the covariance of (rvec, tvec) from the reprojection Jacobian J of
+   `cv2.projectPoints` along the rims' normals, cluster-robust over markers (the sandwich
+   (JᵀJ)⁻¹ Σ_m J_mᵀ r_m r_mᵀ J_m (JᵀJ)⁻¹: one marker's edge points share pixels, so their
+   errors correlate), carried to the camera's orientation (small rotations about the world
+   axes) and centre in the world frame.
 
 References
 ----------
@@ -71,6 +79,8 @@ class MarkerDetections:
         Sub-pixel centres of the dot ellipses, image (x, y), OpenCV pixel convention.
     axes_px : (N, 2) float64
         Semi-axes (major, minor) of the dot ellipses, pixels.
+    levels : (N, 2) float64
+        Ink and paper grey levels about each dot (frame units).
     candidates : int
         Dark blobs that looked like dots (identified or not).
     """
@@ -78,6 +88,7 @@ class MarkerDetections:
     ids: np.ndarray
     centres_px: np.ndarray
     axes_px: np.ndarray
+    levels: np.ndarray
     candidates: int
 
 
@@ -105,6 +116,8 @@ class MarkerPose:
         Standard deviations of the camera centre's world x, y, z, mm.
     covariance : (6, 6) float64
         Covariance of (rotation about world x, y, z in rad, camera centre in mm).
+    n_edges : int
+        Rim points the final refinement used (0 without it).
     """
 
     world_from_camera: np.ndarray = dataclasses.field(repr=False)
@@ -116,6 +129,7 @@ class MarkerPose:
     rotation_std_deg: np.ndarray
     translation_std_mm: np.ndarray
     covariance: np.ndarray = dataclasses.field(repr=False)
+    n_edges: int = 0
 
     def to_json(self) -> dict:
         """JSON data of the pose (``"format": "scanrig.marker-pose/v1"``, mm and degrees)."""
@@ -123,7 +137,7 @@ class MarkerPose:
                 "world_from_camera": self.world_from_camera.tolist(), "rms_px": self.rms_px,
                 "n_markers": self.n_markers, "ids": self.ids.tolist(), "rejected_ids": self.rejected_ids.tolist(),
                 "rotation_std_deg": self.rotation_std_deg.tolist(),
-                "translation_std_mm": self.translation_std_mm.tolist(), "covariance": self.covariance.tolist()}
+                "translation_std_mm": self.translation_std_mm.tolist(), "covariance": self.covariance.tolist(), "n_edges": self.n_edges}
 
 
 # Rays and samples of the sub-pixel edge search, in units of the rough dot ellipse.
@@ -360,13 +374,13 @@ def detect_markers(image: np.ndarray, camera: PinholeModel, field: MarkerField, 
     kernel = 2 * int(math.ceil(1.2 * max_axis)) + 1
     rough = _dot_candidates(img, kernel, min_axis, max_axis)
     if not len(rough):
-        return MarkerDetections(np.zeros(0, np.int32), np.zeros((0, 2)), np.zeros((0, 2)), 0)
+        return MarkerDetections(np.zeros(0, np.int32), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)), 0)
     ell, levels, good = _refine_ellipses(img, rough)
     ids = np.where(good, _read_codes(img, ell, levels, field), -1)
     read = ids >= 0
     uniq, counts = np.unique(ids[read], return_counts=True)
     keep = read & np.isin(ids, uniq[counts == 1])
-    return MarkerDetections(ids[keep], ell[keep, :2], ell[keep, 2:4], len(rough))
+    return MarkerDetections(ids[keep], ell[keep, :2], ell[keep, 2:4], levels[keep], len(rough))
 
 
 def _projected_bias(world: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, camera: PinholeModel,
@@ -412,14 +426,31 @@ def _world_parameters(rvec: np.ndarray, tvec: np.ndarray, ref: np.ndarray) -> np
 
 
 def _covariance(world: np.ndarray, obs: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
-                camera: PinholeModel) -> np.ndarray:
-    """(6, 6) covariance of (rotation about world x, y, z (rad), camera centre (mm))."""
+                camera: PinholeModel, normals: np.ndarray | None = None,
+                marker: np.ndarray | None = None) -> np.ndarray:
+    """(6, 6) covariance of (rotation about world x, y, z (rad), camera centre (mm)).
+
+    Without `normals`: σ² (JᵀJ)⁻¹ from the reprojection Jacobian J and residual variance σ².
+    With `normals` (M, 2), only the residuals' components along them count (an edge point
+    says where its rim is, not where along it), and the errors of one marker's edge points,
+    which share pixels and print, are taken as correlated: the cluster-robust (sandwich)
+    covariance (JᵀJ)⁻¹ (Σ_markers J_mᵀ r_m r_mᵀ J_m) (JᵀJ)⁻¹ · G/(G-1), G markers, with
+    `marker` (M,) naming each point's marker."""
     proj, jac = cv2.projectPoints(world, rvec, tvec, camera.K, np.asarray(camera.dist, np.float64))
     r = (proj.reshape(-1, 2) - obs).ravel()
     J = jac[:, :6]
-    dof = max(1, len(r) - 6)
-    sigma2 = float(r @ r) / dof
-    cov_rt = sigma2 * np.linalg.inv(J.T @ J)
+    if normals is not None:
+        r = np.einsum("ij,ij->i", r.reshape(-1, 2), normals)
+        J = np.einsum("ijk,ij->ik", J.reshape(-1, 2, 6), normals)
+        bread = np.linalg.inv(J.T @ J)
+        groups, g = np.unique(marker, return_inverse=True)
+        score = np.zeros((len(groups), 6))
+        np.add.at(score, g, J * r[:, None])
+        meat = score.T @ score * (len(groups) / max(1, len(groups) - 1))
+        cov_rt = bread @ meat @ bread
+    else:
+        sigma2 = float(r @ r) / max(1, len(r) - 6)
+        cov_rt = sigma2 * np.linalg.inv(J.T @ J)
     # Carry it to world parameters by a central-difference Jacobian of that map.
     R, _ = cv2.Rodrigues(rvec)
     ref = R.T
@@ -434,9 +465,111 @@ def _covariance(world: np.ndarray, obs: np.ndarray, rvec: np.ndarray, tvec: np.n
     return G @ cov_rt @ G.T
 
 
+def _edge_probes(field: MarkerField, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each identified marker has a sharp ink/paper edge on a circle about its centre.
+
+    Returns, for P probes per marker, world angles (N, P), circle radii (P,) mm, and which
+    probes exist (N, P): 48 on the dot's rim; 5 per sector on the ring's inner and outer
+    rims, kept where that sector is black (inset from the sector's sides)."""
+    n_bits = field.bits
+    dot_t = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
+    k = np.repeat(np.arange(n_bits), 5)
+    ring_t = (k + np.tile(np.linspace(0.2, 0.8, 5), n_bits)) * 2.0 * np.pi / n_bits
+    t = np.concatenate([dot_t, ring_t, ring_t])
+    radii = np.concatenate([np.full(48, field.dot_radius_mm), np.full(len(ring_t), field.ring_inner_mm),
+                            np.full(len(ring_t), field.ring_outer_mm)])
+    black = ((field.codes[ids][:, None] >> k[None, :]) & 1).astype(bool)
+    valid = np.concatenate([np.ones((len(ids), 48), bool), black, black], axis=1)
+    return np.broadcast_to(t, valid.shape), radii, valid
+
+
+def _edge_points(img: np.ndarray, field: MarkerField, ids: np.ndarray, levels: np.ndarray,
+                 rvec: np.ndarray, tvec: np.ndarray, camera: PinholeModel
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sub-pixel edge points of the identified markers' dots and ring rims.
+
+    Along each probe's radial line (world, ±0.9 mm about its circle, projected with the
+    current pose), the crossing of the ink/paper mid level. Returns image points (M, 2), the
+    marker centre each belongs to (M, 3) world, its circle's radius (M,) mm, and the index of
+    its marker in `ids` (M,)."""
+    t, radii, valid = _edge_probes(field, ids)
+    centres = field.points_world()[ids]
+    # Inner and dot rims go from ink to paper outward; the ring's inner rim from paper to ink.
+    rising = np.where(radii == field.ring_inner_mm, -1.0, 1.0)
+    half = 0.9
+    d = np.linspace(-half, half, 19)
+    r = radii[None, :, None] + d[None, None, :]                         # (1, P, S)
+    X = centres[:, None, None, 0] + r * np.cos(t)[..., None]
+    Y = centres[:, None, None, 1] + r * np.sin(t)[..., None]
+    pts = np.stack([X, Y, np.zeros_like(X)], axis=-1).reshape(-1, 3)
+    px, _ = cv2.projectPoints(pts, rvec, tvec, camera.K, np.asarray(camera.dist, np.float64))
+    px = px.reshape(*X.shape, 2)
+    ink, paper = levels[:, 0, None, None], levels[:, 1, None, None]
+    rel = (_sample(img, px[..., 0], px[..., 1]) - ink) / (paper - ink)
+    rel = np.where(rising[None, :, None] > 0, rel, 1.0 - rel)           # all rising outward
+    # A clean edge: ink at the inner end, paper at the outer, one crossing.
+    clean = valid & (rel[..., :3].max(axis=2) < 0.3) & (rel[..., -3:].min(axis=2) > 0.7)
+    above = np.nan_to_num(rel, nan=0.0) >= 0.5
+    clean &= (np.diff(above.astype(np.int8), axis=2) != 0).sum(axis=2) == 1
+    i1 = np.clip(np.argmax(above, axis=2), 1, len(d) - 1)
+    p0 = np.take_along_axis(rel, (i1 - 1)[..., None], axis=2)[..., 0]
+    p1 = np.take_along_axis(rel, i1[..., None], axis=2)[..., 0]
+    frac = np.clip((0.5 - p0) / np.where(p1 - p0 > 0, p1 - p0, 1.0), 0.0, 1.0)
+    q0 = np.take_along_axis(px, (i1 - 1)[..., None, None], axis=2)[:, :, 0, :]
+    q1 = np.take_along_axis(px, i1[..., None, None], axis=2)[:, :, 0, :]
+    edge = q0 + frac[..., None] * (q1 - q0)
+    clean &= np.all(np.isfinite(edge), axis=2)
+    which = np.broadcast_to(np.arange(len(ids))[:, None], clean.shape)[clean]
+    return edge[clean], centres[which], np.broadcast_to(radii, clean.shape)[clean], which
+
+
+def _circle_points(edge_px: np.ndarray, centres: np.ndarray, radii: np.ndarray, rvec: np.ndarray,
+                   tvec: np.ndarray, camera: PinholeModel) -> np.ndarray:
+    """(M, 3) world points on each edge point's circle, where the plane point seen at the
+    edge pixel lies radially (the closest point of the circle to it)."""
+    R, _ = cv2.Rodrigues(rvec)
+    H = np.column_stack([R[:, 0], R[:, 1], np.asarray(tvec, np.float64).ravel()])
+    n = cv2.undistortPoints(edge_px.reshape(-1, 1, 2), camera.K, np.asarray(camera.dist, np.float64)).reshape(-1, 2)
+    q = np.column_stack([n, np.ones(len(n))]) @ np.linalg.inv(H).T
+    xy = q[:, :2] / q[:, 2:3]
+    v = xy - centres[:, :2]
+    u = v / np.linalg.norm(v, axis=1, keepdims=True)
+    return np.column_stack([centres[:, :2] + radii[:, None] * u, np.zeros(len(u))])
+
+
+def _refine_on_edges(img: np.ndarray, field: MarkerField, ids: np.ndarray, levels: np.ndarray,
+                     rvec: np.ndarray, tvec: np.ndarray, camera: PinholeModel, rounds: int = 4
+                     ) -> tuple[np.ndarray, ...]:
+    """Pose refined on every sharp rim of the identified markers (dots and code rings).
+
+    Model-based, after Ahn et al.: each edge point is paired with the point of its printed
+    circle it should image (`_circle_points`), and the pose is refined on those pairs
+    (`cv2.solvePnPRefineLM`), alternately, as ICP does. The circles' images are exact conics,
+    so no centre bias enters. Returns rvec, tvec, and for the covariance the edge points
+    (M, 2), their circle points (M, 3), the rims' unit image normals (M, 2) and each point's
+    marker (M,)."""
+    edge, centres, radii, which = _edge_points(img, field, ids, levels, rvec, tvec, camera)
+    dist = np.asarray(camera.dist, np.float64)
+    keep = np.ones(len(edge), bool)
+    for i in range(rounds):
+        M = _circle_points(edge, centres, radii, rvec, tvec, camera)
+        rvec, tvec = cv2.solvePnPRefineLM(M[keep], edge[keep], camera.K, dist, rvec, tvec)
+        if i == 0:
+            res = _residuals(M, edge, rvec, tvec, camera)
+            keep = res < max(0.5, 4.0 * float(np.sqrt(np.mean(res[keep] ** 2))))
+    M = _circle_points(edge, centres, radii, rvec, tvec, camera)[keep]
+    # Image direction of each rim's normal: the projected radial direction at its point.
+    out = M + 0.05 * np.column_stack([(M[:, :2] - centres[keep, :2]) / radii[keep, None], np.zeros(len(M))])
+    both, _ = cv2.projectPoints(np.vstack([M, out]), rvec, tvec, camera.K, dist)
+    both = both.reshape(2, -1, 2)
+    normals = both[1] - both[0]
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return rvec, tvec, edge[keep], M, normals, which[keep]
+
+
 def estimate_pose(image: np.ndarray, camera: PinholeModel, field: MarkerField | None = None, *,
                   min_markers: int = 6, ransac_px: float | None = None, bias_rounds: int = 2,
-                  min_distance_mm: float = 200.0, max_distance_mm: float = 2000.0) -> MarkerPose:
+                  edges: bool = True, min_distance_mm: float = 200.0, max_distance_mm: float = 2000.0) -> MarkerPose:
     """The camera's pose in the marker-field frame from one frame of the table.
 
     Parameters
@@ -454,6 +587,9 @@ def estimate_pose(image: np.ndarray, camera: PinholeModel, field: MarkerField | 
         at 1920 px width, scaled with the image width.
     bias_rounds : int
         Rounds of projected-centre bias correction (0 turns it off).
+    edges : bool
+        Refine the pose on the rims of dots and code rings (`_refine_on_edges`); otherwise
+        the pose rests on the dot centres alone.
     min_distance_mm, max_distance_mm : float
         Camera-to-marker distances to look for.
 
@@ -504,8 +640,17 @@ def estimate_pose(image: np.ndarray, camera: PinholeModel, field: MarkerField | 
             raise MarkerError(f"marker pose: only {int(use.sum())} markers agree with the refined pose "
                               f"(need {min_markers})")
     rvec, tvec = cv2.solvePnPRefineLM(world[use], obs[use] - bias[use], camera.K, dist, rvec, tvec)
+    n_edges = 0
+    if edges:
+        rvec, tvec, e_px, e_world, normals, which = _refine_on_edges(
+            _grey(image), fld, det.ids[use], det.levels[use], rvec, tvec, camera)
+        n_edges = len(e_px)
+        cov = _covariance(e_world, e_px, rvec, tvec, camera, normals, which)
+        if bias_rounds:
+            bias = _projected_bias(world, rvec, tvec, camera, fld.dot_radius_mm)
+    else:
+        cov = _covariance(world[use], obs[use] - bias[use], rvec, tvec, camera)
     res = _residuals(world[use], obs[use] - bias[use], rvec, tvec, camera)
-    cov = _covariance(world[use], obs[use] - bias[use], rvec, tvec, camera)
     R, _ = cv2.Rodrigues(rvec)
     T = np.eye(4)
     T[:3, :3] = R.T
@@ -514,4 +659,4 @@ def estimate_pose(image: np.ndarray, camera: PinholeModel, field: MarkerField | 
     return MarkerPose(world_from_camera=T, rms_px=float(np.sqrt(np.mean(res ** 2))), n_markers=int(use.sum()),
                       ids=det.ids[use].astype(np.int32), centres_px=obs[use] - bias[use],
                       rejected_ids=det.ids[~use].astype(np.int32), rotation_std_deg=np.degrees(sd[:3]),
-                      translation_std_mm=sd[3:], covariance=cov)
+                      translation_std_mm=sd[3:], covariance=cov, n_edges=n_edges)

@@ -211,8 +211,17 @@ def test_pose_matches_the_simulator_within_tolerance(world, frames):
         assert np.max(np.hypot(*(proj.reshape(-1, 2) - pose.centres_px).T)) < 0.5
     # Half resolution: ~0.1 px per centre; the full-resolution figures are in
     # bench/bench_markers.py (0.05° and 0.1 mm).
-    assert max(rot) < 0.05 and max(trans) < 0.5, (rot, trans)
-    assert np.median(trans) < 0.3
+    assert max(rot) < 0.04 and max(trans) < 0.35, (rot, trans)
+    assert np.median(trans) < 0.15
+
+
+def test_rims_refine_the_pose_of_the_dot_centres(world, frames):
+    cam = world.head.camera
+    dots, rims = [], []
+    for img, truth in frames:
+        dots.append(np.linalg.norm(estimate_pose(img, cam, edges=False).world_from_camera[:3, 3] - truth[:3, 3]))
+        rims.append(np.linalg.norm(estimate_pose(img, cam).world_from_camera[:3, 3] - truth[:3, 3]))
+    assert sum(rims) < 0.8 * sum(dots), (rims, dots)
 
 
 def test_wrong_identities_are_rejected_by_the_pose(world, frames):
