@@ -61,9 +61,11 @@ class MergeOptions:
         Voxel of the clouds ICP works on.
     icp_distances_mm : tuple of float
         Correspondence distances of the coarse-to-fine ICP passes.
+    icp_iterations, icp_tolerance
+        Per pass: most iterations, and the relative change of fitness and RMSE that ends it.
     min_overlap : float
-        Fraction of a view's ICP points within the last ICP distance of another view (under
-        the priors) for the pair to be registered.
+        Fraction of a view's points (on a grid of twice `icp_voxel_mm`) within twice the
+        last ICP distance of another view's (under the priors) for the pair to be registered.
     max_pairs_per_view : int
         Keep only each view's best-overlapping partners.
     encoder_sigma_deg, encoder_sigma_mm : float
@@ -81,8 +83,10 @@ class MergeOptions:
 
     table_margin_mm: float = 1.0
     icp: bool = True
-    icp_voxel_mm: float = 1.0
+    icp_voxel_mm: float = 1.5
     icp_distances_mm: tuple[float, ...] = (3.0, 1.5)
+    icp_iterations: int = 30
+    icp_tolerance: float = 1e-4
     min_overlap: float = 0.1
     max_pairs_per_view: int = 4
     encoder_sigma_deg: float = 0.1
@@ -239,9 +243,26 @@ def _icp_cloud(cloud: TriangulatedCloud, voxel_mm: float):
     return pcd
 
 
-def _overlap(src, tgt, distance_mm: float) -> float:
-    d = np.asarray(src.compute_point_cloud_distance(tgt))
-    return float((d < distance_mm).mean()) if len(d) else 0.0
+def _overlaps(pcds: list, voxel_mm: float, distance_mm: float) -> np.ndarray:
+    """(n, n) symmetric: the smaller of the fractions of each view's points (on a
+    `voxel_mm` grid) within `distance_mm` of the other view's."""
+    from scipy.spatial import cKDTree
+
+    coarse = [np.asarray(p.voxel_down_sample(voxel_mm).points) for p in pcds]
+    trees = [cKDTree(c) if len(c) else None for c in coarse]
+    lo = np.array([c.min(axis=0) if len(c) else np.full(3, np.inf) for c in coarse])
+    hi = np.array([c.max(axis=0) if len(c) else np.full(3, -np.inf) for c in coarse])
+    n = len(pcds)
+    out = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            # Bounding boxes apart by more than the distance: no overlap, no query.
+            if i == j or trees[j] is None or len(coarse[i]) == 0 \
+                    or np.any(lo[i] > hi[j] + distance_mm) or np.any(lo[j] > hi[i] + distance_mm):
+                continue
+            d, _ = trees[j].query(coarse[i], distance_upper_bound=distance_mm)
+            out[i, j] = float(np.isfinite(d).mean())
+    return np.minimum(out, out.T)
 
 
 def refine_poses(clouds: list[TriangulatedCloud], priors: list[ViewPose], opt: MergeOptions
@@ -267,12 +288,9 @@ def refine_poses(clouds: list[TriangulatedCloud], priors: list[ViewPose], opt: M
     n = len(clouds)
     pcds = [_icp_cloud(c, opt.icp_voxel_mm) for c in clouds]
     fine = opt.icp_distances_mm[-1]
-    overlaps = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i + 1, n):
-            if pcds[i].has_points() and pcds[j].has_points():
-                overlaps[i, j] = overlaps[j, i] = min(_overlap(pcds[i], pcds[j], fine),
-                                                      _overlap(pcds[j], pcds[i], fine))
+    # Overlap on a grid twice as coarse as ICP's, within twice its finest distance: the
+    # same surfaces for a fraction of the queries.
+    overlaps = _overlaps(pcds, 2 * opt.icp_voxel_mm, 2 * fine)
     chosen: set[tuple[int, int]] = set()
     for i in range(n):
         partners = [int(j) for j in np.argsort(-overlaps[i]) if j != i and overlaps[i, j] >= opt.min_overlap]
@@ -291,7 +309,8 @@ def refine_poses(clouds: list[TriangulatedCloud], priors: list[ViewPose], opt: M
         for dist in opt.icp_distances_mm:
             res = reg.registration_icp(pcds[i], pcds[j], dist, T,
                                        reg.TransformationEstimationPointToPlane(),
-                                       reg.ICPConvergenceCriteria(max_iteration=30))
+                                       reg.ICPConvergenceCriteria(opt.icp_tolerance, opt.icp_tolerance,
+                                                                  opt.icp_iterations))
             T = res.transformation
         info = reg.get_information_matrix_from_point_clouds(pcds[i], pcds[j], fine, T)
         graph.edges.append(reg.PoseGraphEdge(i, j, T, info, uncertain=True))

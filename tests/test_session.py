@@ -117,19 +117,19 @@ def test_progress_bar_follows_the_events(tmp_path, figure_mesh, capsys):
 def test_camera_timeout_stops_the_session_and_resume_finishes_it(tmp_path, figure_mesh):
     _, mesh = figure_mesh
     d = tmp_path / "s"
-    plan = ScanPlan.parse("4")
+    plan = ScanPlan.parse("3")
     with Rig.from_description(_desc(mesh)) as rig:
         rig.camera.default_timeout_s = 0.1
-        rig.camera.world.faults.add("camera", "capture", at=2 * FRAMES_PER_VIEW + 5, kind="timeout")
+        rig.camera.world.faults.add("camera", "capture", at=FRAMES_PER_VIEW + 5, kind="timeout")
         with pytest.raises(DeviceTimeout, match="camera"):
             run_scan(d, rig, plan, merge=False)
     s = ScanSession.load(d)
-    assert s.state == "interrupted" and "view 2" in s.doc["reason"]
-    assert [v["state"] for v in s.views] == ["done", "done", "failed", "pending"]
-    assert "DeviceTimeout" in s.views[2]["reason"]
-    assert not (d / "views" / "002").exists() and not list((d / "views").glob(".*"))
-    before = {k: _view_files(d, k) for k in (0, 1)}
-    stamps = [s.views[k]["captured_utc"] for k in (0, 1)]
+    assert s.state == "interrupted" and "view 1" in s.doc["reason"]
+    assert [v["state"] for v in s.views] == ["done", "failed", "pending"]
+    assert "DeviceTimeout" in s.views[1]["reason"]
+    assert not (d / "views" / "001").exists() and not list((d / "views").glob(".*"))
+    before = {0: _view_files(d, 0)}
+    stamps = [s.views[0]["captured_utc"]]
 
     with Rig.from_description(_desc(mesh)) as rig:
         resume(d, rig)
@@ -137,9 +137,9 @@ def test_camera_timeout_stops_the_session_and_resume_finishes_it(tmp_path, figur
     s = ScanSession.load(d)
     assert s.state == "captured" and s.missing() == []
     assert captured == 2 * FRAMES_PER_VIEW, "only the two missing views are captured"
-    assert {k: _view_files(d, k) for k in (0, 1)} == before
-    assert [s.views[k]["captured_utc"] for k in (0, 1)] == stamps
-    assert s.views[2]["attempts"] == 2 and s.views[3]["attempts"] == 1
+    assert {0: _view_files(d, 0)} == before
+    assert [s.views[0]["captured_utc"]] == stamps
+    assert s.views[1]["attempts"] == 2 and s.views[2]["attempts"] == 1
 
 
 def test_cancel_keeps_the_views_done(tmp_path, figure_mesh):
