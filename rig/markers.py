@@ -15,9 +15,12 @@ counter-clockwise from +x about the marker's centre, seen from above) is black w
 the marker's code is 1.
 
 - The dot carries the geometry: its image is (nearly) an ellipse whose centre is found to a
-  small fraction of a pixel; the ring is read by sampling it in the dot ellipse's affine frame,
-  which maps the printed circle to its image up to a rotation, so a code is read up to a cyclic
-  shift. Codes are therefore *necklaces*: a code stands for all its rotations.
+  small fraction of a pixel; the rims of the ring's black sectors, concentric circles of known
+  radii, add to it in the final refinement. The ring is read by sampling it in the dot
+  ellipse's affine frame, which maps the printed circle to its image up to a rotation, so a
+  code is read up to a cyclic shift. Codes are therefore *necklaces*: a code stands for all
+  its rotations. The reading direction assumes the camera looks at the printed side from
+  above (through a glass table from below, the print must be mirrored).
 - Identity: the codes are chosen greedily so that any two of them, under every rotation, differ
   in at least `min_distance` (3) bits, and no code equals a rotation of itself. A reader accepts
   only an exact match: a wrong identity needs three misread sectors, and then must still agree
