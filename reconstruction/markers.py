@@ -660,3 +660,26 @@ def estimate_pose(image: np.ndarray, camera: PinholeModel, field: MarkerField | 
                       ids=det.ids[use].astype(np.int32), centres_px=obs[use] - bias[use],
                       rejected_ids=det.ids[~use].astype(np.int32), rotation_std_deg=np.degrees(sd[:3]),
                       translation_std_mm=sd[3:], covariance=cov, n_edges=n_edges)
+
+
+def pose_from_stack(stack, camera: PinholeModel, field: MarkerField | None = None, **options) -> MarkerPose:
+    """The marker-field pose of one capture stack's viewpoint.
+
+    Parameters
+    ----------
+    stack : reconstruction.stack.CaptureStack
+        Its white and black frames are used: white minus black, so ambient light and the
+        camera's black level cancel.
+    camera : PinholeModel
+    field : MarkerField, optional
+        Default: the standard field.
+    **options
+        Passed to `estimate_pose`.
+    """
+    layout = stack.patterns.layout()
+    frames = np.asarray(stack.frames)
+    if frames.ndim != 3 or len(frames) <= max(layout.white, layout.black):
+        raise MarkerError(f"marker pose: a stack of frames with shape {frames.shape} has no white frame "
+                          f"{layout.white} and black frame {layout.black}")
+    lit = frames[layout.white].astype(np.float32) - frames[layout.black].astype(np.float32)
+    return estimate_pose(np.maximum(lit, 0.0), camera, field, **options)

@@ -259,3 +259,22 @@ def test_too_few_markers_raise_a_clear_error(world, frames):
     blank, _ = white_frame(plain, *VIEWS[0])
     with pytest.raises(MarkerError, match="markers identified"):
         estimate_pose(blank, plain.head.camera)
+
+
+def test_pose_from_a_capture_stack_uses_white_minus_black(world, frames):
+    from reconstruction.markers import pose_from_stack
+    from reconstruction.patterns import PatternSet
+    from reconstruction.stack import CaptureStack
+
+    img, truth = frames[2]
+    w, h = world.head.projector.size
+    patterns = PatternSet(width=w, height=h)
+    layout = patterns.layout()
+    stack_frames = np.zeros((layout.n_frames, *img.shape), np.uint8)
+    # Ambient light on everything: the black frame sees it too, and it cancels.
+    stack_frames[:] = 40
+    stack_frames[layout.white] = np.clip(img.astype(int) + 40, 0, 255)
+    pose = pose_from_stack(CaptureStack(stack_frames, patterns), world.head.camera)
+    assert np.linalg.norm(pose.world_from_camera[:3, 3] - truth[:3, 3]) < 0.35
+    with pytest.raises(MarkerError, match="no white frame"):
+        pose_from_stack(CaptureStack(stack_frames[:1], patterns), world.head.camera)
