@@ -341,8 +341,9 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     the branch axis (r the node's radius; the 90th percentile of their distance along the
     axis, robust to noise), ρ is fitted to the points of the cap (lateral² = 2ρδ − δ² at
     depth δ < r below the tip, least squares, clamped to [r/4, r]), and the node is moved
-    along the axis to tip − ρ. The axis is the direction from the node at ≈ 2 r back along
-    the branch to the end node. Moves of more than 2 r are not made.
+    along the axis to tip − ρ. The axis points from the end node to the point farthest from
+    the node ≈ 2 r back along the branch (so a foot bent at the ankle is followed along
+    the foot). Moves of more than 2 r are not made.
 
     Parameters
     ----------
@@ -367,11 +368,16 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
                 break
             nxt = [x for x in adj[cur] if x != prev][0]
             prev, cur = cur, nxt
-        axis = nodes[e] - nodes[cur]
-        if not r > 0 or np.linalg.norm(axis) == 0:
+        ids = np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (e, first)])
+        if not r > 0 or len(ids) == 0:
+            continue
+        # the tip is the point farthest from the branch behind the end (a foot bent at
+        # the ankle points along the foot, not along the shin)
+        far = points[ids[np.argmax(np.linalg.norm(points[ids] - nodes[cur], axis=1))]]
+        axis = far - nodes[e]
+        if np.linalg.norm(axis) == 0:
             continue
         axis /= np.linalg.norm(axis)
-        ids = np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (e, first)])
         rel = points[ids] - nodes[e]
         along = rel @ axis
         lateral = np.linalg.norm(rel - along[:, None] * axis, axis=1)
