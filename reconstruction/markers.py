@@ -539,7 +539,7 @@ def _circle_points(edge_px: np.ndarray, centres: np.ndarray, radii: np.ndarray, 
 
 def _refine_on_edges(img: np.ndarray, field: MarkerField, ids: np.ndarray, levels: np.ndarray,
                      rvec: np.ndarray, tvec: np.ndarray, camera: PinholeModel, rounds: int = 4
-                     ) -> tuple[np.ndarray, ...]:
+                     ) -> tuple[np.ndarray, ...] | None:
     """Pose refined on every sharp rim of the identified markers (dots and code rings).
 
     Model-based, after Ahn et al.: each edge point is paired with the point of its printed
@@ -547,8 +547,10 @@ def _refine_on_edges(img: np.ndarray, field: MarkerField, ids: np.ndarray, level
     (`cv2.solvePnPRefineLM`), alternately, as ICP does. The circles' images are exact conics,
     so no centre bias enters. Returns rvec, tvec, and for the covariance the edge points
     (M, 2), their circle points (M, 3), the rims' unit image normals (M, 2) and each point's
-    marker (M,)."""
+    marker (M,); None when too few rims are clean (fewer than 24 points or 4 markers)."""
     edge, centres, radii, which = _edge_points(img, field, ids, levels, rvec, tvec, camera)
+    if len(edge) < 24 or len(np.unique(which)) < 4:
+        return None
     dist = np.asarray(camera.dist, np.float64)
     keep = np.ones(len(edge), bool)
     for i in range(rounds):
@@ -640,15 +642,16 @@ def estimate_pose(image: np.ndarray, camera: PinholeModel, field: MarkerField | 
             raise MarkerError(f"marker pose: only {int(use.sum())} markers agree with the refined pose "
                               f"(need {min_markers})")
     rvec, tvec = cv2.solvePnPRefineLM(world[use], obs[use] - bias[use], camera.K, dist, rvec, tvec)
-    n_edges = 0
-    if edges:
-        rvec, tvec, e_px, e_world, normals, which = _refine_on_edges(
-            _grey(image), fld, det.ids[use], det.levels[use], rvec, tvec, camera)
+    rims = _refine_on_edges(_grey(image), fld, det.ids[use], det.levels[use], rvec, tvec, camera) \
+        if edges else None
+    if rims is not None:
+        rvec, tvec, e_px, e_world, normals, which = rims
         n_edges = len(e_px)
         cov = _covariance(e_world, e_px, rvec, tvec, camera, normals, which)
         if bias_rounds:
             bias = _projected_bias(world, rvec, tvec, camera, fld.dot_radius_mm)
     else:
+        n_edges = 0
         cov = _covariance(world[use], obs[use] - bias[use], rvec, tvec, camera)
     res = _residuals(world[use], obs[use] - bias[use], rvec, tvec, camera)
     R, _ = cv2.Rodrigues(rvec)
