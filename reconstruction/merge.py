@@ -69,7 +69,8 @@ class MergeOptions:
     max_pairs_per_view : int
         Keep only each view's best-overlapping partners.
     encoder_sigma_deg, encoder_sigma_mm : float
-        Uncertainty of an encoder pose (rotation, translation), for its prior edge.
+        Uncertainty of an encoder pose (rotation about each world axis, camera centre along
+        each), for its prior edge; a marker pose brings its own covariance.
     fuse_voxel_mm : float
         Voxel of the fusion; 0 keeps every point.
     outlier_neighbours, outlier_std_ratio
@@ -223,13 +224,25 @@ def _subset(c: TriangulatedCloud, keep: np.ndarray) -> TriangulatedCloud:
 # -- ICP and the pose graph ------------------------------------------------------------------
 
 def _prior_information(pose: ViewPose, opt: MergeOptions) -> np.ndarray:
-    """6x6 information (open3d order: rotation rad, translation mm) of a pose prior."""
-    if pose.source == "markers" and pose.marker:
-        sr = np.radians(max(float(pose.marker["rotation_std_deg"]), 1e-3))
-        st = max(float(pose.marker["translation_std_mm"]), 1e-3)
-    else:
-        sr, st = np.radians(opt.encoder_sigma_deg), opt.encoder_sigma_mm
-    return np.diag([1 / sr ** 2] * 3 + [1 / st ** 2] * 3)
+    """6x6 information of a pose prior, in the pose graph's terms for a world-frame
+    correction ``C = [R | t]`` (open3d order: small rotation about the world axes in rad, then
+    t in mm).
+
+    A prior is given as the covariance of (rotation about the world axes, camera centre c in
+    mm): the marker pose's own, or ``encoder_sigma_deg`` / ``encoder_sigma_mm`` on each axis.
+    A correction moves the centre by ``dc = dθ × c + t``, so ``(dθ, t) = A (dθ, dc)`` with
+    ``A = [[I, 0], [[c]x, I]]`` and the covariance is carried through A."""
+    cov = None
+    if pose.source == "markers" and pose.marker and pose.marker.get("covariance") is not None:
+        cov = np.asarray(pose.marker["covariance"], np.float64)
+        # A floor: a pose is never surer than about 1e-3 degree and a micrometre.
+        cov = cov + np.diag([np.radians(1e-3) ** 2] * 3 + [1e-6] * 3)
+    if cov is None or cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+        cov = np.diag([np.radians(opt.encoder_sigma_deg) ** 2] * 3 + [opt.encoder_sigma_mm ** 2] * 3)
+    c = pose.world_from_camera[:3, 3]
+    A = np.eye(6)
+    A[3:, :3] = [[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]]
+    return np.linalg.inv(A @ cov @ A.T)
 
 
 def _icp_cloud(cloud: TriangulatedCloud, voxel_mm: float):

@@ -45,7 +45,7 @@ from reconstruction.acquisition import acquire_view, reconstruct_view
 from reconstruction.errors import ReconstructionError
 from reconstruction.partial_cloud import save_partial
 from reconstruction.patterns import PatternSet
-from reconstruction.view_pose import PoseSource, ViewPose, encoder_pose_source
+from reconstruction.view_pose import PoseSource, ViewPose, default_pose_source
 
 SESSION_FORMAT = "scanrig.session/v1"
 SESSION_FILE = "session.json"
@@ -349,7 +349,9 @@ class ScanSession:
         models : Calibration, HeadGeometry or (camera, projector, proj_from_cam), optional
             For triangulation; default the head geometry of ``rig.description``.
         pose_source : PoseSource, optional
-            Default: the encoders with the head of ``rig.description``.
+            Default (`reconstruction.view_pose.default_pose_source`): the marker field of
+            ``rig.description`` in each stack's white frame, else the encoders with its head;
+            each view records which (``pose.source``) and why the field was not used.
         progress : callable, optional
             ``progress(ScanEvent)``.
         cancel : threading.Event or callable returning bool, optional
@@ -367,7 +369,7 @@ class ScanSession:
         """
         head = rig.description.head.geometry()
         models = head if models is None else models
-        pose_source = pose_source or encoder_pose_source(head)
+        pose_source = pose_source or default_pose_source(rig.description, models)
         is_cancelled = (cancel.is_set if isinstance(cancel, threading.Event)
                         else cancel if cancel is not None else (lambda: False))
         plan = self.plan

@@ -33,7 +33,9 @@ class ViewPose:
         Camera-to-world rigid transform, mm.
     source : {"markers", "encoders"}
     marker : dict or None
-        For "markers": ``rms_px``, ``n_markers``, ``rotation_std_deg``, ``translation_std_mm``.
+        For "markers": ``rms_px``, ``n_markers``, ``rotation_std_deg`` (about world x, y, z),
+        ``translation_std_mm`` (camera centre x, y, z) and ``covariance`` (6x6, rotation about
+        world x, y, z in rad then camera centre in mm), as `reconstruction.markers.MarkerPose`.
     note : str or None
         Why the marker field was not used (the `MarkerError` message), when it was tried.
     """
@@ -83,6 +85,17 @@ def encoder_pose_source(head: HeadGeometry) -> PoseSource:
     return pose
 
 
+def default_pose_source(description: Any, models: Any) -> PoseSource:
+    """The marker field of `description` (its ``[markers]``) seen by the camera of `models`
+    (`reconstruction.acquisition.head_models`), falling back on the encoders with the head of
+    `description`."""
+    from reconstruction.acquisition import head_models
+
+    camera = head_models(models)[0]
+    return marker_pose_source(camera, description.markers.field(),
+                              encoder_pose_source(description.head.geometry()))
+
+
 def marker_pose_source(camera: Any, field: Any, fallback: PoseSource) -> PoseSource:
     """Poses from the coded marker field in the stack's white frame, else from `fallback`.
 
@@ -90,9 +103,8 @@ def marker_pose_source(camera: Any, field: Any, fallback: PoseSource) -> PoseSou
     ----------
     camera : rig.head.PinholeModel
         The camera model the stack was taken with.
-    field
-        The marker field printed on the table, as `reconstruction.markers.estimate_pose`
-        takes it.
+    field : rig.markers.MarkerField
+        The marker field printed on the table.
     fallback : PoseSource
         Used where the field is not seen (`MarkerError`); the error goes to ``note``.
     """
@@ -101,14 +113,15 @@ def marker_pose_source(camera: Any, field: Any, fallback: PoseSource) -> PoseSou
     def pose(stack: CaptureStack, positions_deg: dict[str, float]) -> ViewPose:
         white = stack.frames[stack.patterns.layout().white]
         try:
-            est = estimate_pose(white, camera, field)
+            est = estimate_pose(white, camera, field=field)
         except MarkerError as e:
             out = fallback(stack, positions_deg)
             out.note = f"marker field not used: {e}"
             return out
         return ViewPose(np.asarray(est.world_from_camera, np.float64), "markers",
                         {"rms_px": float(est.rms_px), "n_markers": int(est.n_markers),
-                         "rotation_std_deg": float(est.rotation_std_deg),
-                         "translation_std_mm": float(est.translation_std_mm)})
+                         "rotation_std_deg": np.asarray(est.rotation_std_deg, float).tolist(),
+                         "translation_std_mm": np.asarray(est.translation_std_mm, float).tolist(),
+                         "covariance": np.asarray(est.covariance, float).tolist()})
 
     return pose

@@ -37,6 +37,12 @@ def _rigid(rotvec_deg, t_mm):
     return T
 
 
+def _marker_pose(T, std_deg, std_mm):
+    cov = np.diag([np.radians(std_deg) ** 2] * 3 + [std_mm ** 2] * 3)
+    return ViewPose(T, "markers", {"rms_px": 0.2, "n_markers": 30, "rotation_std_deg": [std_deg] * 3,
+                                   "translation_std_mm": [std_mm] * 3, "covariance": cov.tolist()})
+
+
 def _angle_deg(T):
     return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
 
@@ -55,8 +61,7 @@ def test_pose_graph_aligns_views_and_the_surer_prior_holds_the_frame(figure):
     T = _rigid([0.2, -0.25, 0.15], [0.8, -0.5, 0.4])
     b = _cloud(pts[14000:], nrm[14000:]).transformed(T, "world")
     # View a seen by the marker field (tight prior), view b by the encoders only.
-    marker = ViewPose(np.eye(4), "markers", {"rms_px": 0.2, "n_markers": 30, "rotation_std_deg": 0.005,
-                                             "translation_std_mm": 0.02})
+    marker = _marker_pose(np.eye(4), 0.005, 0.02)
     C, pairs = refine_poses([a, b], [marker, ViewPose(np.eye(4), "encoders")], MergeOptions())
     assert len(pairs) == 1 and pairs[0]["kept"] and pairs[0]["overlap"] > 0.5
     rel = np.linalg.inv(C[0]) @ C[1] @ T
@@ -163,8 +168,7 @@ def test_icp_corrects_encoder_errors(session, figure):
     rng = np.random.default_rng(5)
     exact = [session.pose(v["index"]) for v in session.views]
     # View 0 on the marker field; the others' encoders off by 0.3 deg and 1 mm.
-    bad = [ViewPose(exact[0].world_from_camera, "markers",
-                    {"rms_px": 0.2, "n_markers": 40, "rotation_std_deg": 0.005, "translation_std_mm": 0.02})]
+    bad = [_marker_pose(exact[0].world_from_camera, 0.005, 0.02)]
     for p in exact[1:]:
         axis, t = rng.normal(size=3), rng.normal(size=3)
         bad.append(ViewPose(_rigid(0.3 * axis / np.linalg.norm(axis), t / np.linalg.norm(t)) @ p.world_from_camera,

@@ -85,7 +85,8 @@ def test_a_session_writes_every_view_with_its_pose_and_lands_on_the_surface(tmp_
     for v in doc["views"]:
         assert v["positions_deg"] == pytest.approx({"turntable": v["turntable_deg"],
                                                     "elevation": v["elevation_deg"]}, abs=1e-6)
-        assert v["pose"]["source"] == "encoders"
+        # No marker field printed on the simulated table: the encoders, and why.
+        assert v["pose"]["source"] == "encoders" and "marker field not used" in v["pose"]["note"]
         assert set(v["timings_s"]) >= {"move", "capture_and_decode", "triangulate"}
         for key in ("stack", "correspondence", "cloud"):
             assert (tmp_path / "s" / v[key]).is_file()
@@ -227,3 +228,18 @@ def test_sigkill_mid_session_loses_no_view_and_resume_does_each_once(tmp_path, f
     assert {k: _view_files(d, k) for k in whole} == before
     assert {k: s.views[k]["captured_utc"] for k in done} == stamps
     assert captured == FRAMES_PER_VIEW * (6 - len(whole))
+
+
+def test_views_that_see_the_marker_field_take_its_pose(tmp_path, figure_mesh):
+    _, mesh = figure_mesh
+    desc = RigDescription(head=HeadConfig(resolution_scale=0.5),
+                          sim=SimSceneConfig(mesh=str(mesh), print_markers=True))
+    s = run_scan(tmp_path / "s", desc, ScanPlan.parse("30:45"), merge=False)
+    pose = s.pose(0)
+    assert pose.source == "markers" and pose.marker["n_markers"] >= 20
+    # The simulator's encoders are exact: the marker pose must agree within its uncertainty.
+    T = desc.head.geometry().world_from_camera(30.0, 45.0)
+    dR = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ pose.world_from_camera[:3, :3]) - 1) / 2, -1, 1)))
+    dc = np.linalg.norm(T[:3, 3] - pose.world_from_camera[:3, 3])
+    assert dR < 4 * np.linalg.norm(pose.marker["rotation_std_deg"]) + 0.005
+    assert dc < 4 * np.linalg.norm(pose.marker["translation_std_mm"]) + 0.05
