@@ -47,7 +47,7 @@ def test_humanoid_rest_has_five_ends_two_junctions_no_cycle(humanoid_rest):
     assert len(skel.ends()) == 5
     assert sorted(skel.degrees()[skel.branch_nodes()].tolist()) == [3, 4]   # pelvis, chest
     assert skel.cycle_count() == 0 and skel.component_count() == 1
-    _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.04, end=0.07)
+    _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.04, end=0.025)
 
 
 def test_humanoid_with_noise_of_0_3_percent(humanoid_rest):
@@ -55,7 +55,7 @@ def test_humanoid_with_noise_of_0_3_percent(humanoid_rest):
     pts, _ = sample_cloud(fig, 5000, noise_mm=0.003 * fig.height_mm, seed=1)
     skel = run_extraction(pts).skeleton
     assert len(skel.ends()) == 5 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
-    _check(fig, skel, node_mean=0.006, node_p95=0.015, junction=0.08, end=0.07)
+    _check(fig, skel, node_mean=0.006, node_p95=0.015, junction=0.08, end=0.03)
 
 
 def test_hand_on_hip_keeps_its_loop():
@@ -64,7 +64,7 @@ def test_hand_on_hip_keeps_its_loop():
     skel = run_extraction(pts).skeleton
     assert skel.cycle_count() == 1 == len(fig.extra_edges)
     assert len(skel.ends()) == 4
-    _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.07, end=0.07)
+    _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.07, end=0.03)
 
 
 def test_missing_patches_do_not_make_cycles(humanoid_rest):
@@ -85,4 +85,4 @@ def test_quadruped_has_six_ends():
     pts, _ = sample_cloud(fig, 5000, seed=1)
     skel = run_extraction(pts).skeleton
     assert len(skel.ends()) == 6 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
-    _check(fig, skel, node_mean=0.01, node_p95=0.025, junction=0.1, end=0.12)
+    _check(fig, skel, node_mean=0.01, node_p95=0.025, junction=0.1, end=0.04)
