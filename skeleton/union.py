@@ -249,7 +249,11 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         elbows lie 69–70 mm from them in every pose, but a crouching figure's feet end near
         the ankles, 26 mm short, which "leaf" cannot absorb (see bench/bench_joints.py).
     match_options
-        Passed to `match_skeletons`.
+        Passed to `match_skeletons`. Its `tolerance` defaults here to 5 (percent) rather
+        than 1: the two arms of one extracted skeleton differ in length by up to 8 mm, enough
+        for the left/right-swapped assignment to rate best topologically, and only a wider
+        shortlist lets the geometry sort tell left from right (on the simulated humanoid
+        this cut the inconsistently labelled limb ends from 29 to 9 of 112).
 
     Returns
     -------
@@ -262,6 +266,7 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
     extent = max(float(np.ptp(np.asarray(n, float), axis=0).max()) for n, _ in skeletons)
     if junction_merge is not None:
         skeletons = [merge_junctions(n, e, junction_merge * extent) for n, e in skeletons]
+    match_options.setdefault("tolerance", 5.0)
     ref = _reference(skeletons)
     ref_nodes, ref_edges = (np.asarray(x) for x in skeletons[ref])
     ref_graph = collapse(ref_nodes, ref_edges)
