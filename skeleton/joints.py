@@ -254,16 +254,35 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
     for u in nodes:
         if all(np.linalg.norm(ref[u] - ref[v]) > scale for v in kept):
             kept.append(u)
+
+    def place(joints: list[int]) -> np.ndarray:
+        located = union.positions[:, joints].copy()
+        if localise:
+            for j, u in enumerate(joints):
+                located[:, j] = _on_child_axis(union, path_of[u], u, set(joints), valence > 2, scale)
+        return located
+
+    def distinct(joints: list[int], located: np.ndarray) -> list[int]:
+        # Two peaks on one limb can turn out to be one joint once placed: keep the first
+        # (the stronger, or the detected one before one placed by symmetry).
+        # Judged in the median pose: one pose's placement may be off.
+        keep: list[int] = []
+        for j in range(len(joints)):
+            if all(np.nanmedian(np.linalg.norm(located[:, j] - located[:, i], axis=1)) > scale for i in keep):
+                keep.append(j)
+        return keep
+
+    kept = [kept[i] for i in distinct(kept, place(kept))]
     by_symmetry = [False] * len(kept)
     if symmetric:
         added = _mirror_joints(union, kept, symmetry_tolerance, scale)
         kept += added
         by_symmetry += [True] * len(added)
-    kept_arr = np.array(kept, int)
-    located = union.positions[:, kept_arr].copy()
-    if localise:
-        for j, u in enumerate(kept):
-            located[:, j] = _on_child_axis(union, path_of[u], u, set(kept), valence > 2, scale)
+    located = place(kept)
+    keep = distinct(kept, located)
+    kept_arr = np.array([kept[i] for i in keep], int)
+    located = located[:, keep]
+    by_symmetry = [by_symmetry[i] for i in keep]
     return Joints(kept_arr, score[kept_arr], np.array(by_symmetry, bool), union, located)
 
 
