@@ -230,7 +230,8 @@ def transfer_animation(anim: Animation, target_nodes: np.ndarray, target_edges: 
     best: tuple[float, float, Match] | None = None
     for yaw in ((0.0, 90.0, 180.0, 270.0) if yaw_search else (0.0,)):
         placed = scale * (s_nodes - c_s) @ _rz(yaw).T + c_t
-        m = match_skeletons(target_nodes, target_edges, placed, s_edges)
+        # Node ids must stay those of both skeletons: no junction merging here.
+        m = match_skeletons(target_nodes, target_edges, placed, s_edges, junction_merge=None)
         if best is None or m.best.geometry < best[2].best.geometry:
             best = (yaw, 0.0, m)
     yaw, _, match = best
