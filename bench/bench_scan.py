@@ -14,7 +14,8 @@ Figures (one JSON object a line):
 
 The peer is the previous merge (`api.demo._clean`: encoder poses, table cut at z = 1.5 mm,
 1 mm voxels, statistical outliers), on the same captured views; ``ratio`` is value / peer.
-``--perturb DEG,MM`` also merges with every view's encoder pose off by a random rotation and
+``--markers`` prints the marker field on the simulated table, so views take their poses from
+it (the peer keeps the encoders). ``--perturb DEG,MM`` also merges with every view's encoder pose off by a random rotation and
 translation of those sizes (what a real rig's encoders and hand-eye calibration leave), where
 ICP has something to correct.
 
@@ -123,6 +124,8 @@ def main() -> None:
     ap.add_argument("--no-hdr", action="store_true")
     ap.add_argument("--perturb", default="0.2,1.0", help="DEG,MM of the perturbed-encoder run ('' for none)")
     ap.add_argument("--work", default=None, help="keep the session here (default: a temp dir)")
+    ap.add_argument("--markers", action="store_true",
+                    help="print the marker field on the simulated table: poses from the field")
     ap.add_argument("--samples", type=int, default=100000)
     ap.add_argument("--reuse", action="store_true",
                     help="merge the session already captured in --work (capture time from its records)")
@@ -135,7 +138,7 @@ def main() -> None:
     fig = make_figure("humanoid", "rest")
     fig.save(work / "truth")
     desc = RigDescription(head=HeadConfig(resolution_scale=args.scale),
-                          sim=SimSceneConfig(mesh=str(work / "truth" / "mesh.ply")))
+                          sim=SimSceneConfig(mesh=str(work / "truth" / "mesh.ply"), print_markers=args.markers))
     head = desc.head.geometry()
     plan = ScanPlan.parse(args.plan, hdr=None if args.no_hdr else "weights")
     note = (f"humanoid {fig.height_mm:.0f} mm, plan {args.plan} ({len(plan.viewpoints)} views), "
@@ -172,6 +175,8 @@ def main() -> None:
     ours = measure(result.cloud.points, scene, samples, visible)
     peer = measure(np.asarray(peer_pcd.points), scene, samples, visible)
     pname = "encoder-only merge (api.demo._clean)"
+    sources = [v["pose"]["source"] for v in views]
+    emit("views_posed_by_markers", sources.count("markers"), "views", note=f"of {len(views)}; others by encoders")
 
     emit("visible_surface_fraction", round(float(visible.mean()), 4), "fraction of the true surface",
          note=note + "; seen by camera and projector of some viewpoint")

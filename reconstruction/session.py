@@ -378,7 +378,6 @@ class ScanSession:
             plan = plan.model_copy(update={"patterns": PatternSet(width=int(w), height=int(h))})
             self.doc["plan"] = plan.model_dump(mode="json")
         self.recover()
-        n = len(self.views)
         self.doc["state"], self.doc["reason"] = "running", None
         self.save()
         for index in self.missing():
