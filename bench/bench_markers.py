@@ -13,7 +13,8 @@ what the scan would use without the field. (A perfectly known head geometry is a
 peer, which flatters it: a real head's mounting error adds to it.)
 
 Figures, one JSON object per line: rotation and translation (camera centre) errors, median,
-95th percentile and maximum; wrong identities accepted (any accepted marker whose true
+95th percentile and maximum; views within the issue's tolerance (0.05°, 0.1 mm); wrong
+identities accepted (any accepted marker whose true
 image lies more than 1 px from where it was measured); views without a pose; markers per
 view (and identities read but rejected by the pose); and the calibration of the reported
 uncertainty (median of |error| / |reported sd|, about 0.9 when it is right).
@@ -124,6 +125,12 @@ def main() -> None:
     for k in ("median", "p95", "max"):
         print(json.dumps({"figure": f"translation_error_{k}", "value": t[k], "unit": "mm", "peer": peer_name,
                           "peer_value": tp[k], "ratio": t[k] / tp[k], "views": len(trans), "camera": mode}))
+    print(json.dumps({"figure": "views_within_issue_tolerance", "value": int(np.sum((np.array(rot) < 0.05)
+                                                                                 & (np.array(trans) < 0.1))),
+                      "unit": "views", "peer": peer_name,
+                      "peer_value": int(np.sum((np.array(rot_peer) < 0.05) & (np.array(trans_peer) < 0.1))),
+                      "ratio": None, "of": args.views, "tolerance": "rotation < 0.05 deg and translation < 0.1 mm",
+                      "camera": mode}))
     print(json.dumps({"figure": "wrong_identities_accepted", "value": wrong, "unit": "markers", "peer": None,
                       "peer_value": None, "ratio": None, "markers_accepted": int(np.sum(n_markers)),
                       "identities_rejected": rejected, "camera": mode}))
