@@ -66,6 +66,34 @@ def test_joints_found_within_3_percent_of_height(seed):
     assert false <= 1
 
 
+def test_leaf_registration_follows_a_junction_that_moves():
+    # In one scan the skeleton's chest junction sits 15 mm towards the left arm (as when
+    # extraction merges an arm hanging close to the torso): that arm's branch is 15 mm
+    # shorter, the other's longer. Registered by normalised arc the elbows slide along the
+    # arms; registered from the hands they stay on the elbows.
+    rng = np.random.default_rng(5)
+    data = []
+    for k, p in enumerate(poses()):
+        if k == 1:
+            p = dict(p, chest=((15.0, 0.0, 215.0), "pelvis"))
+        nodes, edges, ids = stick(p, step=4.0, rng=rng, noise=0.2)
+        data.append((nodes, edges, p))
+
+    def worst(registration):
+        u = union_skeleton([(n, e) for n, e, _ in data], registration=registration)
+        out = 0.0
+        for limb in ("l_elbow", "r_elbow"):
+            at_ref = np.array(data[u.reference][2][limb][0], float)
+            node = int(np.nanargmin(np.linalg.norm(u.positions[u.reference] - at_ref, axis=1)))
+            out = max(out, max(np.linalg.norm(u.positions[i, node] - np.array(p[limb][0], float))
+                               for i, (_, _, p) in enumerate(data)))
+        return out
+
+    assert worst("leaf") < 2.0 < 5.0 < worst("arc")
+    with pytest.raises(ValueError, match="registration"):
+        union_skeleton([(n, e) for n, e, _ in data], registration="absolute")
+
+
 def test_a_joint_that_never_moved_is_placed_by_symmetry():
     # r_hip never moves in these poses; only its twin l_hip does.
     data = scans(1)
