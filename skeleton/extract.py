@@ -271,14 +271,16 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     anchors = node_means(C, labels, count)
     radii = _radii(P, labels, refine_embedding(P, normals, labels, anchors, sparams.anchor_weight),
                    kedges, count)
-    labels, kedges = prune_short_branches(anchors, kedges, radii, labels, sparams.prune_factor)
+    labels, kedges = prune_short_branches(anchors, kedges, radii, labels, sparams.prune_factor,
+                                          sparams.support_fraction)
     labels, kedges, count = _compact(labels, kedges)
     anchors = node_means(C, labels, count)
     nodes = refine_embedding(P, normals, labels, anchors, sparams.anchor_weight)
     radii = _radii(P, labels, nodes, kedges, count)
-    labels, opened = break_spurious_cycles(nodes, kedges, radii, labels, sparams.cycle_factor)
+    opened = break_spurious_cycles(nodes, kedges, radii, sparams.cycle_factor)
     if len(opened) != len(kedges):
-        labels, kedges = prune_short_branches(anchors, opened, radii, labels, sparams.prune_factor)
+        labels, kedges = prune_short_branches(anchors, opened, radii, labels, sparams.prune_factor,
+                                              sparams.support_fraction)
         labels, kedges, count = _compact(labels, kedges)
     anchors = node_means(C, labels, count)
     nodes = refine_embedding(P, normals, labels, anchors, sparams.anchor_weight)

@@ -27,7 +27,8 @@ are not connected on the surface stay apart. The steps:
    radius below the tip of its branch.
 4. Clean-up rules, all scale free (lengths compared with the local radius):
    `prune_short_branches` removes a leaf branch (leaf to the first node of valence ≠ 2)
-   shorter than `prune_factor` × the local radius at its junction and gives its points to
+   shorter than `prune_factor` × the local radius at its junction, or holding fewer than
+   `support_fraction` × the median points of the leaf branches, and gives its points to
    the junction. Lengths are measured between the nodes' contracted positions (a strip of
    surface that the collapse left hanging sits on the axis there, but on the surface once
    refined); the local radius is the largest radius among the junction and its other
@@ -68,6 +69,9 @@ class SimplificationParams:
         Pull of a node to its contracted position in step 3, relative to its normal lines.
     prune_factor : float
         A leaf branch shorter than this × the junction's radius is removed (step 4).
+    support_fraction : float
+        A leaf branch holding fewer than this × the median points of the leaf branches is
+        removed (step 4).
     merge_factor : float
         Branch nodes closer than this × their larger radius along the skeleton are merged.
     cycle_factor : float
@@ -80,6 +84,7 @@ class SimplificationParams:
     w_sampling: float = 0.1
     anchor_weight: float = 0.05
     prune_factor: float = 2.0
+    support_fraction: float = 0.1
     merge_factor: float = 2.0
     cycle_factor: float = 2.5
 
@@ -465,8 +470,10 @@ def _leaf_branches(adj: list[set[int]], alive: np.ndarray) -> list[list[int]]:
 
 
 def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, labels: np.ndarray,
-                         prune_factor: float) -> tuple[np.ndarray, np.ndarray]:
-    """Remove leaf branches shorter than `prune_factor` × the radius at their junction.
+                         prune_factor: float, support_fraction: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Remove leaf branches shorter than `prune_factor` × the radius at their junction, or
+    holding fewer than `support_fraction` × the median number of points of the leaf branches
+    (a strip of surface left hanging, not a limb; counted when there are ≥ 3 leaf branches).
 
     Shortest first, one at a time, until none is left; the removed nodes' points go to the
     junction. A component that is a single path is never shortened.
@@ -484,9 +491,13 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     adj = _adjacency_lists(n_nodes, edges)
     alive = np.ones(n_nodes, bool)
     owner = np.arange(n_nodes)
+    mass = np.bincount(labels, minlength=n_nodes).astype(np.float64)
     while True:
         best = None
-        for path in _leaf_branches(adj, alive):
+        branches = _leaf_branches(adj, alive)
+        support = [float(mass[path[:-1]].sum()) for path in branches]
+        typical = float(np.median(support)) if len(branches) >= 3 else 0.0
+        for path, held in zip(branches, support):
             junction = path[-1]
             if len(adj[junction]) < 3:
                 continue
@@ -494,7 +505,8 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
             # The junction's own radius can be tiny when it holds few points; its other
             # neighbours see the same cross-section.
             local = max(radii[junction], max(radii[x] for x in adj[junction] if x != path[-2]))
-            if length < prune_factor * local and (best is None or length < best[0]):
+            spurious = length < prune_factor * local or held < support_fraction * typical
+            if spurious and (best is None or length < best[0]):
                 best = (length, path)
         if best is None:
             break
@@ -506,6 +518,8 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
             adj[v] = set()
             alive[v] = False
             owner[v] = junction
+            mass[junction] += mass[v]
+            mass[v] = 0.0
     kept_edges = np.array(sorted({(min(a, b), max(a, b)) for a in range(n_nodes) for b in adj[a]}),
                           np.int64).reshape(-1, 2)
     return owner[labels], kept_edges
@@ -545,27 +559,27 @@ def _fundamental_cycles(count: int, adj: list[set[int]]) -> list[list[int]]:
     return cycles
 
 
-def break_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, labels: np.ndarray,
-                          cycle_factor: float) -> tuple[np.ndarray, np.ndarray]:
+def break_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
+                          cycle_factor: float) -> np.ndarray:
     """Open the cycles that encircle a hole in the sampling rather than a hole in the shape.
 
     A surface patch with a hole in its sampling contracts to a ring around the hole, on
     the body's axis, as wide as the body is thick. A true handle (an arm resting on the
     hip) encloses empty space that is much wider than the limbs around it. A cycle is
     taken for spurious when its radius (mean distance of its nodes to their centroid) is
-    below `cycle_factor` × the mean local radius of its nodes. It is opened by removing
-    the shortest of its segments between branch nodes (the two sides of the ring around the
-    hole are two such segments); the points of the removed nodes go to the nearer end of
-    the segment. A cycle with fewer than two branch nodes loses its longest edge instead.
+    below `cycle_factor` × the mean local radius of its nodes. It is opened at its node
+    farthest (along the cycle) from the cycle's branch nodes, by removing the longer of
+    that node's two cycle edges: a ring around a hole is cut half-way along one side, and a
+    branch that the hole turned into a narrow loop (up the neck to the head and back) is
+    cut at its tip, which becomes an end again. What is left hanging is pruned by
+    `prune_short_branches` when short.
     Repeated until no spurious cycle is left.
 
     Returns
     -------
-    labels : (n,) int64, node of each point (indices into the N nodes)
     edges : (E', 2) int64
     """
     adj = _adjacency_lists(len(nodes), edges)
-    owner = np.arange(len(nodes))
     while True:
         worst = None
         for cyc in _fundamental_cycles(len(nodes), adj):
@@ -578,32 +592,30 @@ def break_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarra
             break
         cyc = worst[1]
         ring = len(cyc)
+        step = [float(np.linalg.norm(nodes[cyc[i]] - nodes[cyc[(i + 1) % ring]])) for i in range(ring)]
         branch = [i for i in range(ring) if len(adj[cyc[i]]) > 2]
-        if len(branch) < 2:
-            pairs = list(zip(cyc, cyc[1:] + cyc[:1]))
-            a, b = max(pairs, key=lambda e: float(np.linalg.norm(nodes[e[0]] - nodes[e[1]])))
-            adj[a].discard(b)
-            adj[b].discard(a)
-            continue
-        segments = []
-        for k, i in enumerate(branch):
-            j = branch[(k + 1) % len(branch)]
-            seg = [cyc[(i + t) % ring] for t in range(((j - i) % ring) + 1)]
-            segments.append((float(np.linalg.norm(np.diff(nodes[seg], axis=0), axis=1).sum()), seg))
-        _, seg = min(segments, key=lambda x: x[0])
-        inner = seg[1:-1]
-        if not inner:
-            adj[seg[0]].discard(seg[1])
-            adj[seg[1]].discard(seg[0])
-            continue
-        for t, v in enumerate(inner):
-            owner[v] = seg[0] if t < len(inner) / 2 else seg[-1]
-            for x in adj[v]:
-                adj[x].discard(v)
-            adj[v] = set()
+        # distance along the cycle from each of its nodes to the nearest branch node
+        far = np.zeros(ring) if not branch else np.full(ring, np.inf)
+        for b in branch:
+            d = 0.0
+            for t in range(ring):                       # forwards
+                i = (b + t) % ring
+                far[i] = min(far[i], d)
+                d += step[i]
+            d = 0.0
+            for t in range(ring):                       # backwards
+                i = (b - t) % ring
+                far[i] = min(far[i], d)
+                d += step[(i - 1) % ring]
+        tip = int(np.argmax(far)) if branch else int(np.argmax(step))
+        before, after = (tip - 1) % ring, tip
+        k = before if step[before] >= step[after] else after
+        a, b = cyc[k], cyc[(k + 1) % ring]
+        adj[a].discard(b)
+        adj[b].discard(a)
     kept = np.array(sorted({(min(a, b), max(a, b)) for a in range(len(nodes)) for b in adj[a]}),
                     np.int64).reshape(-1, 2)
-    return owner[labels], kept
+    return kept
 
 
 def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
