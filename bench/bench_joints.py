@@ -13,6 +13,8 @@ Figures, one JSON line each, per pose set and seed:
 - ``false``: detections farther than that from every one of those nine joints;
 - ``false_rig``: detections farther than that from every joint of the figure's rig (wrists,
   ankles, spine, chest and head are real articulations the issue does not list);
+- ``found_8``: the same without the neck, which no pose of the humanoid turns (its head
+  turns about the "head" joint 11 mm higher, by at most 17 degrees);
 - ``mean_mm``: mean distance of the found joints;
 and per pose set the mean over seeds and the number of seeds meeting the issue's figure
 (found ≥ 0.9 and false ≤ 1).
@@ -85,11 +87,11 @@ def score(union_mod, joints_mod, skels, figs, tol: float) -> dict:
     rig = np.array([x for x, n in zip(ref.joints, ref.joint_names) if not n.endswith("_end")])
     found_xyz = j.xyz()
     if len(found_xyz) == 0:
-        return {"found": 0.0, "false": 0, "false_rig": 0, "mean_mm": float("nan"), "reference": u.reference}
+        return {"found": 0.0, "found_8": 0.0, "false": 0, "false_rig": 0, "mean_mm": float("nan"), "reference": u.reference}
     d = np.linalg.norm(truth[:, None] - found_xyz[None], axis=2)
     hit = d.min(axis=1) < tol
     d_rig = np.linalg.norm(rig[:, None] - found_xyz[None], axis=2)
-    return {"found": float(hit.mean()), "false": int((d.min(axis=0) >= tol).sum()),
+    return {"found": float(hit.mean()), "found_8": float(hit[1:].mean()), "false": int((d.min(axis=0) >= tol).sum()),
             "false_rig": int((d_rig.min(axis=0) >= tol).sum()),
             "mean_mm": float(d.min(axis=1)[hit].mean()) if hit.any() else float("nan"),
             "reference": int(u.reference)}
@@ -129,11 +131,14 @@ def main() -> None:
             peer_all.append(peer)
             tag = f"{'+'.join(poses)} seed={seed} n={args.points} ref={poses[ours['reference']]}"
             print(line(f"joints found within 3% of height [{tag}]", ours["found"], "fraction", peer["found"]))
+            print(line(f"joints found within 3% of height, neck excluded [{tag}]", ours["found_8"], "fraction",
+                       peer["found_8"]))
             print(line(f"false joints (not near a listed joint) [{tag}]", ours["false"], "count", peer["false"]))
             print(line(f"false joints (not near any rig joint) [{tag}]", ours["false_rig"], "count", peer["false_rig"]))
             print(line(f"mean distance of found joints [{tag}]", ours["mean_mm"], "mm", peer["mean_mm"]))
         tag = f"{'+'.join(poses)} seeds={args.seeds} n={args.points}"
-        for key, unit in (("found", "fraction"), ("false", "count"), ("false_rig", "count")):
+        for key, unit in (("found", "fraction"), ("found_8", "fraction"), ("false", "count"),
+                          ("false_rig", "count")):
             print(line(f"mean {key} [{tag}]", float(np.mean([o[key] for o in ours_all])), unit,
                        float(np.mean([o[key] for o in peer_all]))))
         meets = lambda rs: float(sum(r["found"] >= 0.9 and r["false"] <= 1 for r in rs))

@@ -1,6 +1,8 @@
 """Joint detection from how the union skeleton bends between poses (the paper's section 6.1).
 
-Every root-to-leaf path of the union skeleton is followed in every pose. At each union node
+Every root-to-leaf path of the union skeleton is followed in every pose (a limb that leaves
+the root junction is led in through the trunk, so its first joint has a bone before it). At
+each union node
 the bone before it and the bone after it are taken at a fixed scale along the path (the
 directions from the node to the points `scale` mm back and ahead, so that a densely sampled,
 noisy skeleton gives the same answer as a sparse one). The change of rotation at the node
@@ -10,8 +12,9 @@ pairs; the union registers the poses only up to a few millimetres, so each pose'
 compared with the most similar bend of the other pose within a small slack along the path.
 Joints are the nodes whose score exceeds `threshold_deg` and is the largest within `scale`
 along the path, away from branch nodes (where the curve skeleton turns by construction).
-Each joint is then placed at the centre its child bone turns about (`_on_child_axis`), not
-on the skeleton node, which runs a centimetre inside shoulders and hips.
+Each joint is then placed at the centre its child bone turns about in its parent bone's
+frame (`_on_child_axis`), not on the skeleton node, which runs a centimetre inside
+shoulders and hips; peaks that land on one joint are merged.
 
 A figure seldom moves every joint in the poses it was scanned in. Symmetric limbs (sibling
 leaf branches of one branch node whose lengths agree within `symmetry_tolerance`) share their
