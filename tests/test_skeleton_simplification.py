@@ -1,0 +1,96 @@
+"""Clean-up rules of the skeleton graph on hand-made graphs with known answers."""
+from __future__ import annotations
+
+import numpy as np
+
+from skeleton.simplification import (break_spurious_cycles, collapse_to_skeleton,
+                                     merge_close_branch_nodes, prune_short_branches)
+
+
+def _chain(a, b, k):
+    return [np.asarray(a, float) + t * (np.asarray(b, float) - a) for t in np.linspace(0, 1, k)]
+
+
+def _star():
+    # junction 0 at the origin; three long arms of 5 nodes (20 mm apart); one 8 mm spur
+    nodes = [np.zeros(3)]
+    edges = []
+    for d in ([100, 0, 0], [-100, 0, 0], [0, 100, 0]):
+        start = len(nodes)
+        nodes += _chain(np.array(d) / 5, d, 5)
+        edges += [[0, start]] + [[start + i, start + i + 1] for i in range(4)]
+    nodes.append(np.array([0.0, 0.0, 8.0]))
+    edges.append([0, len(nodes) - 1])
+    return np.array(nodes), np.array(edges)
+
+
+def test_short_spur_is_pruned_and_its_points_go_to_the_junction():
+    nodes, edges = _star()
+    radii = np.full(len(nodes), 10.0)
+    labels = np.repeat(np.arange(len(nodes)), 10)
+    new_labels, new_edges = prune_short_branches(nodes, edges, radii, labels, prune_factor=2.0)
+    spur = len(nodes) - 1
+    assert spur not in new_edges
+    assert (new_labels[labels == spur] == 0).all()
+    assert len(new_edges) == len(edges) - 1
+    # a long arm that holds almost no points is a strip of surface, not a limb
+    thin = labels.copy()
+    thin[np.isin(labels, [11, 12, 13, 14, 15])] = 1
+    _, e2 = prune_short_branches(nodes, edges, radii, thin, prune_factor=0.5, support_fraction=0.1)
+    assert not np.isin(e2, [11, 12, 13, 14, 15]).any()
+
+
+def test_narrow_loop_is_cut_at_its_tip_and_a_wide_one_kept():
+    # a "head" loop: two paths from a junction up to a tip 60 mm above, 6 mm apart, on a
+    # body of radius 10; the tip must become an end
+    left = _chain([0, -3, 0], [0, -3, 60], 4)
+    right = _chain([0, 3, 60], [0, 3, 0], 4)
+    nodes = np.array([np.zeros(3), *left, np.array([0, 0, 66.0]), *right, np.array([0, 0, -80.0]),
+                      np.array([60, 0, 0.0])])
+    ring = list(range(0, 10))
+    edges = [[ring[i], ring[i + 1]] for i in range(9)] + [[9, 0], [0, 10], [0, 11]]
+    radii = np.full(len(nodes), 10.0)
+    out = break_spurious_cycles(nodes, np.array(edges), radii, cycle_factor=2.5)
+    deg = np.bincount(out.ravel(), minlength=len(nodes))
+    assert len(out) == len(edges) - 1
+    assert deg[5] == 1                                # the tip (0, 0, 66) is an end again
+    # the same loop around a body of radius 1 mm encloses empty space: kept
+    kept = break_spurious_cycles(nodes, np.array(edges), np.full(len(nodes), 1.0), cycle_factor=2.5)
+    assert len(kept) == len(edges)
+
+
+def test_split_junction_is_merged_but_a_loop_is_not_closed():
+    nodes, edges = _star()
+    # the third arm and the spur hang from a second junction 5 mm from the first
+    nodes = np.vstack([nodes, [5.0, 0, 0]])
+    j2 = len(nodes) - 1
+    edges = np.array([e for e in edges.tolist() if e not in ([0, 11], [0, 16])] + [[0, j2], [j2, 11], [j2, 16]])
+    radii = np.full(len(nodes), 10.0)
+    labels = np.arange(len(nodes))
+    new_labels, new_edges = merge_close_branch_nodes(nodes, edges, radii, labels, merge_factor=2.0)
+    assert new_labels[j2] == new_labels[0]
+    deg = np.bincount(new_edges.ravel())
+    assert deg.max() == 4 and (deg > 2).sum() == 1
+    # a 5 mm loop between the two junctions would be lost by the merge: not merged
+    looped = np.vstack([edges, [[0, 16]]])
+    lab2, e2 = merge_close_branch_nodes(nodes, looped, radii, labels, merge_factor=2.0)
+    assert len(e2) - len(np.unique(lab2)) + 1 == 1
+
+
+def test_collapse_of_a_triangle_strip_leaves_a_path():
+    # a strip of triangles along x: two rows of nodes, every quad split in two
+    top = np.column_stack([np.arange(10) * 10.0, np.zeros(10), np.full(10, 2.0)])
+    bottom = np.column_stack([np.arange(10) * 10.0 + 5, np.zeros(10), np.zeros(10)])
+    pos = np.vstack([top, bottom])
+    edges = [[i, i + 1] for i in range(9)] + [[10 + i, 11 + i] for i in range(9)] + \
+        [[i, 10 + i] for i in range(10)] + [[i + 1, 10 + i] for i in range(9)]
+    owner, kept_edges, kept = collapse_to_skeleton(pos, np.array(edges))
+    # no triangle left
+    adj = [set() for _ in range(len(pos))]
+    for a, b in kept_edges:
+        adj[a].add(b)
+        adj[b].add(a)
+    assert not any(adj[a] & adj[b] for a, b in kept_edges)
+    assert len(kept_edges) == len(kept) - 1           # a tree: a path along the strip
+    assert np.ptp(pos[kept, 0]) > 60.0
+    assert set(owner.tolist()) == set(kept.tolist())
