@@ -144,6 +144,49 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scan_description(args: argparse.Namespace):
+    from rig.config import HeadConfig, RigDescription, SimSceneConfig
+    if args.rig != "sim":
+        if args.mesh or args.figure:
+            raise ValueError("--mesh / --figure put an object on a simulated rig: use --rig sim")
+        return RigDescription.load(args.rig)
+    if bool(args.mesh) == bool(args.figure):
+        raise ValueError("a simulated scan needs exactly one of --mesh PATH or --figure BODY:POSE")
+    return RigDescription(head=HeadConfig(resolution_scale=args.scale),
+                          sim=SimSceneConfig(mesh=args.mesh, figure=args.figure, print_markers=args.markers))
+
+
+def cmd_scan(args: argparse.Namespace) -> int:
+    from reconstruction.session import ScanPlan, progress_bar, resume_scan, run_scan
+    progress, close = progress_bar()
+    try:
+        if args.what:
+            if args.what[0] != "resume" or len(args.what) != 2:
+                raise ValueError("usage: scanrig scan resume DIR, or scanrig scan --rig ... --out DIR")
+            out = args.what[1]
+            session = resume_scan(out, progress=progress)
+        else:
+            if not args.out:
+                raise ValueError("scanrig scan needs --out DIR")
+            out = args.out
+            plan = ScanPlan.parse(args.plan, hdr="weights" if args.hdr else None)
+            session = run_scan(out, _scan_description(args), plan, progress=progress)
+    finally:
+        close()
+    print(json.dumps({"out": str(out), "state": session.state,
+                      "views_done": len(session.views) - len(session.missing()),
+                      "cloud": str(Path(out) / "cloud.ply")}))
+    return 0
+
+
+def cmd_markers(args: argparse.Namespace) -> int:
+    from rig.markers import standard_field, write_field_svg
+    field = standard_field()
+    write_field_svg(args.out, field)
+    print(json.dumps({"out": args.out, "circles": len(field.codes)}))
+    return 0
+
+
 # -- skeletons ------------------------------------------------------------------------------
 
 def _read_cloud(path: str):
@@ -343,6 +386,22 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--unit-mm", type=float, help="mm per animation file unit (BVH default 10, glTF 1000)")
     x.add_argument("--out", required=True, help="OUT.bvh or OUT.glb")
     x.set_defaults(run=cmd_transfer)
+
+    sc = sub.add_parser("scan", help="a multi-view scan session (or: scan resume DIR)")
+    sc.add_argument("what", nargs="*", help="resume DIR")
+    sc.add_argument("--rig", default="sim", help="'sim' or a rig.toml")
+    sc.add_argument("--mesh", help="object on the simulated turntable (PLY/OBJ, mm)")
+    sc.add_argument("--figure", help="procedural figure BODY:POSE on the simulated turntable")
+    sc.add_argument("--plan", default="12x2", help="NxM, N@E1,E2 or tt:el;tt:el;... (degrees)")
+    sc.add_argument("--hdr", action="store_true", help="projector weight maps")
+    sc.add_argument("--scale", type=float, default=1.0, help="simulated camera/projector resolution scale")
+    sc.add_argument("--markers", action="store_true", help="print the marker field on the simulated table")
+    sc.add_argument("--out")
+    sc.set_defaults(run=cmd_scan)
+
+    mk = sub.add_parser("markers", help="the rig's marker field as a printable SVG")
+    mk.add_argument("--out", required=True, help="field.svg")
+    mk.set_defaults(run=cmd_markers)
 
     sv = sub.add_parser("serve", help="the REST service with its job workers")
     sv.add_argument("--host", help="default 127.0.0.1 (any other address turns token auth on)")

@@ -179,3 +179,19 @@ def test_serve_and_jobs_commands(capsys, tmp_path):
         proc.wait(timeout=30)
     code, _, err = run(capsys, "jobs", "list", "--url", url)
     assert code == 1 and "cannot reach the service" in err
+
+
+def test_scan_resume_and_markers(capsys, tmp_path):
+    code, out, _ = run(capsys, "scan", "--rig", "sim", "--figure", "humanoid:rest", "--plan", "4x1",
+                       "--scale", "0.25", "--markers", "--out", tmp_path / "scan")
+    assert code == 0 and out["state"] == "merged" and out["views_done"] == 4
+    session = json.loads((tmp_path / "scan" / "session.json").read_text())
+    assert all(v["state"] == "done" for v in session["views"])
+    assert (tmp_path / "scan" / "cloud.ply").stat().st_size > 10000
+    code, out, _ = run(capsys, "scan", "resume", tmp_path / "scan")
+    assert code == 0 and out["views_done"] == 4
+    code, _, err = run(capsys, "scan", "--rig", "sim", "--out", tmp_path / "x")
+    assert code == 1 and "--mesh PATH or --figure" in err
+    code, out, _ = run(capsys, "markers", "--out", tmp_path / "field.svg")
+    svg = (tmp_path / "field.svg").read_text()
+    assert code == 0 and svg.startswith("<svg") and 'width="402mm"' in svg and out["circles"] > 50
