@@ -77,7 +77,12 @@ def redis_binary() -> str | None:
     if found:
         return found
     if os.geteuid() == 0 and shutil.which("apt-get"):
-        subprocess.run(["apt-get", "install", "-y", "-q", "redis-server"], capture_output=True, timeout=300)
+        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        install = ["apt-get", "install", "-y", "-q", "redis-server"]
+        if subprocess.run(install, capture_output=True, timeout=300, env=env).returncode != 0:
+            # A fresh machine may have no package lists yet.
+            subprocess.run(["apt-get", "update", "-q"], capture_output=True, timeout=300, env=env)
+            subprocess.run(install, capture_output=True, timeout=300, env=env)
     return shutil.which("redis-server")
 
 
