@@ -94,3 +94,20 @@ def test_the_khronos_fox_walk_is_read_as_an_animation():
     assert np.ptp(P[:, :, 2], axis=0).max() > 20
     with pytest.raises(GltfError, match="no animation 'Dance'"):
         read_gltf_animation(DATA / "gltf" / "Fox" / "glTF-Binary" / "Fox.glb", "Dance")
+
+
+def test_transfer_command_with_weights_from_a_skinned_gltf(validator, tmp_path, capsys):
+    """The Fox's walk and its skin weights onto a humanoid's skeleton and mesh: a valid .glb."""
+    from api.cli import main
+    fig = make_figure("humanoid", "rest", resolution_mm=5)
+    fig.save(tmp_path / "fig")
+    fox = DATA / "gltf" / "Fox" / "glTF-Binary" / "Fox.glb"
+    with pytest.raises(SystemExit) as e:
+        main(["transfer", "--animation", str(fox), "--clip", "Walk", "--unit-mm", "10",
+              "--target", str(tmp_path / "fig" / "skeleton.json"), "--mesh", str(tmp_path / "fig" / "mesh.ply"),
+              "--weights", str(fox), "--out", str(tmp_path / "fox_walk.glb")])
+    assert e.value.code == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["weights"]["method"] == "skeleton texture mapping" and out["frames"] > 10
+    report = validate(validator, tmp_path / "fox_walk.glb")
+    assert report["errors"] == 0, report["messages"]
