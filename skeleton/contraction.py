@@ -6,12 +6,14 @@ Each iteration t solves, in the least-squares sense,
     [  W_H,t  ]  P' =    [ W_H,t P_t ]
 
 i.e. the normal equations (W_L² L_tᵀ L_t + W_H,t²) P' = W_H,t² P_t, factorised once per
-iteration (sparse LU) and solved for the three coordinates. The contraction weight grows
+iteration (sparse LDLᵀ by QDLDL when installed, whose symbolic factorisation is reused since
+the pattern never changes; SuperLU otherwise) and solved for the three coordinates. The contraction weight grows
 geometrically, W_L ← s_L W_L, and each point's attraction weight follows the shrinking of
 its one-ring, W_H,i = W_H0 √(A_i,0 / A_i,t), so points that have already collapsed are held
 in place (Au et al., section 4.1). L_t is the cotangent Laplacian at the current positions
 with the input's connectivity. The process stops when the total one-ring area has shrunk
-below `area_ratio_stop` of its start, or when it no longer shrinks, or after `max_iter`.
+below `area_ratio_stop` of its start, or, once below `collapsed_ratio`, when an iteration
+shrinks it by less than `slowdown` (the cross-sections are gone), or after `max_iter`.
 
 Scale: the cotangent Laplacian is dimensionless, so W_L / W_H balances two lengths and the
 result does not depend on the unit. It is not area-normalised, though: on a tube of radius r
@@ -23,8 +25,9 @@ their area-normalised operator).
 
 An iteration that makes the total one-ring area grow again (the system has become stiff
 enough to fold the thin rings over), or that shrinks the whole cloud (once the rings are
-slivers along the curves, their huge cotangents start to shorten the curves themselves), is
-discarded and ends the contraction.
+slivers along the curves, their large cotangents start to shorten the curves themselves), is
+discarded and ends the contraction. Cotangents are bounded to [10⁻⁶, 10]
+(`laplacian.COT_FLOOR`, `COT_BOUND`) for the same reasons.
 
 References
 ----------
