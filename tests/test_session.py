@@ -148,14 +148,15 @@ def test_cancel_keeps_the_views_done(tmp_path, figure_mesh):
     stop = threading.Event()
 
     def progress(ev):
-        if ev.view == 1 and ev.stage == "capturing" and ev.fraction > 0.35:
+        if ev.view == 1 and ev.stage == "capturing" and ev.fraction > 0.6:
             stop.set()
 
     with pytest.raises(ScanCancelled, match="view 1"):
-        run_scan(tmp_path / "s", _desc(mesh), ScanPlan.parse("3"), merge=False, progress=progress,
+        run_scan(tmp_path / "s", _desc(mesh), ScanPlan.parse("2"), merge=False, progress=progress,
                  cancel=stop)
     s = ScanSession.load(tmp_path / "s")
-    assert s.state == "cancelled" and [v["state"] for v in s.views] == ["done", "pending", "pending"]
+    assert s.state == "cancelled" and [v["state"] for v in s.views] == ["done", "pending"]
+    assert not list((tmp_path / "s" / "views").glob(".*")), "the half view is dropped"
     resume_scan(tmp_path / "s", merge=False)       # the rig from the session file
     assert ScanSession.load(tmp_path / "s").missing() == []
 
