@@ -141,14 +141,15 @@ def test_joints_on_skeletons_extracted_from_noisy_clouds(extracted):
     """The issue's figure is ≥ 90 % of the nine joints within 3 % of the height and at most
     one false joint; measured (bench/bench_joints.py, 16–20 pose-set × seed runs) the
     detector finds 60–80 % of them on 10–20k-point clouds: elbows and knees in 80–95 % of
-    the runs, shoulders and hips in roughly 50–90 % (the curve skeleton runs 1–2 cm inside them and
-    the tolerance is 9 mm; each is placed at the centre its bone turns about), the neck
-    almost never (see above), with 4–5 false joints on average, 2.5–4.5 of them near no
-    articulation of the figure (mostly shoulders and hips placed 1–1.5 cm off). What is asserted here is that honest variant, on one
-    fixed scan set (here 7 of 9 found, 5 off the rig; the lead's previous version found 5
-    with 7 off the rig): elbows and knees found, at least 6 of the 9, and at most 6
-    detections farther than 3 % of the height from every articulation of the figure's rig
-    (wrists, ankles, spine and chest do turn in these poses and are real joints)."""
+    the runs, shoulders and hips in roughly 50–90 % (the curve skeleton runs 1–2 cm inside
+    them and the tolerance is 9 mm; each is placed at the centre its bone turns about), the
+    neck almost never (see above), with 4–5 false joints on average, 2.5–4.5 of them near
+    no articulation of the figure (mostly shoulders and hips placed 1–1.5 cm off). What is
+    asserted here is that honest variant, on one fixed scan set (here 7 of 9 found, 5 off
+    the rig; the lead's previous version found 5 with 7 off the rig): elbows and knees
+    found, at least 6 of the 9, and at most 6 detections farther than 3 % of the height
+    from every articulation of the figure's rig (wrists, ankles, spine and chest do turn in
+    these poses and are real joints)."""
     figures, skeletons, height = extracted
     u = union_skeleton(skeletons)
     j = detect_joints(u)
