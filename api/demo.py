@@ -1,11 +1,10 @@
 """The end-to-end demo on the simulated rig: scan → skeleton → joints → animation.
 
-For each pose of a procedural humanoid, the simulated rig (projector, camera, turntable and
-arm over one ray-cast world) is driven through a plan of viewpoints; at each one the
-structured-light stack is captured, decoded and triangulated, and the partial cloud is put
-in the world frame from the rig's encoder positions (the marker-field pose and ICP of the
-multi-view issue are not in yet). The merged cloud of each pose is cleaned of the table,
-its curve skeleton is extracted, the skeletons of all poses give the union skeleton and its
+For each pose of a procedural humanoid, a scan session drives the simulated rig (projector,
+camera, turntable and arm over one ray-cast world, the coded marker field printed on the
+table) through a plan of viewpoints; at each one the structured-light stack is captured,
+decoded, triangulated and posed by the marker field, and the session merges the views (ICP
+and pose graph, table removed, fused). The curve skeleton of each merged cloud is extracted, the skeletons of all poses give the union skeleton and its
 joints, and a real BVH clip is transferred onto the first pose's skeleton and written as BVH
 and as a skinned glTF binary over a Poisson mesh of the first scan. Every figure is measured
 against the simulator's ground truth and written to ``report.md``.
@@ -40,45 +39,35 @@ class DemoPlan:
 
 
 def _scan_pose(pose: str, plan: DemoPlan, out: Path, say: Callable[[str], None]):
-    """Scan one pose on the simulated rig; returns the figure, merged points and normals."""
-    from reconstruction.acquisition import acquire_view, reconstruct_view
+    """Scan one pose with a scan session on the simulated rig (marker field printed on the
+    table, so views are posed by it); returns the figure and the merged cloud."""
+    import open3d as o3d
+
     from reconstruction.patterns import PatternSet
-    from reconstruction.triangulate import to_world
+    from reconstruction.session import ScanPlan, Viewpoint, run_scan
     from rig.config import HeadConfig, RigDescription, SimSceneConfig
-    from rig.rig import Rig
     from sim.figures import make_figure
 
     fig = make_figure("humanoid", pose)
     out.mkdir(parents=True, exist_ok=True)
     fig.save(out / "truth")
     desc = RigDescription(head=HeadConfig(resolution_scale=plan.resolution_scale),
-                          sim=SimSceneConfig(mesh=str(out / "truth" / "mesh.ply"), seed=plan.seed))
-    head = desc.head.geometry()
-    w, h = head.projector.size
+                          sim=SimSceneConfig(mesh=str(out / "truth" / "mesh.ply"), seed=plan.seed,
+                                             print_markers=True))
+    w, h = desc.head.geometry().projector.size
     patterns = PatternSet(width=w, height=h, period_px=max(4, int(round(16 * plan.resolution_scale / 2)) * 2))
-    points, normals = [], []
-    views = [(tt, el) for el in plan.elevations_deg for tt in plan.turntable_deg]
-    with Rig.from_description(desc) as rig:
-        for k, (tt, el) in enumerate(views):
-            pos = rig.move_to(tt, el)
-            stack = acquire_view(rig, patterns, out / "views" / f"{k:02d}")
-            cloud = reconstruct_view(stack, head)
-            world = to_world(cloud, head.world_from_camera(pos["turntable"], pos["elevation"]))
-            points.append(world.points)
-            normals.append(world.normals)
-            say(f"{pose}: view {k + 1}/{len(views)} at {tt:.0f}°, {el:.0f}°: {len(world.points)} points")
-    return fig, np.concatenate(points), np.concatenate(normals)
+    views = [Viewpoint(turntable_deg=t, elevation_deg=e) for e in plan.elevations_deg for t in plan.turntable_deg]
+    last = [-1]
 
+    def progress(ev) -> None:
+        if ev.stage == "done" and ev.view != last[0]:
+            last[0] = ev.view
+            say(f"{pose}: view {ev.view + 1}/{ev.n_views} done")
 
-def _clean(points: np.ndarray, normals: np.ndarray, voxel_mm: float = 1.0):
-    """Drop the table (z within 1.5 mm of its top and below), fuse by voxel, drop outliers."""
-    import open3d as o3d
-    keep = points[:, 2] > 1.5
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[keep]))
-    pcd.normals = o3d.utility.Vector3dVector(normals[keep])
-    pcd = pcd.voxel_down_sample(voxel_mm)
-    pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=20, std_ratio=2.5)
-    return pcd
+    session = run_scan(out / "session", desc, ScanPlan(viewpoints=views, patterns=patterns), progress=progress)
+    sources = [v["pose"]["source"] for v in session.views]
+    pcd = o3d.io.read_point_cloud(str(out / "session" / "cloud.ply"))
+    return fig, pcd, sources
 
 
 def _surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -111,10 +100,8 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
     skeletons, figures = [], []
     for pose in plan.poses:
         t0 = time.perf_counter()
-        fig, pts, nrm = _scan_pose(pose, plan, out / pose, say)
+        fig, pcd, sources = _scan_pose(pose, plan, out / pose, say)
         t_scan = time.perf_counter() - t0
-        pcd = _clean(pts, nrm)
-        o3d.io.write_point_cloud(str(out / pose / "cloud.ply"), pcd)
         cloud = np.asarray(pcd.points)
         dist = _surface_distance(cloud, fig.vertices, fig.faces)
         truth_samples = fig.vertices[rng.choice(len(fig.vertices), min(20000, len(fig.vertices)), replace=False)]
@@ -130,6 +117,7 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
         figures.append(fig)
         report["poses"][pose] = {
             "scan_seconds": round(t_scan, 1), "points": int(len(cloud)),
+            "views_posed_by_markers": int(sum(src == "markers" for src in sources)), "views": len(sources),
             "cloud_to_surface_rms_mm": float(np.sqrt(np.mean(dist ** 2))),
             "cloud_to_surface_p99_mm": float(np.percentile(dist, 99)),
             "surface_within_0.5mm": float((cover < 0.5).mean()),
@@ -161,7 +149,7 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
     first = skeletons[0]
     res = transfer_animation(anim, first.nodes, first.edges)
     res.save_bvh(out / "animation.bvh")
-    pcd = o3d.io.read_point_cloud(str(out / plan.poses[0] / "cloud.ply"))
+    pcd = o3d.io.read_point_cloud(str(out / plan.poses[0] / "session" / "cloud.ply"))
     mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=8)
     dens = np.asarray(dens)
     mesh.remove_vertices_by_mask(dens < np.quantile(dens, 0.02))
@@ -183,12 +171,13 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
 def _markdown(r: dict) -> str:
     lines = ["# scanrig demo report", "",
              f"Simulated rig, {r['plan']['views_per_pose']} views per pose, camera and projector at "
-             f"{r['plan']['resolution_scale']}× their full resolution. Partial clouds are merged by the rig's "
-             "encoder positions (no marker-field pose or ICP yet). All figures against the simulator's ground truth.",
-             "", "| pose | points | cloud→surface RMS (mm) | p99 (mm) | surface within 0.5 / 1 mm of a point | skeleton ends | cycles | scan (s) | skeleton (s) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             f"{r['plan']['resolution_scale']}× their full resolution. Views posed by the marker field "
+             "(encoders where it is not seen), merged by ICP and a pose graph. All figures against the "
+             "simulator's ground truth.",
+             "", "| pose | points | views posed by markers | cloud→surface RMS (mm) | p99 (mm) | surface within 0.5 / 1 mm of a point | skeleton ends | cycles | scan (s) | skeleton (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for pose, p in r["poses"].items():
-        lines.append(f"| {pose} | {p['points']} | {p['cloud_to_surface_rms_mm']:.3f} | {p['cloud_to_surface_p99_mm']:.3f} | "
+        lines.append(f"| {pose} | {p['points']} | {p['views_posed_by_markers']}/{p['views']} | {p['cloud_to_surface_rms_mm']:.3f} | {p['cloud_to_surface_p99_mm']:.3f} | "
                      f"{p['surface_within_0.5mm']:.1%} / {p['surface_within_1mm']:.1%} | {p['skeleton_ends']} | {p['skeleton_cycles']} | "
                      f"{p['scan_seconds']} | {p['skeleton_seconds']} |")
     j = r["joints"]

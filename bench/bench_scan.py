@@ -12,7 +12,7 @@ Figures (one JSON object a line):
 - ``time_*_s``: each stage (capture of every view, merge stages), and the whole session
   (target < 180 s on 2 cores).
 
-The peer is the previous merge (`api.demo._clean`: encoder poses, table cut at z = 1.5 mm,
+The peer is the previous merge (the demo's first version, `_clean` below: encoder poses, table cut at z = 1.5 mm,
 1 mm voxels, statistical outliers), on the same captured views; ``ratio`` is value / peer.
 ``--markers`` prints the marker field on the simulated table, so views take their poses from
 it (the peer keeps the encoders). ``--perturb DEG,MM`` also merges with every view's encoder pose off by a random rotation and
@@ -40,6 +40,19 @@ from reconstruction.partial_cloud import load_partial  # noqa: E402
 from reconstruction.session import ScanPlan, ScanSession, run_scan  # noqa: E402
 from reconstruction.view_pose import ViewPose  # noqa: E402
 from rig.config import HeadConfig, RigDescription, SimSceneConfig  # noqa: E402
+
+
+
+def _clean(points: np.ndarray, normals: np.ndarray, voxel_mm: float = 1.0):
+    """The previous version's merge (the peer): views placed by the encoders, the table cut at
+    z = 1.5 mm, 1 mm voxels, statistical outliers dropped."""
+    import open3d as o3d
+    keep = points[:, 2] > 1.5
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[keep]))
+    pcd.normals = o3d.utility.Vector3dVector(normals[keep])
+    pcd = pcd.voxel_down_sample(voxel_mm)
+    pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=20, std_ratio=2.5)
+    return pcd
 
 
 def emit(figure: str, value, unit: str, peer: str | None = None, peer_value=None, note: str = "") -> None:
@@ -115,7 +128,6 @@ def perturbed(poses: list[ViewPose], deg: float, mm: float, seed: int = 1) -> li
 def main() -> None:
     import open3d as o3d
 
-    from api.demo import _clean
     from sim.figures import make_figure
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -13,7 +13,7 @@ def test_quick_demo_scans_skeletonises_and_animates(tmp_path, capsys):
     for pose, p in report["poses"].items():
         assert p["cloud_to_surface_rms_mm"] < 0.3, pose
         assert p["skeleton_ends"] == 5 and p["skeleton_cycles"] == 0, pose
-        assert (tmp_path / pose / "cloud.ply").stat().st_size > 10000
+        assert (tmp_path / pose / "session" / "cloud.ply").stat().st_size > 10000
     assert report["transfer"]["driven_bones"] > 10
     assert (tmp_path / "animated.glb").read_bytes()[:4] == b"glTF"
     assert "## Joints" in (tmp_path / "report.md").read_text()
