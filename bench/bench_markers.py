@@ -23,7 +23,7 @@ With ``--area-pixels`` every frame is rendered at twice the resolution and avera
 pixels integrate light over their area as a real sensor does (the simulator samples one point
 per pixel, whose aliasing of the dots' edges dominates the error otherwise).
 
-With ``--no-edges`` the pose rests on the dot centres alone (no refinement on the rims).
+With ``--no-edges`` the pose rests on the dot centres alone (no refinement on the edges).
 
 Run: ``.venv/bin/python bench/bench_markers.py [--views 100] [--scale 1] [--seed 0] [--area-pixels]
 [--no-edges]``.
@@ -75,7 +75,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--encoder-sigma-deg", type=float, default=0.05)
     ap.add_argument("--area-pixels", action="store_true", help="render at 2x and average 2x2")
-    ap.add_argument("--no-edges", action="store_true", help="pose from the dot centres alone (no rim refinement)")
+    ap.add_argument("--no-edges", action="store_true", help="pose from the dot centres alone (no edge refinement)")
     args = ap.parse_args()
 
     from sim.figures import make_figure
@@ -117,7 +117,7 @@ def main() -> None:
 
     peer_name = f"encoder pose (HeadGeometry.world_from_camera, {args.encoder_sigma_deg:g} deg rms per axis)"
     mode = (f"{head.camera.width}x{head.camera.height}" + (", area pixels" if args.area_pixels else "")
-            + (", dot centres only" if args.no_edges else ", dots and rims"))
+            + (", dot centres only" if args.no_edges else ", dots and edges"))
     r, t, rp, tp = stats(rot), stats(trans), stats(rot_peer), stats(trans_peer)
     for k in ("median", "p95", "max"):
         print(json.dumps({"figure": f"rotation_error_{k}", "value": r[k], "unit": "deg", "peer": peer_name,

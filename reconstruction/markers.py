@@ -28,12 +28,13 @@ Pipeline
    perspective. With the current pose, the centre of each dot's image conic (exact for the
    pinhole, then through the lens distortion) minus the image of the dot's centre is removed
    from the measurement, and the pose is refined again (two rounds).
-6. *Rims*: the pose is refined on thousands of sub-pixel edge points of the dots' rims and
-   of the code rings' inner and outer rims where a sector is black (found along radial lines
-   projected with the current pose), each paired with the point of its printed circle that
-   it should image, alternating pairing and `cv2.solvePnPRefineLM` like ICP. The circles'
-   images are exact conics, so no centre bias enters; three rims per marker instead of one
-   average down the error a pixel grid puts on any one edge (`_refine_on_edges`).
+6. *Edges*: the pose is refined on ~10 000 sub-pixel edge points: the dots' rims, the code
+   rings' inner and outer rims where a sector is black, and the sides between black and white
+   sectors (found across each edge along its normal, projected with the current pose), each
+   paired with the point of its printed edge that it should image, alternating pairing and
+   `cv2.solvePnPRefineLM` like ICP. The edges' images are exact (conics and lines), so no
+   centre bias enters; all of a marker's edges instead of its dot's rim average down the
+   error a pixel grid puts on any one edge (`_refine_on_edges`).
 7. *Uncertainty*: the covariance of (rvec, tvec) from the reprojection Jacobian J of
    `cv2.projectPoints` along the rims' normals, cluster-robust over markers (the sandwich
    (JᵀJ)⁻¹ Σ_m J_mᵀ r_m r_mᵀ J_m (JᵀJ)⁻¹: one marker's edge points share pixels, so their
@@ -117,7 +118,7 @@ class MarkerPose:
     covariance : (6, 6) float64
         Covariance of (rotation about world x, y, z in rad, camera centre in mm).
     n_edges : int
-        Rim points the final refinement used (0 without it).
+        Edge points the final refinement used (0 without it).
     """
 
     world_from_camera: np.ndarray = dataclasses.field(repr=False)
@@ -465,48 +466,60 @@ def _covariance(world: np.ndarray, obs: np.ndarray, rvec: np.ndarray, tvec: np.n
     return G @ cov_rt @ G.T
 
 
-def _edge_probes(field: MarkerField, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Where each identified marker has a sharp ink/paper edge on a circle about its centre.
+def _edge_probes(field: MarkerField, ids: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Where each identified marker has a sharp ink/paper edge, in its own frame (mm).
 
-    Returns, for P probes per marker, world angles (N, P), circle radii (P,) mm, and which
-    probes exist (N, P): 48 on the dot's rim; 5 per sector on the ring's inner and outer
-    rims, kept where that sector is black (inset from the sector's sides)."""
-    n_bits = field.bits
+    Probes: 48 on the dot's rim; 5 per sector on the ring's inner and outer rims, kept where
+    that sector is black (inset from its sides); 4 along each side between a black and a white
+    sector (inset from the rims). Returns, for P probes per marker, each probe's point on its
+    edge (N, P, 2) and unit normal (N, P, 2) pointing from ink to paper, its kind (P,): the
+    edge's radius in mm for a rim, 0 for a sector side, and which probes exist (N, P)."""
+    n, n_bits = len(ids), field.bits
+    step = 2.0 * np.pi / n_bits
     dot_t = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
     k = np.repeat(np.arange(n_bits), 5)
-    ring_t = (k + np.tile(np.linspace(0.2, 0.8, 5), n_bits)) * 2.0 * np.pi / n_bits
-    t = np.concatenate([dot_t, ring_t, ring_t])
-    radii = np.concatenate([np.full(48, field.dot_radius_mm), np.full(len(ring_t), field.ring_inner_mm),
-                            np.full(len(ring_t), field.ring_outer_mm)])
-    black = ((field.codes[ids][:, None] >> k[None, :]) & 1).astype(bool)
-    valid = np.concatenate([np.ones((len(ids), 48), bool), black, black], axis=1)
-    return np.broadcast_to(t, valid.shape), radii, valid
+    ring_t = (k + np.tile(np.linspace(0.2, 0.8, 5), n_bits)) * step
+    side_k = np.repeat(np.arange(n_bits), 4)
+    side_r = np.tile(np.linspace(field.ring_inner_mm + 0.6, field.ring_outer_mm - 0.6, 4), n_bits)
+    t = np.concatenate([dot_t, ring_t, ring_t, side_k * step])
+    radius = np.concatenate([np.full(48, field.dot_radius_mm), np.full(len(ring_t), field.ring_inner_mm),
+                             np.full(len(ring_t), field.ring_outer_mm), side_r])
+    u = np.stack([np.cos(t), np.sin(t)], axis=-1)                       # (P, 2) radial
+    v = np.stack([-u[:, 1], u[:, 0]], axis=-1)                           # counter-clockwise
+    bits = ((field.codes[ids][:, None] >> np.arange(n_bits)[None, :]) & 1).astype(bool)   # (N, bits)
+    black_ring = bits[:, k]
+    before, after = bits[:, (side_k - 1) % n_bits], bits[:, side_k]     # sectors below / above the side
+    valid = np.concatenate([np.ones((n, 48), bool), black_ring, black_ring, before != after], axis=1)
+    # Normals from ink to paper: outward on the dot's and the ring's outer rim, inward on the
+    # ring's inner rim, counter-clockwise across a side whose lower sector is black.
+    sign_rim = np.concatenate([np.ones(48), -np.ones(len(ring_t)), np.ones(len(ring_t))])
+    normal_rim = np.broadcast_to(sign_rim[:, None] * u[:len(sign_rim)], (n, len(sign_rim), 2))
+    normal_side = np.where(before[..., None], 1.0, -1.0) * v[None, len(sign_rim):]
+    normal = np.concatenate([normal_rim, normal_side], axis=1)
+    point = np.broadcast_to(radius[:, None] * u, (n, len(t), 2))
+    kind = np.concatenate([radius[:len(sign_rim)], np.zeros(len(side_k))])
+    return point, normal, kind, valid
 
 
 def _edge_points(img: np.ndarray, field: MarkerField, ids: np.ndarray, levels: np.ndarray,
-                 rvec: np.ndarray, tvec: np.ndarray, camera: PinholeModel
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sub-pixel edge points of the identified markers' dots and ring rims.
+                 rvec: np.ndarray, tvec: np.ndarray, camera: PinholeModel) -> tuple[np.ndarray, ...]:
+    """Sub-pixel edge points of the identified markers' dots, ring rims and sector sides.
 
-    Along each probe's radial line (world, ±0.9 mm about its circle, projected with the
-    current pose), the crossing of the ink/paper mid level. Returns image points (M, 2), the
-    marker centre each belongs to (M, 3) world, its circle's radius (M,) mm, and the index of
-    its marker in `ids` (M,)."""
-    t, radii, valid = _edge_probes(field, ids)
+    Along each probe's normal (world, ±0.9 mm about its edge, projected with the current
+    pose), the crossing of the ink/paper mid level. Returns image points (M, 2), the marker
+    centre each belongs to (M, 3) world, its edge's kind (M,) (rim radius mm, or 0 for a
+    side), the side's radial direction (M, 2) (unused for rims), and the index of its marker
+    in `ids` (M,)."""
+    point, normal, kind, valid = _edge_probes(field, ids)
     centres = field.points_world()[ids]
-    # Inner and dot rims go from ink to paper outward; the ring's inner rim from paper to ink.
-    rising = np.where(radii == field.ring_inner_mm, -1.0, 1.0)
-    half = 0.9
-    d = np.linspace(-half, half, 19)
-    r = radii[None, :, None] + d[None, None, :]                         # (1, P, S)
-    X = centres[:, None, None, 0] + r * np.cos(t)[..., None]
-    Y = centres[:, None, None, 1] + r * np.sin(t)[..., None]
-    pts = np.stack([X, Y, np.zeros_like(X)], axis=-1).reshape(-1, 3)
+    d = np.linspace(-0.9, 0.9, 19)
+    # From ink (d < 0) to paper (d > 0).
+    xy = centres[:, None, None, :2] + point[:, :, None, :] + d[None, None, :, None] * normal[:, :, None, :]
+    pts = np.concatenate([xy, np.zeros((*xy.shape[:3], 1))], axis=-1).reshape(-1, 3)
     px, _ = cv2.projectPoints(pts, rvec, tvec, camera.K, np.asarray(camera.dist, np.float64))
-    px = px.reshape(*X.shape, 2)
+    px = px.reshape(*xy.shape[:3], 2)
     ink, paper = levels[:, 0, None, None], levels[:, 1, None, None]
     rel = (_sample(img, px[..., 0], px[..., 1]) - ink) / (paper - ink)
-    rel = np.where(rising[None, :, None] > 0, rel, 1.0 - rel)           # all rising outward
     # A clean edge: ink at the inner end, paper at the outer, one crossing.
     clean = valid & (rel[..., :3].max(axis=2) < 0.3) & (rel[..., -3:].min(axis=2) > 0.7)
     above = np.nan_to_num(rel, nan=0.0) >= 0.5
@@ -520,48 +533,55 @@ def _edge_points(img: np.ndarray, field: MarkerField, ids: np.ndarray, levels: n
     edge = q0 + frac[..., None] * (q1 - q0)
     clean &= np.all(np.isfinite(edge), axis=2)
     which = np.broadcast_to(np.arange(len(ids))[:, None], clean.shape)[clean]
-    return edge[clean], centres[which], np.broadcast_to(radii, clean.shape)[clean], which
+    radial = point / np.linalg.norm(point, axis=2, keepdims=True)
+    return (edge[clean], centres[which], np.broadcast_to(kind, clean.shape)[clean], radial[clean], which)
 
 
-def _circle_points(edge_px: np.ndarray, centres: np.ndarray, radii: np.ndarray, rvec: np.ndarray,
-                   tvec: np.ndarray, camera: PinholeModel) -> np.ndarray:
-    """(M, 3) world points on each edge point's circle, where the plane point seen at the
-    edge pixel lies radially (the closest point of the circle to it)."""
+def _model_points(edge_px: np.ndarray, centres: np.ndarray, kind: np.ndarray, radial: np.ndarray,
+                  rvec: np.ndarray, tvec: np.ndarray, camera: PinholeModel) -> np.ndarray:
+    """(M, 3) world points of each edge point's printed edge nearest to the plane point seen
+    at the edge pixel: radially on its circle for a rim, on the radial line for a side."""
     R, _ = cv2.Rodrigues(rvec)
     H = np.column_stack([R[:, 0], R[:, 1], np.asarray(tvec, np.float64).ravel()])
     n = cv2.undistortPoints(edge_px.reshape(-1, 1, 2), camera.K, np.asarray(camera.dist, np.float64)).reshape(-1, 2)
     q = np.column_stack([n, np.ones(len(n))]) @ np.linalg.inv(H).T
-    xy = q[:, :2] / q[:, 2:3]
-    v = xy - centres[:, :2]
-    u = v / np.linalg.norm(v, axis=1, keepdims=True)
-    return np.column_stack([centres[:, :2] + radii[:, None] * u, np.zeros(len(u))])
+    rel = q[:, :2] / q[:, 2:3] - centres[:, :2]
+    rim = kind > 0
+    on = np.where(rim[:, None], kind[:, None] * rel / np.linalg.norm(rel, axis=1, keepdims=True),
+                  np.einsum("ij,ij->i", rel, radial)[:, None] * radial)
+    return np.column_stack([centres[:, :2] + on, np.zeros(len(on))])
 
 
 def _refine_on_edges(img: np.ndarray, field: MarkerField, ids: np.ndarray, levels: np.ndarray,
                      rvec: np.ndarray, tvec: np.ndarray, camera: PinholeModel, rounds: int = 4
                      ) -> tuple[np.ndarray, ...] | None:
-    """Pose refined on every sharp rim of the identified markers (dots and code rings).
+    """Pose refined on every sharp edge of the identified markers: the dots' rims, the code
+    rings' rims and the sides of their sectors.
 
     Model-based, after Ahn et al.: each edge point is paired with the point of its printed
-    circle it should image (`_circle_points`), and the pose is refined on those pairs
-    (`cv2.solvePnPRefineLM`), alternately, as ICP does. The circles' images are exact conics,
-    so no centre bias enters. Returns rvec, tvec, and for the covariance the edge points
+    edge it should image (`_model_points`), and the pose is refined on those pairs
+    (`cv2.solvePnPRefineLM`), alternately, as ICP does. The edges' images are exact (conics
+    and lines), so no centre bias enters. Returns rvec, tvec, and for the covariance the edge points
     (M, 2), their circle points (M, 3), the rims' unit image normals (M, 2) and each point's
     marker (M,); None when too few rims are clean (fewer than 24 points or 4 markers)."""
-    edge, centres, radii, which = _edge_points(img, field, ids, levels, rvec, tvec, camera)
+    edge, centres, kind, radial, which = _edge_points(img, field, ids, levels, rvec, tvec, camera)
     if len(edge) < 24 or len(np.unique(which)) < 4:
         return None
     dist = np.asarray(camera.dist, np.float64)
     keep = np.ones(len(edge), bool)
     for i in range(rounds):
-        M = _circle_points(edge, centres, radii, rvec, tvec, camera)
+        M = _model_points(edge, centres, kind, radial, rvec, tvec, camera)
         rvec, tvec = cv2.solvePnPRefineLM(M[keep], edge[keep], camera.K, dist, rvec, tvec)
         if i == 0:
             res = _residuals(M, edge, rvec, tvec, camera)
             keep = res < max(0.5, 4.0 * float(np.sqrt(np.mean(res[keep] ** 2))))
-    M = _circle_points(edge, centres, radii, rvec, tvec, camera)[keep]
-    # Image direction of each rim's normal: the projected radial direction at its point.
-    out = M + 0.05 * np.column_stack([(M[:, :2] - centres[keep, :2]) / radii[keep, None], np.zeros(len(M))])
+    M = _model_points(edge, centres, kind, radial, rvec, tvec, camera)[keep]
+    # Image direction of each edge's normal: a rim's radial direction, a side's tangential one.
+    rel = M[:, :2] - centres[keep, :2]
+    rim = kind[keep] > 0
+    w = np.where(rim[:, None], rel / np.maximum(np.linalg.norm(rel, axis=1, keepdims=True), 1e-12),
+                 np.stack([-radial[keep, 1], radial[keep, 0]], axis=1))
+    out = M + 0.05 * np.column_stack([w, np.zeros(len(M))])
     both, _ = cv2.projectPoints(np.vstack([M, out]), rvec, tvec, camera.K, dist)
     both = both.reshape(2, -1, 2)
     normals = both[1] - both[0]
@@ -590,7 +610,7 @@ def estimate_pose(image: np.ndarray, camera: PinholeModel, field: MarkerField | 
     bias_rounds : int
         Rounds of projected-centre bias correction (0 turns it off).
     edges : bool
-        Refine the pose on the rims of dots and code rings (`_refine_on_edges`); otherwise
+        Refine the pose on the edges of dots and code rings (`_refine_on_edges`); otherwise
         the pose rests on the dot centres alone.
     min_distance_mm, max_distance_mm : float
         Camera-to-marker distances to look for.

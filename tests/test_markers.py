@@ -215,7 +215,7 @@ def test_pose_matches_the_simulator_within_tolerance(world, frames):
     assert np.median(trans) < 0.15
 
 
-def test_rims_refine_the_pose_of_the_dot_centres(world, frames):
+def test_edges_refine_the_pose_of_the_dot_centres(world, frames):
     cam = world.head.camera
     dots, rims = [], []
     for img, truth in frames:
