@@ -278,3 +278,30 @@ def test_pose_from_a_capture_stack_uses_white_minus_black(world, frames):
     assert np.linalg.norm(pose.world_from_camera[:3, 3] - truth[:3, 3]) < 0.35
     with pytest.raises(MarkerError, match="no white frame"):
         pose_from_stack(CaptureStack(stack_frames[:1], patterns), world.head.camera)
+
+
+def test_pose_through_a_distorting_lens():
+    """Lens distortion enters the identity check, the centre bias and the edge pairing."""
+    import dataclasses
+
+    from rig.head import PinholeModel
+    from sim.render import RenderSettings, cast_view
+    from sim.scene import Scene
+
+    head = RigDescription().head.geometry().scaled(SCALE)
+    c = head.camera
+    cam = PinholeModel(c.width, c.height, c.fx, c.fy, c.cx, c.cy, (-0.12, 0.06, 0.0005, -0.0003, 0.0))
+    head = dataclasses.replace(head, camera=cam)
+    field = standard_field()
+    scene = Scene.from_arrays(np.zeros((0, 3)), np.zeros((0, 3), np.int32), table_texture=field.albedo)
+    view = cast_view(scene, head, 140.0, 40.0)
+    w, h = head.projector.size
+    img = render(view, np.full((h, w), 255, np.uint8), RenderSettings(), np.random.default_rng(2))
+    pose = estimate_pose(img, cam, field)
+    truth = view.world_from_camera
+    assert rotation_error_deg(pose.world_from_camera, truth) < 0.04
+    assert np.linalg.norm(pose.world_from_camera[:3, 3] - truth[:3, 3]) < 0.35
+    # Ignoring the distortion is visibly worse: the model matters.
+    flat = estimate_pose(img, dataclasses.replace(cam, dist=(0.0,) * 5), field, ransac_px=50.0)
+    assert np.linalg.norm(flat.world_from_camera[:3, 3] - truth[:3, 3]) > 3 * np.linalg.norm(
+        pose.world_from_camera[:3, 3] - truth[:3, 3])
