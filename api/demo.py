@@ -28,7 +28,7 @@ TRUE_JOINTS = ["neck", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_hip"
 class DemoPlan:
     """What the demo does; the defaults take a few minutes on 2 cores."""
 
-    poses: tuple[str, ...] = ("tpose", "walk", "wave")
+    poses: tuple[str, ...] = ("walk", "wave", "crouch")
     turntable_deg: tuple[float, ...] = tuple(float(a) for a in range(0, 360, 45))
     elevations_deg: tuple[float, ...] = (15.0, 45.0)
     resolution_scale: float = 0.5
