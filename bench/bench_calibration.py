@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -34,20 +33,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from reconstruction.board import Chessboard  # noqa: E402
 from reconstruction.calibration import Calibration, calibrate_procam, load_view, project_corners  # noqa: E402
 from rig.head import HeadGeometry  # noqa: E402
+from report import emit  # noqa: E402  (bench/ is on sys.path when run as a script)
 
 DATA = Path("/work/shared/data/procam-chessboard")
 PEER = "procam-calibration (calibration_result.xml)"
-
-
-def emit(figure: str, value, unit: str, peer: str | None = None, peer_value=None, note: str = "") -> None:
-    ratio = None
-    if peer_value is not None and value not in (None, 0):
-        ratio = round(float(peer_value) / float(value), 3)
-    line = {"figure": figure, "value": value, "unit": unit, "peer": peer, "peer_value": peer_value,
-            "ratio": ratio}
-    if note:
-        line["note"] = note
-    print(json.dumps(line), flush=True)
 
 
 def _in_reference_units(c: Calibration) -> float:

@@ -14,7 +14,6 @@ Prints one JSON object per line. Run: ``.venv/bin/python bench/bench_decode.py [
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import cv2
@@ -27,17 +26,7 @@ from reconstruction.triangulate import to_world, triangulate
 from rig.head import HeadGeometry
 from sim.render import RenderSettings, cast_view, render
 from sim.scene import Scene
-
-
-def emit(figure: str, value, unit: str, peer: str | None = None, peer_value=None, note: str = "") -> None:
-    ratio = None
-    if peer_value is not None and value not in (None, 0):
-        ratio = round(float(peer_value) / float(value), 3)
-    line = {"figure": figure, "value": value, "unit": unit, "peer": peer, "peer_value": peer_value,
-            "ratio": ratio}
-    if note:
-        line["note"] = note
-    print(json.dumps(line), flush=True)
+from report import emit  # noqa: E402  (bench/ is on sys.path when run as a script)
 
 
 def best_time(fn, repeats: int = 3):

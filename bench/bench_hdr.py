@@ -23,7 +23,6 @@ Prints one JSON object per line. Run: ``.venv/bin/python bench/bench_hdr.py [--s
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -37,44 +36,9 @@ from reconstruction.triangulate import to_world
 from rig.config import HeadConfig, RigDescription, SimCameraConfig, SimSceneConfig
 from rig.rig import Rig
 from sim.render import OBJECT
+from sim.targets import stripe_plane
+from report import emit  # noqa: E402  (bench/ is on sys.path when run as a script)
 
-ALBEDOS = (0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 0.85, 1.0)
-
-
-def emit(figure: str, value, unit: str, peer: str | None = None, peer_value=None, note: str = "") -> None:
-    ratio = None
-    if peer_value is not None and value not in (None, 0):
-        ratio = round(float(peer_value) / float(value), 3)
-    line = {"figure": figure, "value": value, "unit": unit, "peer": peer, "peer_value": peer_value,
-            "ratio": ratio}
-    if note:
-        line["note"] = note
-    print(json.dumps(line), flush=True)
-
-
-def stripe_plane(path: Path, size_mm: float = 160.0, yaw_deg: float = 20.0) -> None:
-    """The HDR test plane (as in tests/test_hdr.py): vertical, through (0, 0, 150), turned
-    `yaw_deg` about z, eight sharp albedo stripes; PLY with grey vertex colours."""
-    k = len(ALBEDOS)
-    verts, faces, grey = [], [], []
-    ys0 = np.linspace(-size_mm / 2, size_mm / 2, k + 1)
-    zs = np.linspace(150 - size_mm / 2, 150 + size_mm / 2, 17)
-    for i, a in enumerate(ALBEDOS):
-        ys = np.linspace(ys0[i], ys0[i + 1], 5)
-        Y, Z = np.meshgrid(ys, zs)
-        base = len(verts)
-        verts += [(0.0, y, z) for y, z in zip(Y.ravel(), Z.ravel())]
-        grey += [a] * Y.size
-        nc = len(ys)
-        r, c = np.mgrid[: len(zs) - 1, : nc - 1]
-        i0 = (base + r * nc + c).ravel()
-        faces += list(zip(i0, i0 + 1, i0 + nc)) + list(zip(i0 + 1, i0 + nc + 1, i0 + nc))
-    t = np.radians(yaw_deg)
-    R = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.array(verts) @ R.T),
-                                     o3d.utility.Vector3iVector(np.array(faces, np.int32)))
-    mesh.vertex_colors = o3d.utility.Vector3dVector(np.repeat(np.array(grey)[:, None], 3, axis=1))
-    o3d.io.write_triangle_mesh(str(path), mesh)
 
 
 def depth_scores(stack, world, lit: np.ndarray) -> dict:

@@ -246,8 +246,6 @@ def _prior_information(pose: ViewPose, opt: MergeOptions) -> np.ndarray:
 
 
 def _icp_cloud(cloud: TriangulatedCloud, voxel_mm: float):
-    import open3d as o3d
-
     pcd = cloud.to_open3d().voxel_down_sample(voxel_mm)
     n = np.asarray(pcd.normals)
     ok = np.linalg.norm(n, axis=1) > 0.5

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from skeleton.branches import collapse, central_key_node
-from skeleton.matching import UNMATCHED, evaluate, match_graphs, match_skeletons
+from skeleton.matching import evaluate, match_graphs, match_skeletons
 
 from sticks import HUMANOID, posed, stick
 
