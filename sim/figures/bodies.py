@@ -297,6 +297,13 @@ _HUMANOID_POSES: dict[str, dict[str, tuple[float, float, float]]] = {
         "r_shoulder": (-0.6, 0.0, 0.0),
         "head": (-0.3, 0.0, 0.0),
     },
+    # The neck bent sideways and forward, the arms half raised to the sides: the only pose in
+    # which the neck joint itself turns (joint detection needs every joint to move once).
+    "nod": {
+        "neck": (0.35, 0.45, 0.0),
+        "l_shoulder": (0.0, -0.5, 0.0),
+        "r_shoulder": (0.0, 0.5, 0.0),
+    },
 }
 
 HUMANOID = BodyPlan(
