@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-EXIT_USAGE, EXIT_FAILURE = 2, 1
+EXIT_FAILURE = 1
 
 
 # -- rig ------------------------------------------------------------------------------------

@@ -39,7 +39,7 @@ from __future__ import annotations
 import json
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +82,6 @@ class Match:
     root_a: int
     root_b: int
     searched: int = 0  # partial assignments visited
-    meta: dict = field(default_factory=dict)
 
     @property
     def best(self) -> Solution:
@@ -110,7 +109,7 @@ class Match:
         return {"format": "scanrig.match/v1", "units": "mm",
                 "root_a": int(self.a.key_nodes[self.root_a]),
                 "root_b": int(self.b.key_nodes[self.root_b]),
-                **one(best), "alternatives": [one(s) for s in rest], **self.meta}
+                **one(best), "alternatives": [one(s) for s in rest]}
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_json(), indent=1))

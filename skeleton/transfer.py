@@ -32,6 +32,7 @@ from skeleton.animation import Y_UP_TO_Z_UP, Animation, bone_skeleton
 from skeleton.branches import adjacency, central_key_node
 from skeleton.bvh import BvhMotion, motion_from_rotations, write_bvh
 from skeleton.errors import SkeletonError
+from skeleton.gltf import JointRig
 from skeleton.matching import UNMATCHED, Match, match_skeletons
 from skeleton.segments import arc_positions, map_segments, subdivide
 
@@ -89,15 +90,13 @@ class TransferResult:
         s, R, c_s, c_t = self.placement
         return s * (np.asarray(x, float) - c_s) @ R.T + c_t
 
-    def joint_rig(self) -> tuple["JointRig", np.ndarray]:
+    def joint_rig(self) -> tuple[JointRig, np.ndarray]:
         """Joints for BVH or glTF, where a joint's rotation moves all its children: a node
         with one child bone is one joint carrying that bone; a branch node gets one
         zero-offset joint per child bone, each carrying its bone; leaves are end joints.
 
         Returns the rig and, per target node v, the index of the joint that carries the bone
         into v (-1 for the root), which is what skin weights of that bone bind to."""
-        from skeleton.gltf import JointRig
-
         children: dict[int, list[int]] = {}
         for v, p in enumerate(self.parents):
             children.setdefault(int(p), []).append(v)

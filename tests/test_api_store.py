@@ -164,7 +164,7 @@ def test_hostile_clouds_are_refused_and_leave_the_store_unchanged(service, cloud
     _refused(client, store, "/api/v1/clouds", 422, _binary_ply(2, np.array([[0, 0, 0], [np.nan, 0, 0]])))
     _refused(client, store, "/api/v1/clouds", 422, b"GIF89a" + b"\0" * 100)
     for name in ("../../x.ply", "a/b.ply", "..", ".hidden", "x\x00.ply", "a" * 200):
-        _refused(client, store, f"/api/v1/clouds", 422, good, "query.name", params={"name": name})
+        _refused(client, store, "/api/v1/clouds", 422, good, "query.name", params={"name": name})
     assert store.list()[1] == 0
 
 
