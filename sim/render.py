@@ -155,6 +155,36 @@ def _pixel_rays_camera(camera: PinholeModel) -> tuple[np.ndarray, np.ndarray]:
     return rays, rays32
 
 
+#: Sub-pixel sample offsets (pixels) over which a printed table texture is averaged.
+_TEXTURE_SAMPLES = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))
+
+
+def _table_albedo_over_pixels(scene: Scene, camera: PinholeModel, world_from_camera: np.ndarray,
+                              pixels: np.ndarray, centre_hits: np.ndarray) -> np.ndarray:
+    """Table albedo seen by the given camera pixels (flat row-major indices).
+
+    A sensor pixel integrates the light over its area. On a plain table one sample per pixel is
+    exact; a printed texture (the marker field) is averaged over a 2×2 grid of sub-pixel rays
+    met analytically with the table plane z = 0, so its edges are not stair-stepped (which would
+    bias sub-pixel edge fits). Occlusion changes inside a pixel are not modelled."""
+    if scene.table_texture is None:
+        return scene.table_albedo_at(centre_hits[:, 0], centre_hits[:, 1])
+    ys, xs = np.divmod(pixels, camera.width)
+    R, origin = world_from_camera[:3, :3], world_from_camera[:3, 3]
+    total = np.zeros(len(pixels), np.float64)
+    for dx, dy in _TEXTURE_SAMPLES:
+        px = np.stack([xs + dx, ys + dy], axis=1).astype(np.float64)
+        if any(camera.dist):
+            n = cv2.undistortPoints(px.reshape(-1, 1, 2), camera.K, np.asarray(camera.dist, np.float64), None, None,
+                                    None, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12))[:, 0]
+        else:
+            n = np.stack([(px[:, 0] - camera.cx) / camera.fx, (px[:, 1] - camera.cy) / camera.fy], axis=1)
+        d = _transform(np.column_stack([n, np.ones(len(n))]), R)
+        t = -origin[2] / d[:, 2]
+        total += scene.table_albedo_at(origin[0] + t * d[:, 0], origin[1] + t * d[:, 1])
+    return (total / len(_TEXTURE_SAMPLES)).astype(np.float32)
+
+
 def working_distance_mm(head: HeadGeometry) -> float:
     """Distance from the projector centre to the point the head looks at (mm); the distance
     at which the projector's irradiance is normalised to 1."""
@@ -220,7 +250,7 @@ def cast_view(scene: Scene, head: HeadGeometry, turntable_deg: float, elevation_
         bu, bv = uvb[on_obj, 0], uvb[on_obj, 1]
         albedo[idx[on_obj]] = (1.0 - bu - bv) * a[:, 0] + bu * a[:, 1] + bv * a[:, 2]
     if on_table.any():
-        albedo[idx[on_table]] = scene.table_albedo_at(pts[on_table, 0], pts[on_table, 1])
+        albedo[idx[on_table]] = _table_albedo_over_pixels(scene, cam, W_c, idx[on_table], pts[on_table])
 
     # Into the projector.
     P_w = np.linalg.inv(W_p)

@@ -191,8 +191,10 @@ def test_albedo_is_interpolated_with_barycentric_coordinates():
     assert np.abs(view.albedo[view.hit] - expected).max() < 1e-5
 
 
-def test_table_texture_is_sampled_at_the_table_point():
+def test_table_texture_is_averaged_over_each_pixel():
     # A ramp in x printed over [-100, 100] mm: albedo = 0.1 + 0.8 (x + 100) / 200, bilinear-exact.
+    # A pixel's average of a linear ramp is the ramp at the pixel's centre hit; pixels whose
+    # footprint (about 1.3 x 2.6 mm here) reaches an edge of the print blend in the outside.
     cols = 400
     x_centres = -100 + (np.arange(cols) + 0.5) * 200 / cols
     ramp = np.tile(0.1 + 0.8 * (x_centres + 100) / 200, (50, 1))
@@ -202,13 +204,17 @@ def test_table_texture_is_sampled_at_the_table_point():
     table = view.surface == TABLE
     x = view.points_world[..., 0][table]
     y = view.points_world[..., 1][table]
-    # Rows are 4.8 mm tall: bilinear sampling meets the outside within half a row of the edge.
-    inner = (np.abs(x) < 99.5) & (np.abs(y) < 117.5)
-    outer = (np.abs(x) > 100.5) | (np.abs(y) > 122.5)
+    # Rows are 4.8 mm tall: bilinear sampling meets the outside within half a row of the edge,
+    # and a pixel's sub-samples reach up to half its footprint further.
+    inner = (np.abs(x) < 98.5) & (np.abs(y) < 116.0)
+    outer = (np.abs(x) > 101.5) | (np.abs(y) > 124.0)
     assert inner.sum() > 1000 and outer.sum() > 100
     # cv2.remap quantises bilinear weights to 1/32 texel: 0.8 / 400 / 32 = 6e-5 albedo.
     assert np.abs(view.albedo[table][inner] - (0.1 + 0.8 * (x[inner] + 100) / 200)).max() < 1e-4
     assert np.allclose(view.albedo[table][outer], 0.3)
+    # Across the print's edge at x = 100 mm the pixels take values between the two sides.
+    edge = (np.abs(x - 100.0) < 0.3) & (np.abs(y) < 100)
+    assert edge.any() and np.all((view.albedo[table][edge] > 0.3 + 1e-3) & (view.albedo[table][edge] < 0.9 - 1e-3))
 
 
 def facing_projector_plane():
