@@ -478,6 +478,31 @@ def poisson_mesh(cloud: MergedCloud, depth: int, trim_quantile: float = 0.02):
     return mesh
 
 
+def _hand_eye_corrected(session: Any, done: list[dict], poses: list[ViewPose]) -> tuple[list[ViewPose], dict | None]:
+    """Views posed by the encoders take the hand-eye correction learned from the views the
+    marker field posed (`reconstruction.handeye`), when there are both kinds; returns the
+    poses and what was done, for the session file."""
+    from reconstruction.handeye import HandEyeError, calibrate_hand_eye
+    from rig.config import RigDescription
+
+    by_markers = [k for k, p in enumerate(poses) if p.source == "markers"]
+    by_encoders = [k for k, p in enumerate(poses) if p.source == "encoders"]
+    if not by_markers or not by_encoders or not session.doc.get("rig"):
+        return poses, None
+    head = RigDescription.model_validate(session.doc["rig"]).head.geometry()
+    nominal = [head.world_from_camera(float(v["positions_deg"]["turntable"]), float(v["positions_deg"]["elevation"]))
+               for v in done]
+    try:
+        he = calibrate_hand_eye([nominal[k] for k in by_markers], [poses[k].world_from_camera for k in by_markers])
+    except HandEyeError as e:
+        return poses, {"used": False, "reason": str(e)}
+    out = list(poses)
+    for k in by_encoders:
+        out[k] = ViewPose(he.apply(nominal[k]), "encoders", None,
+                          f"{poses[k].note or 'no marker pose'}; hand-eye corrected from {he.n_views} marker-posed views")
+    return out, {"used": True, **he.to_json()}
+
+
 def merge_session(session: Any, options: MergeOptions | None = None, out_dir: str | Path | None = None
                   ) -> MergeResult:
     """Merge the done views of a `reconstruction.session.ScanSession` and write
@@ -495,6 +520,7 @@ def merge_session(session: Any, options: MergeOptions | None = None, out_dir: st
     t0 = time.perf_counter()
     clouds = [load_partial(session.directory / v["cloud"]) for v in done]
     poses = [session.pose(v["index"]) for v in done]
+    poses, hand_eye = _hand_eye_corrected(session, done, poses)
     t_load = time.perf_counter() - t0
     result = merge_views(clouds, poses, options)
     result.timings_s = {"load": t_load, **result.timings_s}
@@ -516,7 +542,8 @@ def merge_session(session: Any, options: MergeOptions | None = None, out_dir: st
         "pose_sources": {v["index"]: p.source for v, p in zip(done, poses)},
         "world_from_camera": {v["index"]: T.tolist() for v, T in zip(done, result.world_from_camera)},
         "corrections": {v["index"]: c for v, c in zip(done, result.corrections)},
-        "pairs": result.pairs, "timings_s": {k: round(t, 3) for k, t in result.timings_s.items()}}
+        "pairs": result.pairs, "timings_s": {k: round(t, 3) for k, t in result.timings_s.items()},
+        "hand_eye": hand_eye}
     session.doc["state"] = "merged" if not session.missing() else session.doc["state"]
     session.save()
     return result
