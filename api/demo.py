@@ -4,16 +4,17 @@ For each pose of a procedural humanoid, a scan session drives the simulated rig 
 camera, turntable and arm over one ray-cast world, the coded marker field printed on the
 table) through a plan of viewpoints; at each one the structured-light stack is captured,
 decoded, triangulated and posed by the marker field, and the session merges the views (ICP
-and pose graph, table removed, fused). The curve skeleton of each merged cloud is extracted, the skeletons of all poses give the union skeleton and its
-joints, and a real BVH clip is transferred onto the first pose's skeleton and written as BVH
-and as a skinned glTF binary over a Poisson mesh of the first scan. Every figure is measured
+and pose graph, table removed, fused). The curve skeleton of each merged cloud is extracted,
+the skeletons of all poses give the union skeleton and its joints, and a real BVH clip is
+transferred onto the first pose's skeleton and written as BVH and as a skinned glTF binary
+over a Poisson mesh of the first scan. Every figure is measured
 against the simulator's ground truth and written to ``report.md``.
 """
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -35,7 +36,6 @@ class DemoPlan:
     skeleton_points: int = 20000
     bvh: Path = DEFAULT_BVH
     seed: int = 0
-    timings: dict[str, float] = field(default_factory=dict)
 
 
 def _scan_pose(pose: str, plan: DemoPlan, out: Path, say: Callable[[str], None]):
