@@ -129,16 +129,28 @@ class SimWorld:
         el = self.elevation_deg if elevation_deg is None else elevation_deg
         key = (round(tt % 360.0, 6) % 360.0, round(el, 6))
         with self._lock:
+            scene = self.scene
             view = self._views.get(key)
             if view is not None:
                 self._views.move_to_end(key)
                 return view
-        view = cast_view(self.scene, self.head, key[0], key[1])
+        view = cast_view(scene, self.head, key[0], key[1])
         with self._lock:
-            self._views[key] = view
-            while len(self._views) > self.cache_size:
-                self._views.popitem(last=False)
+            # A cast of a scene `place` replaced meanwhile must not enter the new scene's cache.
+            if self.scene is scene:
+                self._views[key] = view
+                while len(self._views) > self.cache_size:
+                    self._views.popitem(last=False)
         return view
+
+    def place(self, scene: Scene) -> None:
+        """Put `scene` on the turntable instead of the current one (a new object to scan);
+        the cast viewpoints of the old scene are dropped. Thread-safe: a frame being rendered
+        meanwhile shows the old scene or the new one, never a cached cast of the old one
+        afterwards."""
+        with self._lock:
+            self.scene = scene
+            self._views.clear()
 
     def show(self, image: np.ndarray) -> None:
         """Put `image` (uint8, projector resolution) on the projector."""

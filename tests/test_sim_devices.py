@@ -15,6 +15,7 @@ from rig.errors import ConfigError, DeviceError, DeviceTimeout, LimitError
 from rig.rig import Rig
 from sim.devices import SimArm, SimCamera, SimProjector, SimTurntable, SimWorld, TrapezoidProfile
 from sim.render import cast_view, render
+from sim.scene import Scene
 
 
 @pytest.fixture(scope="module")
@@ -279,3 +280,20 @@ def test_time_scale_runs_motion_faster_than_real_time(box_ply):
         full = TrapezoidProfile(0.0, 180.0, 360.0, 3600.0).duration_s     # 0.6 s simulated
         assert full / 10 - 0.005 <= took < 0.8 * full
         assert rig.turntable.position == 180.0
+
+
+def test_placing_a_new_scene_drops_the_casts_of_the_old_one(box_ply):
+    desc = describe(box_ply, noise=False)
+    with Rig.from_description(desc) as rig:
+        world = rig.camera.world
+        w, h = rig.projector.resolution
+        rig.projector.show(np.full((h, w), 255, np.uint8))
+        rig.move_to(turntable_deg=30.0, elevation_deg=20.0)
+        box = rig.camera.capture()
+        figures = pytest.importorskip("sim.figures")
+        fig = figures.make_figure("humanoid", "rest", resolution_mm=4.0)
+        world.place(Scene.from_arrays(fig.vertices, fig.faces, fig.albedo, table_texture=world.scene.table_texture))
+        # Same viewpoint, so only a dropped cache makes the camera see the figure.
+        frame = rig.camera.capture()
+        expected = render(cast_view(world.scene, world.head, 30.0, 20.0), world.projector_image, world.settings)
+        assert np.array_equal(frame, expected) and not np.array_equal(frame, box)
