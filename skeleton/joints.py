@@ -50,6 +50,11 @@ class Joints:
     positions : (P, J, 3) float ndarray
         Joint positions in every pose, mm (the nodes' positions, or placed on the axis of
         the bone leaving each joint, see `detect_joints`).
+    node_score_deg : (N,) float ndarray or None
+        Largest change of bend between poses at every union node, degrees (0 where it is not
+        measured: near the ends of a path and near branch nodes).
+    threshold_deg : float
+        The threshold the joints were detected with.
     """
 
     nodes: np.ndarray
@@ -57,6 +62,8 @@ class Joints:
     by_symmetry: np.ndarray
     union: UnionSkeleton
     positions: np.ndarray
+    node_score_deg: np.ndarray | None = None
+    threshold_deg: float = 20.0
 
     def xyz(self, pose: int | None = None) -> np.ndarray:
         """(J, 3) joint positions in `pose` (default the reference), mm."""
@@ -286,7 +293,8 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
     kept_arr = np.array([kept[i] for i in keep], int)
     located = located[:, keep]
     by_symmetry = [by_symmetry[i] for i in keep]
-    return Joints(kept_arr, score[kept_arr], np.array(by_symmetry, bool), union, located)
+    return Joints(kept_arr, score[kept_arr], np.array(by_symmetry, bool), union, located, score,
+                  threshold_deg)
 
 
 def _rigid(src: np.ndarray, dst: np.ndarray, flat: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
