@@ -143,14 +143,17 @@ class SimWorld:
                     self._views.popitem(last=False)
         return view
 
-    def place(self, scene: Scene) -> None:
+    def place(self, scene: Scene, seed: int | None = None) -> None:
         """Put `scene` on the turntable instead of the current one (a new object to scan);
-        the cast viewpoints of the old scene are dropped. Thread-safe: a frame being rendered
-        meanwhile shows the old scene or the new one, never a cached cast of the old one
-        afterwards."""
+        the cast viewpoints of the old scene are dropped, and with `seed` the noise generator
+        starts again from it (so a scan of the new scene is reproducible). Thread-safe: a
+        frame being rendered meanwhile shows the old scene or the new one, never a cached cast
+        of the old one afterwards."""
         with self._lock:
             self.scene = scene
             self._views.clear()
+            if seed is not None:
+                self.rng = np.random.default_rng(seed)
 
     def show(self, image: np.ndarray) -> None:
         """Put `image` (uint8, projector resolution) on the projector."""

@@ -2,6 +2,7 @@
 trapezoidal profile in real time, and fails as the fault plan says while the Rig makes safe."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -297,3 +298,9 @@ def test_placing_a_new_scene_drops_the_casts_of_the_old_one(box_ply):
         frame = rig.camera.capture()
         expected = render(cast_view(world.scene, world.head, 30.0, 20.0), world.projector_image, world.settings)
         assert np.array_equal(frame, expected) and not np.array_equal(frame, box)
+        # With a seed, the noise of the frames that follow is that seed's.
+        world.settings = dataclasses.replace(world.settings, noise=True)
+        world.place(world.scene, seed=7)
+        noisy = rig.camera.capture()
+        world.place(world.scene, seed=7)
+        assert np.array_equal(rig.camera.capture(), noisy) and not np.array_equal(noisy, frame)
