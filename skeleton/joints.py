@@ -2,10 +2,10 @@
 
 Every root-to-leaf path of the union skeleton is followed in every pose (a limb that leaves
 the root junction is led in through the trunk, so its first joint has a bone before it). At
-each union node
-the bone before it and the bone after it are taken at a fixed scale along the path (the
-directions from the node to the points `scale` mm back and ahead, so that a densely sampled,
-noisy skeleton gives the same answer as a sparse one). The change of rotation at the node
+each union node the bone before it and the bone after it are taken at a fixed scale along the
+path: the axes of lines fitted to the path over `scale` mm back and ahead (so that a densely
+sampled, noisy skeleton gives the same answer as a sparse one, and one noisy node does not
+turn a bone). The change of rotation at the node
 between two poses is the angle between the outgoing bones once the incoming bones are brought
 onto each other by the smallest rotation; a node's score is the largest change over all pose
 pairs; the union registers the poses only up to a few millimetres, so each pose's bend is
@@ -145,21 +145,35 @@ def _minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + K + K @ K * factor[..., None, None]
 
 
-def _bones(poly: np.ndarray, s: np.ndarray, at: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """Unit bones before and after arc positions `at` (any shape) of a polyline: towards the
-    points `scale` back and ahead."""
-    here = _points_at(poly, s, at.ravel())
-    back = _points_at(poly, s, at.ravel() - scale)
-    ahead = _points_at(poly, s, at.ravel() + scale)
+def _axes(points: np.ndarray) -> np.ndarray:
+    """(…, 3) unit principal axes of point sets (…, K, 3), oriented from the first point
+    towards the last."""
+    c = points - points.mean(axis=-2, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("...ki,...kj->...ij", c, c))
+    d = vecs[..., :, -1]
+    flip = np.einsum("...i,...i->...", d, points[..., -1, :] - points[..., 0, :]) < 0
+    return np.where(flip[..., None], -d, d)
+
+
+def _bones(poly: np.ndarray, s: np.ndarray, at: np.ndarray, scale: float,
+           samples: int = 9) -> tuple[np.ndarray, np.ndarray]:
+    """Unit bones before and after arc positions `at` (any shape) of a polyline: the axes of
+    lines fitted to `samples` points of the polyline over `scale` back and ahead (a fit over
+    the whole stretch rather than the chord to its far end, so that one noisy node does not
+    turn the bone)."""
+    t = np.linspace(0.0, scale, samples)
+    flat = at.ravel()[:, None]
+    back = _points_at(poly, s, (flat - t[::-1]).ravel()).reshape(len(flat), samples, 3)
+    ahead = _points_at(poly, s, (flat + t).ravel()).reshape(len(flat), samples, 3)
     shape = at.shape + (3,)
-    return _unit(here - back).reshape(shape), _unit(ahead - here).reshape(shape)
+    return _axes(back).reshape(shape), _axes(ahead).reshape(shape)
 
 
 def bend_change(union: UnionSkeleton, path: list[int], scale: float,
                 slack: float | None = None) -> np.ndarray:
     """Per node of `path`: the largest change of its bend between any two poses, degrees.
 
-    Bones `scale` long average out the sampling noise of an extracted skeleton (smoothing
+    Bones fitted over `scale` (`_bones`) average out the sampling noise of an extracted skeleton (smoothing
     the path as well would round a sparse skeleton's corners differently from a dense
     one's, so it is not done). The union registers
     the poses only up to a few millimetres, and near a bend that never changes (where a limb
