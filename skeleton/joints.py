@@ -10,8 +10,9 @@ between two poses is the angle between the outgoing bones once the incoming bone
 onto each other by the smallest rotation; a node's score is the largest change over all pose
 pairs; the union registers the poses only up to a few millimetres, so each pose's bend is
 compared with the most similar bend of the other pose within a small slack along the path.
-Joints are the nodes whose score exceeds `threshold_deg` and is the largest within `scale`
-along the path, away from branch nodes (where the curve skeleton turns by construction).
+Joints are the nodes whose score exceeds `threshold_deg` and is the largest within 1.5
+`scale` along the path (a bend spread over the spine and chest makes two peaks a bone apart
+on a noisy skeleton: one joint), away from branch nodes (where the curve skeleton turns by construction).
 Each joint is then placed at the centre its child bone turns about in its parent bone's
 frame (`_on_child_axis`), not on the skeleton node, which runs a centimetre inside
 shoulders and hips; peaks that land on one joint are merged.
@@ -267,7 +268,7 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         for k, node in enumerate(path):
             score[node] = max(score[node], change[k])
             path_of.setdefault(node, path)
-            near = np.abs(s - s[k]) <= scale
+            near = np.abs(s - s[k]) <= 1.5 * scale
             if change[k] > threshold_deg and change[k] >= change[near].max():
                 peak[node] = True
                 path_of[node] = path
