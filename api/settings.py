@@ -46,6 +46,9 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(256 * 2**20, gt=0)
     max_cloud_points: int = Field(20_000_000, gt=0)
     max_skeleton_nodes: int = Field(1_000_000, gt=0)
+    max_animation_bytes: int = Field(32 * 2**20, gt=0, description="largest BVH / glb upload")
+    max_animation_frames: int = Field(200_000, gt=0, description="keyframes of an uploaded clip")
+    max_animation_joints: int = Field(1024, gt=0, description="joints of an uploaded animation")
 
     job_max_attempts: int = Field(3, ge=1, le=20, description="runs of one job before it fails")
     job_timeout_s: float = Field(6 * 3600.0, gt=0, description="a run longer than this fails")

@@ -29,7 +29,11 @@ _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._ -]{0,127}$")
 #: Artefact kind -> media type of its content. Job kinds with a new kind of result add theirs
 #: with `register_artefact_kind`.
 MEDIA_TYPES = {"cloud": "application/octet-stream", "skeleton": "application/json",
-               "match": "application/json", "joints": "application/json"}
+               "match": "application/json", "joints": "application/json",
+               # BVH text or glTF binary (meta "format" and the name's suffix tell which).
+               "animation": "application/octet-stream",
+               # A skinned, animated mesh: a transfer job's .glb result.
+               "model": "model/gltf-binary"}
 
 
 def register_artefact_kind(kind: str, media_type: str) -> None:

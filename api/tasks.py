@@ -15,16 +15,28 @@ That is the whole change needed to add a kind: the API validates the inputs at s
 (each named field must be an artefact of that kind), workers run the function, its returned
 artefact is the job's result. Modules listed in `Settings.job_plugins` are imported at start
 so kinds can also live outside this file.
+
+The kinds here, and the artefact kind of their result:
+
+- ``skeleton``: cloud → curve skeleton (``skeleton``).
+- ``match``: two skeletons → node and branch pairs (``match``).
+- ``joints``: several skeletons → union skeleton and its joints (``joints``).
+- ``transfer``: an ``animation`` (BVH or glb, `api.animations`) onto a target skeleton (or a
+  joints result's union skeleton) → BVH of the target (``animation``, usable as the source of
+  another transfer), or with a ``cloud`` a skinned, animated glTF binary over the cloud's
+  Poisson surface (``model``, media type model/gltf-binary). Parameters and metadata:
+  `TransferParams`, `run_transfer`.
 """
 from __future__ import annotations
 
 import importlib
 import json
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated, Callable, Literal, get_args
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from api.storage import ID_PATTERN, Artefact, ArtefactStore
 
@@ -184,3 +196,200 @@ def run_joints(ctx: JobContext, p: JointsParams) -> Artefact:
     doc = joints.to_json()
     return ctx.store.put_json(doc, "joints", f"joints-{len(poses)}-poses.json",
                               {"skeletons": p.skeletons, "joints": len(doc["joints"])})
+
+
+# -- transfer: animation + target skeleton -> animated BVH or skinned .glb (section 6.2) -------
+
+#: Longest transferred clip, in frames (memory grows as frames × target nodes).
+MAX_TRANSFER_FRAMES = 20_000
+
+
+class TransferParams(JobParams):
+    """Carry an animation onto a target skeleton (paper section 6.2, `skeleton.transfer`).
+
+    The target is an uploaded or extracted skeleton (`target`) or the union skeleton of a
+    joints result (`joints`, in its reference pose); of a target in several pieces the largest
+    (by bone length) is animated. ``format="bvh"`` gives an ``animation`` artefact (BVH, y up,
+    mm); ``format="glb"`` needs `cloud`, the cloud the target was extracted from: its Poisson
+    surface is bound to the target's bones by nearest-bone weights and the result is a
+    ``model`` artefact (skinned, animated glTF binary).
+    """
+
+    kind: Literal["transfer"]
+    animation: ArtefactRef
+    target: ArtefactRef | None = Field(None, description="skeleton artefact to animate")
+    joints: ArtefactRef | None = Field(None, description="joints artefact: animate its union skeleton")
+    cloud: ArtefactRef | None = Field(None, description="cloud artefact whose Poisson mesh is skinned (glb)")
+    format: Literal["bvh", "glb"] = "bvh"
+    fps: float | None = Field(None, gt=0, le=240, description="resample to this rate; default the source's keys")
+    max_seconds: float | None = Field(None, gt=0, le=3600, description="clip length cap from the first key")
+    clip: Annotated[int, Field(ge=0)] | Annotated[str, Field(min_length=1, max_length=128)] | None = Field(
+        None, description="glb source: animation index or name (default the first)")
+    poisson_depth: int = Field(8, ge=5, le=10, description="octree depth of the Poisson surface (glb)")
+
+    @model_validator(mode="after")
+    def _one_target_and_a_mesh_for_glb(self) -> "TransferParams":
+        if (self.target is None) == (self.joints is None):
+            raise ValueError("give exactly one of 'target' (a skeleton) and 'joints' (a joints result)")
+        if self.format == "glb" and self.cloud is None:
+            raise ValueError("format 'glb' needs a mesh: give 'cloud', the cloud the target skeleton "
+                             "was extracted from (its Poisson surface is skinned)")
+        if self.format == "bvh" and self.cloud is not None:
+            raise ValueError("'cloud' is only used by format 'glb'")
+        return self
+
+
+def _transfer_target(ctx: JobContext, p: TransferParams) -> tuple[np.ndarray, np.ndarray, str, int]:
+    """Target nodes (N, 3) mm and edges (E, 2) of the largest piece, where they come from, and
+    how many nodes of other pieces were left out."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if p.target is not None:
+        nodes, edges = _skeleton_arrays(ctx.store, p.target)
+        what = f"target skeleton {p.target[:12]}"
+    else:
+        doc = json.loads(ctx.store.path(p.joints).read_text())["union_skeleton"]
+        xyz = [n.get("xyz") for n in sorted(doc["nodes"], key=lambda n: n["id"])]
+        # Nodes the reference pose does not hold (no xyz) drop out, with their edges.
+        held = np.array([x is not None for x in xyz], bool)
+        nodes = np.array([x if x is not None else [np.nan] * 3 for x in xyz], float).reshape(-1, 3)
+        edges = np.array(doc["edges"], int).reshape(-1, 2)
+        edges = edges[held[edges].all(axis=1)]
+        what = f"union skeleton of joints {p.joints[:12]}"
+    if len(edges) == 0:
+        raise JobFailed(f"{what}: has no bones ({len(nodes)} nodes, 0 edges); nothing to animate")
+    n = len(nodes)
+    _, label = connected_components(coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), (n, n)),
+                                    directed=False)
+    length = np.bincount(label[edges[:, 0]], np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1))
+    keep = label == int(np.argmax(length))
+    new = np.cumsum(keep) - 1
+    edges = edges[keep[edges[:, 0]]]
+    return nodes[keep], new[edges], what, int(n - keep.sum())
+
+
+def _clip(anim, p: TransferParams):
+    """The source animation cut to `max_seconds` and resampled at `fps` (slerp)."""
+    from skeleton.animation import Animation
+    start, end = float(anim.times[0]), float(anim.times[-1])
+    if p.max_seconds is not None:
+        end = min(end, start + p.max_seconds)
+    if p.fps is not None:
+        frames = int(np.floor((end - start) * p.fps + 1e-9)) + 1
+    else:
+        frames = int(np.searchsorted(anim.times, end + 1e-9))
+    if frames > MAX_TRANSFER_FRAMES:
+        raise JobFailed(f"the clip would have {frames} frames, more than {MAX_TRANSFER_FRAMES}: "
+                        "lower 'fps' or 'max_seconds'")
+    if p.fps is not None:
+        return anim.resample(start + np.arange(frames) / p.fps)
+    return Animation(anim.names, anim.parents, anim.rest, anim.rotations[:frames], anim.root[:frames],
+                     anim.times[:frames])
+
+
+def _poisson_surface(ctx: JobContext, cloud: str, depth: int,
+                     nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Screened Poisson surface (Kazhdan & Hoppe 2013, open3d) of a cloud artefact: vertices
+    (V, 3) mm, faces (T, 3), and whether the normals had to be estimated. Normals come from
+    the PLY when it has them (a merged scan's are outward); otherwise they are estimated from
+    16 neighbours, oriented consistently over the tangent-plane graph (Hoppe 1992) and turned
+    outward as a whole (most pointing away from the centroid)."""
+    import open3d as o3d
+    from api.ply import read_ply_points
+
+    points = read_ply_points(ctx.store.path(cloud), ctx.max_cloud_points)
+    lo, hi = points.min(0), points.max(0)
+    margin = 0.1 * np.linalg.norm(hi - lo)
+    outside = ~np.all((nodes >= lo - margin) & (nodes <= hi + margin), axis=1)
+    if outside.any():
+        raise JobFailed(f"{int(outside.sum())} of {len(nodes)} target nodes lie outside cloud {cloud[:12]} "
+                        f"(bbox {np.round(lo, 1).tolist()} - {np.round(hi, 1).tolist()} mm): give the cloud "
+                        "the target skeleton was extracted from")
+    pcd = o3d.io.read_point_cloud(str(ctx.store.path(cloud)), format="ply")
+    if len(pcd.points) > 200_000:  # a depth-8 octree gains nothing from more
+        pcd = pcd.random_down_sample(200_000 / len(pcd.points))
+    estimated = not pcd.has_normals()
+    if estimated:
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
+        pcd.orient_normals_consistent_tangent_plane(16)
+        p, n = np.asarray(pcd.points), np.asarray(pcd.normals)
+        if np.mean(np.einsum("ij,ij->i", n, p - p.mean(0)) > 0) < 0.5:
+            pcd.normals = o3d.utility.Vector3dVector(-n)
+    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth)
+    density = np.asarray(density)
+    # The least supported 2 % are the membrane Poisson stretches over open parts.
+    mesh.remove_vertices_by_mask(density < np.quantile(density, 0.02))
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    if len(f) == 0:
+        raise JobFailed(f"cloud {cloud[:12]}: the Poisson surface is empty")
+    return v, f, estimated
+
+
+@job_kind(TransferParams, inputs={"animation": "animation", "target": "skeleton", "joints": "joints",
+                                  "cloud": "cloud"})
+def run_transfer(ctx: JobContext, p: TransferParams) -> Artefact:
+    """Load and cut the clip, read the target, transfer, then write BVH, or build the Poisson
+    surface, skin it and write glb. Result metadata: ``format``, ``joints`` (of the written
+    rig), ``frames``, ``fps`` / ``duration_s``, ``driven_bones`` (target bones a source bone
+    drives; the others follow their parent rigidly), ``target_nodes`` (after subdivision),
+    ``target_input_nodes``, ``dropped_nodes`` (other pieces of the target),
+    ``source_turned_deg`` (quarter turn found for the source), the input ids; for glb also
+    ``vertices``, ``triangles`` and ``normals`` (from the cloud or estimated)."""
+    import tempfile
+
+    from api.animations import bvh_meta, load_animation_artefact
+    from skeleton.bvh import write_bvh
+    from skeleton.errors import SkeletonError
+    from skeleton.gltf import write_glb
+    from skeleton.skinning import bone_weights
+    from skeleton.transfer import transfer_animation
+
+    src = ctx.store.get(p.animation, "animation")
+    ctx.progress(0.05, f"reading the {src.meta.get('format', '?')} animation {src.name}")
+    try:
+        anim = load_animation_artefact(ctx.store.path(src.id), src.meta, p.clip, ctx.store.tmp)
+    except (SkeletonError, ValueError) as e:
+        raise JobFailed(f"animation {src.name}: {e}") from None
+    anim = _clip(anim, p)
+    ctx.progress(0.15, f"{anim.n_frames} frames of {len(anim.names)} joints; reading the target")
+    nodes, edges, what, dropped = _transfer_target(ctx, p)
+    ctx.progress(0.25, f"transferring onto the {len(nodes)}-node {what}")
+    try:
+        res = transfer_animation(anim, nodes, edges)
+    except (SkeletonError, ValueError) as e:
+        raise JobFailed(f"cannot transfer {src.name} onto the {what}: {e}") from None
+    driven = int((res.source_joint >= 0).sum())
+    if driven == 0:
+        raise JobFailed(f"{what}: none of its branches matched a limb of {src.name}'s skeleton "
+                        f"({len(res.match.best.branch_pairs)} branch pairs): no usable limbs, nothing would move")
+    inputs = {"animation": p.animation, "target": p.target, "target_joints": p.joints, "cloud": p.cloud}
+    meta = {**{k: v for k, v in inputs.items() if v is not None},
+            "frames": int(len(res.times)), "driven_bones": driven, "target_nodes": int(len(res.rest)),
+            "target_input_nodes": int(len(nodes)), "dropped_nodes": dropped,
+            "source_turned_deg": float(np.degrees(np.arctan2(res.placement[1][1, 0], res.placement[1][0, 0])))}
+    base = f"transfer-{p.animation[:8]}-{(p.target or p.joints)[:8]}"
+    with tempfile.TemporaryDirectory(dir=ctx.store.tmp, prefix="transfer-") as d:
+        out = Path(d) / "out"
+        if p.format == "bvh":
+            ctx.progress(0.8, "writing BVH")
+            motion = res.to_bvh()
+            write_bvh(motion, out)
+            meta = {**bvh_meta(motion), **meta}
+            kind, name = "animation", f"{base}.bvh"
+        else:
+            ctx.progress(0.4, f"Poisson surface (depth {p.poisson_depth}) of cloud {p.cloud[:12]}")
+            verts, faces, estimated = _poisson_surface(ctx, p.cloud, p.poisson_depth, nodes)
+            ctx.progress(0.7, f"skinning {len(verts)} vertices to {len(res.rest) - 1} bones")
+            bones = np.flatnonzero(res.parents >= 0)
+            idx, w = bone_weights(verts, res.rest[res.parents[bones]], res.rest[bones])
+            rig, carrier = res.joint_rig()
+            ctx.progress(0.85, "writing glTF binary")
+            write_glb(out, rig, verts, faces, carrier[bones[idx]], w)
+            meta = {"format": "glb", "joints": len(rig.names), **meta,
+                    "vertices": int(len(verts)), "triangles": int(len(faces)),
+                    "normals": "estimated" if estimated else "from the cloud",
+                    "duration_s": float(res.times[-1] - res.times[0])}
+            kind, name = "model", f"{base}.glb"
+        ctx.progress(0.95, f"storing the {p.format}")
+        return ctx.store.put_bytes(out.read_bytes(), kind, name, meta)

@@ -1,8 +1,9 @@
 """Checks of uploaded artefacts, by kind, before they enter the store.
 
 A cloud must pass the strict PLY reader (`api.ply.check_ply`); a skeleton must be strict JSON
-(no NaN / Infinity literals, UTF-8) that `skeleton.model.Skeleton.from_json` accepts, so the
-store only ever holds what the job kinds can read. Each returns the metadata kept with the
+(no NaN / Infinity literals, UTF-8) that `skeleton.model.Skeleton.from_json` accepts; an
+animation must be a BVH or glTF binary that `api.animations.check_animation` reads completely;
+so the store only ever holds what the job kinds can read. Each returns the metadata kept with the
 artefact, or raises `InvalidInput` whose message names the problem.
 """
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from api.animations import check_animation
 from api.errors import InvalidInput
 from api.ply import PlyError, check_ply
 from api.settings import Settings
@@ -53,4 +55,4 @@ def check_skeleton(path: Path, name: str, settings: Settings) -> dict:
             "components": int(sk.component_count()) if len(sk.nodes) else 0}
 
 
-CHECKS = {"cloud": check_cloud, "skeleton": check_skeleton}
+CHECKS = {"cloud": check_cloud, "skeleton": check_skeleton, "animation": check_animation}

@@ -29,8 +29,9 @@ schema = schemathesis.openapi.from_asgi(
     create_app(settings(_DATA, max_upload_bytes=4096, host="0.0.0.0", tokens={"fuzzer": TOKEN})))
 
 # Operations whose bodies hold more than their schema can say (a PLY file, a skeleton document,
-# artefact ids that must exist): a schema-valid body may rightly get a 422 there.
-CONTENT_CHECKED = {("POST", "/api/v1/clouds"), ("POST", "/api/v1/skeletons"), ("POST", "/api/v1/jobs")}
+# an animation file, artefact ids that must exist): a schema-valid body may rightly get a 422 there.
+CONTENT_CHECKED = {("POST", "/api/v1/clouds"), ("POST", "/api/v1/skeletons"), ("POST", "/api/v1/animations"),
+                   ("POST", "/api/v1/jobs")}
 
 
 @schema.exclude(path_regex=r"/rig/(move|home|stop|reset)$").parametrize()

@@ -1,8 +1,11 @@
-"""Artefacts: upload clouds (PLY) and skeletons (scanrig.skeleton/v1 JSON), list, download.
+"""Artefacts: upload clouds (PLY), skeletons (scanrig.skeleton/v1 JSON) and animations (BVH or
+glTF binary), list, download.
 
 Uploads are the file itself as the body (``--data-binary @scan.ply``) or one multipart part
-named ``file`` (``-F file=@scan.ply``); ``?name=`` overrides the stored name. Job results
-(matches, joints, extracted skeletons) are artefacts too and download the same way.
+named ``file`` (``-F file=@scan.ply``); ``?name=`` overrides the stored name. Animations are
+bounded by `Settings.max_animation_bytes` as well, and checked by `api.animations`. Job results
+(matches, joints, extracted skeletons, transferred animations, skinned ``model`` .glb files)
+are artefacts too and download the same way.
 """
 from __future__ import annotations
 
@@ -21,14 +24,20 @@ from api.validate import CHECKS
 
 router = APIRouter(tags=["artefacts"], responses=ERRORS)
 
-_DEFAULT_NAMES = {"cloud": "cloud.ply", "skeleton": "skeleton.json"}
+_DEFAULT_NAMES = {"cloud": "cloud.ply", "skeleton": "skeleton.json", "animation": "animation"}
+
+
+def _limit(kind: str, settings: Settings) -> int:
+    if kind == "animation":
+        return min(settings.max_upload_bytes, settings.max_animation_bytes)
+    return settings.max_upload_bytes
 
 
 async def _upload(kind: str, request: Request, name: str | None, store: ArtefactStore,
                   settings: Settings) -> ArtefactOut:
     if name is not None:
         check_name(name)
-    up = store.begin(settings.max_upload_bytes)
+    up = store.begin(_limit(kind, settings))
     try:
         filename = await receive(request, up)
         if up.size == 0:
@@ -36,6 +45,8 @@ async def _upload(kind: str, request: Request, name: str | None, store: Artefact
         final = name or (name_from_filename(filename) if filename else _DEFAULT_NAMES[kind])
         up.finish()
         meta = await run_in_threadpool(CHECKS[kind], up.path, final, settings)
+        if kind == "animation" and not final.lower().endswith("." + meta["format"]):
+            final = f"{final[:123]}.{meta['format']}"  # so the download's name says what it holds
         art = await run_in_threadpool(store.commit, up, kind, final, meta)
     finally:
         up.discard()
@@ -74,6 +85,17 @@ async def upload_skeleton(request: Request, name: str | None = _NAME_Q,
     return await _upload("skeleton", request, name, store, settings)
 
 
+@router.post("/animations", response_model=ArtefactOut, status_code=201,
+             summary="Upload an animation (BVH, or glTF binary with a skin and animations)",
+             openapi_extra={"requestBody": {"content": {"application/octet-stream": {
+                 "schema": {"type": "string", "format": "binary"}}}}})
+async def upload_animation(request: Request, name: str | None = _NAME_Q,
+                           store: ArtefactStore = Depends(get_store),
+                           settings: Settings = Depends(get_settings),
+                           caller: Caller = Depends(get_caller)) -> ArtefactOut:
+    return await _upload("animation", request, name, store, settings)
+
+
 @router.get("/clouds", response_model=ArtefactList, summary="List point clouds")
 def list_clouds(limit: int = _LIMIT_Q, offset: int = _OFFSET_Q, store: ArtefactStore = Depends(get_store),
                 caller: Caller = Depends(get_caller)) -> ArtefactList:
@@ -86,9 +108,15 @@ def list_skeletons(limit: int = _LIMIT_Q, offset: int = _OFFSET_Q, store: Artefa
     return _list("skeleton", limit, offset, store)
 
 
+@router.get("/animations", response_model=ArtefactList, summary="List animations")
+def list_animations(limit: int = _LIMIT_Q, offset: int = _OFFSET_Q, store: ArtefactStore = Depends(get_store),
+                    caller: Caller = Depends(get_caller)) -> ArtefactList:
+    return _list("animation", limit, offset, store)
+
+
 @router.get("/artefacts", response_model=ArtefactList, summary="List artefacts of any kind")
 def list_artefacts(kind: str | None = Query(None, pattern=KIND_PATTERN, description="cloud, skeleton, match, "
-                                             "joints, or a kind a job plugin registered"),
+                                             "joints, animation, model, or a kind a job plugin registered"),
                    limit: int = _LIMIT_Q, offset: int = _OFFSET_Q, store: ArtefactStore = Depends(get_store),
                    caller: Caller = Depends(get_caller)) -> ArtefactList:
     return _list(kind, limit, offset, store)

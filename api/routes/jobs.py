@@ -29,9 +29,12 @@ _JOB_ID = Path(pattern=r"^[0-9a-f]{32}$", description="job id (32 hex digits)")
 
 
 def _check_inputs(params: JobParams, store: ArtefactStore) -> None:
-    """Every artefact a job names must exist and be of the kind it needs."""
+    """Every artefact a job names must exist and be of the kind it needs (optional inputs
+    left out are None)."""
     for field, kind in KINDS[params.kind].inputs.items():
         value = getattr(params, field)
+        if value is None:
+            continue
         refs = [(f"body.{field}", value)] if isinstance(value, str) else \
             [(f"body.{field}.{i}", v) for i, v in enumerate(value)]
         for where, ident in refs:
