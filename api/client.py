@@ -156,3 +156,11 @@ class ScanrigClient:
 
     def rig_reset(self) -> None:
         self._call("POST", "/rig/reset")
+
+    def upload_animation(self, path: str | Path, name: str | None = None) -> dict:
+        """Upload an animation file (BVH, or glTF binary with a skin and animations), streamed;
+        the artefact, kind "animation", meta {format, joints, frames, duration_s, fps}."""
+        path = Path(path)
+        with open(path, "rb") as f:
+            return self._call("POST", "/animations", params={"name": name or path.name}, content=f,
+                              headers={"Content-Type": "application/octet-stream"})
