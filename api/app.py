@@ -2,9 +2,10 @@
 
 `create_app` wires the parts (job queue and table, artefact store, rig control) into
 ``app.state`` for the dependencies of `api.deps`, mounts the routers under ``/api/v1`` and the
-error mapping of `api.errors`. Its lifespan connects the rig, puts back into the queue every
-queued job the queue lost (a restart keeps every job), and runs the supervisor that finds jobs
-of dead workers.
+error mapping of `api.errors`. Its lifespan connects the rig, marks the scan sessions a previous
+process left running as interrupted (resumable), puts back into the queue every queued job the
+queue lost (a restart keeps every job), and runs the supervisor that finds jobs of dead
+workers; at shutdown it interrupts the sessions still running before closing the rig.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from api.errors import install_error_handlers
 from api.queue import JobQueue
 from api.rig_control import RigControl
 from api.routes import PREFIX, routers
+from api.sessions import SessionManager
 from api.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -81,10 +83,14 @@ def create_app(settings: Settings | None = None, queue: JobQueue | None = None,
     queue = queue or JobQueue(settings)
     rig = rig or RigControl(build_rig(settings), settings.rig_stop_timeout_s)
     supervisor = Supervisor(queue, settings.supervise_s)
+    sessions = SessionManager(settings.data_dir / "sessions", rig, queue.store, settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         await run_in_threadpool(rig.start)
+        stale = await run_in_threadpool(sessions.mark_stale)
+        if stale:
+            log.warning("marked %d scan sessions of the last run interrupted", len(stale))
         lost = await run_in_threadpool(queue.requeue_lost)
         if lost:
             log.warning("re-enqueued %d queued jobs the queue had lost", len(lost))
@@ -94,13 +100,15 @@ def create_app(settings: Settings | None = None, queue: JobQueue | None = None,
             yield
         finally:
             supervisor.stop()
+            await run_in_threadpool(sessions.shutdown)
             await run_in_threadpool(rig.close)
 
     app = FastAPI(title="scanrig", version="1.0.0", lifespan=lifespan,
                   dependencies=[Depends(reject_unknown_query)],
-                  description="Structured-light scanner rig: devices, artefacts and the job queue.",
+                  description="Structured-light scanner rig: devices, scan sessions, artefacts and the job queue.",
                   openapi_url=f"{PREFIX}/openapi.json", docs_url=f"{PREFIX}/docs", redoc_url=None)
     app.state.settings, app.state.queue, app.state.rig = settings, queue, rig
+    app.state.sessions = sessions
     install_error_handlers(app)
     for r in routers():
         app.include_router(r, prefix=PREFIX)

@@ -5,20 +5,26 @@
     job = c.submit("match", skeleton_a=a["id"], skeleton_b=b["id"])
     done = c.wait(job["id"])
     c.download(done["result"], "match.json")
+    s = c.create_session("12x2", hdr="weights", figure="walk", sim_figure={"body": "humanoid", "pose": "walk"})
+    for snap in c.session_events(s["id"]):
+        print(snap["progress"])
+    cloud = c.wait_session(s["id"])["cloud"]       # an artefact id, for c.submit("skeleton", cloud=...)
 
 Every error answer becomes `ApiClientError` carrying the status and the server's one-line
 message, so a CLI can print it as it is.
 """
 from __future__ import annotations
 
+import json
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import httpx
 
 TERMINAL = ("succeeded", "failed", "cancelled")
+SESSION_TERMINAL = ("done", "cancelled", "interrupted", "failed")
 
 
 class ApiClientError(Exception):
@@ -121,8 +127,11 @@ class ScanrigClient:
         return self._call("GET", "/artefacts", params=q)
 
     def download(self, artefact_id: str, dest: str | Path) -> Path:
+        return self._fetch(f"/artefacts/{artefact_id}/content", dest)
+
+    def _fetch(self, path: str, dest: str | Path) -> Path:
         dest = Path(dest)
-        with self._http.stream("GET", f"/artefacts/{artefact_id}/content") as r:
+        with self._http.stream("GET", path) as r:
             if r.status_code >= 400:
                 r.read()
                 self._raise(r)
@@ -139,6 +148,102 @@ class ScanrigClient:
         except ValueError:
             body = {"message": r.text}
         raise ApiClientError(r.status_code, body.get("message", r.text), body)
+
+    # -- scan sessions ------------------------------------------------------------------------
+    # Each returns the session JSON (`api.session_schemas.SessionOut`):
+    #   id           32 hex digits
+    #   state        pending | running | merging | done | cancelled | interrupted | failed
+    #                (the last three resumable; "done" means merged and stored)
+    #   reason       why it was cancelled / interrupted / failed, else None
+    #   figure       the name given for the record; sim_figure {body, pose, seed, resolution_mm}
+    #   owner        who created it
+    #   plan         {spec, hdr, n_views, viewpoints: [{turntable_deg, elevation_deg}]}
+    #   views        [{index, turntable_deg, elevation_deg, state (pending|done|failed), reason,
+    #                  attempts, pose_source (markers|encoders, once done), n_points, captured,
+    #                  cloud_url}]
+    #   progress     {view, n_views, stage, fraction (of the session), message} or None
+    #                (stages moving, capturing, decoding, triangulating, done; merging)
+    #   cloud        artefact id (kind "cloud") of the merged cloud once done, else None;
+    #                cloud_url its download path
+    #   merge        {points, views, icp, pose_sources, timings_s} once merged
+    #   created, updated, started, finished   ISO 8601 UTC strings (started/finished may be None)
+    def create_session(self, plan: str | list[dict], *, hdr: str | None = None, figure: str | None = None,
+                       sim_figure: dict | None = None, patterns: dict | None = None,
+                       merge: dict | None = None) -> dict:
+        """Start a scan session; it runs in the service (follow it with `session_events` or
+        `wait_session`). 409 (`ApiClientError`) while another session or person holds the rig.
+
+        Parameters
+        ----------
+        plan : str or list of {"turntable_deg", "elevation_deg"}
+            ``"12x2"``, ``"8"``, ``"12@10,40"``, ``"0:15;90:15"`` or explicit viewpoints.
+        hdr : {None, "weights", "exposures"}
+        figure : str, optional
+            What is scanned, for the record.
+        sim_figure : dict, optional
+            Simulator only: ``{"body": "humanoid", "pose": "walk", "seed": 0}`` is put on the
+            turntable first.
+        patterns : dict, optional
+            ``{"period_px": 8}`` etc. (`api.session_schemas.PatternOptions`).
+        merge : dict, optional
+            Merge options (`api.session_schemas.MergeParams`), e.g. ``{"poisson_depth": 8}``.
+        """
+        body = {"plan": plan, "hdr": hdr, "figure": figure, "sim_figure": sim_figure,
+                "patterns": patterns, "merge": merge}
+        return self._call("POST", "/sessions", json={k: v for k, v in body.items() if v is not None})
+
+    def session(self, session_id: str) -> dict:
+        return self._call("GET", f"/sessions/{session_id}")
+
+    def sessions(self, state: str | None = None, limit: int = 50, offset: int = 0) -> dict:
+        """``{"items": [session, ...], "total", "limit", "offset"}``, oldest first."""
+        q = {"limit": limit, "offset": offset, **({"state": state} if state else {})}
+        return self._call("GET", "/sessions", params=q)
+
+    def cancel_session(self, session_id: str) -> dict:
+        """Stop a running session after its current frame; the session (normally "cancelled")."""
+        return self._call("POST", f"/sessions/{session_id}/cancel")
+
+    def resume_session(self, session_id: str) -> dict:
+        """Continue a cancelled / interrupted / failed session from its first view not done."""
+        return self._call("POST", f"/sessions/{session_id}/resume")
+
+    def session_events(self, session_id: str, poll_s: float = 0.2) -> Iterator[dict]:
+        """The session each time it changes (server-sent events), ending with its first
+        terminal state (done, cancelled, interrupted or failed)."""
+        with self._http.stream("GET", f"/sessions/{session_id}/events", params={"poll_s": poll_s}) as r:
+            if r.status_code >= 400:
+                r.read()
+                self._raise(r)
+            data: list[str] = []
+            for line in r.iter_lines():
+                if line.startswith("data:"):
+                    data.append(line[5:].lstrip(" "))
+                elif not line and data:
+                    yield json.loads("\n".join(data))
+                    data = []
+
+    def wait_session(self, session_id: str, timeout_s: float = 3600.0, poll_s: float = 0.2) -> dict:
+        """Poll until the session ends (done, cancelled, interrupted or failed); the session."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            s = self.session(session_id)
+            if s["state"] in SESSION_TERMINAL:
+                return s
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"session {session_id} still {s['state']} after {timeout_s} s")
+            time.sleep(poll_s)
+
+    def download_session_cloud(self, session_id: str, dest: str | Path) -> Path:
+        """The merged cloud of a done session (PLY, world frame, mm) into `dest`."""
+        return self._fetch(f"/sessions/{session_id}/cloud", dest)
+
+    def download_view(self, session_id: str, index: int, dest: str | Path, what: str = "cloud") -> Path:
+        """A view's cloud (``what="cloud"``, PLY, camera frame) or its captures
+        (``what="captures"``, a zip of the frames, stack.json, correspondence and view.json)."""
+        if what not in ("cloud", "captures"):
+            raise ValueError(f"what = {what!r}: 'cloud' or 'captures'")
+        return self._fetch(f"/sessions/{session_id}/views/{int(index)}/{what}", dest)
 
     # -- rig ----------------------------------------------------------------------------------
     def rig_status(self) -> dict:

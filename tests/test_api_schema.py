@@ -3,7 +3,8 @@ for every operation get answers that conform to the documented status codes, con
 headers and response schemas; never a 5xx; a request without the token is refused.
 
 Rig motion is left out (a schema-valid turntable target of 1e300° is a real, endless move;
-tests/test_api_rig.py covers motion and the stop)."""
+tests/test_api_rig.py covers motion and the stop), and so is starting a scan session (a real
+scan of minutes in the background; tests/test_api_sessions.py covers sessions)."""
 from __future__ import annotations
 
 import atexit
@@ -34,7 +35,7 @@ CONTENT_CHECKED = {("POST", "/api/v1/clouds"), ("POST", "/api/v1/skeletons"), ("
                    ("POST", "/api/v1/jobs")}
 
 
-@schema.exclude(path_regex=r"/rig/(move|home|stop|reset)$").parametrize()
+@schema.exclude(path_regex=r"/rig/(move|home|stop|reset)$").exclude(method="POST", path_regex=r"/sessions$").parametrize()
 @hsettings(max_examples=5, deadline=None, suppress_health_check=list(HealthCheck))
 def test_every_operation_answers_as_documented(case):
     excluded = [positive_data_acceptance] if (case.method, case.path) in CONTENT_CHECKED else []
