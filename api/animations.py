@@ -58,7 +58,7 @@ def sniff_format(path: Path, name: str) -> str:
         head = f.read(64)
     if head.startswith(_GLB_MAGIC):
         found = "glb"
-    elif head.lstrip(b"\xef\xbb\xbf \t\r\n").startswith(b"HIERARCHY"):
+    elif head.lstrip(b" \t\r\n").startswith(b"HIERARCHY"):
         found = "bvh"
     else:
         raise _bad(f"{name}: neither a BVH file (starts with HIERARCHY) nor a glTF binary "
@@ -134,7 +134,7 @@ def check_bvh(path: Path, name: str, settings: Settings) -> dict:
     from skeleton.bvh import BvhError, read_bvh
 
     try:
-        text = path.read_bytes().decode("utf-8-sig")
+        text = path.read_bytes().decode("utf-8")
     except UnicodeDecodeError as e:
         raise _bad(f"{name}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     lines = text.splitlines()

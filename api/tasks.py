@@ -208,8 +208,8 @@ class TransferParams(JobParams):
     """Carry an animation onto a target skeleton (paper section 6.2, `skeleton.transfer`).
 
     The target is an uploaded or extracted skeleton (`target`) or the union skeleton of a
-    joints result (`joints`, in its reference pose); of a target in several pieces the largest
-    (by bone length) is animated. ``format="bvh"`` gives an ``animation`` artefact (BVH, y up,
+    joints result (`joints`, in its reference pose); coincident nodes are merged, and of a
+    target in several pieces the largest (by bone length) is animated. ``format="bvh"`` gives an ``animation`` artefact (BVH, y up,
     mm); ``format="glb"`` needs `cloud`, the cloud the target was extracted from: its Poisson
     surface is bound to the target's bones by nearest-bone weights and the result is a
     ``model`` artefact (skinned, animated glTF binary).
@@ -239,12 +239,21 @@ class TransferParams(JobParams):
         return self
 
 
-def _transfer_target(ctx: JobContext, p: TransferParams) -> tuple[np.ndarray, np.ndarray, str, int]:
-    """Target nodes (N, 3) mm and edges (E, 2) of the largest piece, where they come from, and
-    how many nodes of other pieces were left out."""
+#: Target edges shorter than this join coincident nodes (an extraction can leave duplicates;
+#: a zero-length bone has no direction to align and its node would fall out of the transfer).
+COINCIDENT_MM = 1e-3
+
+
+def _graph_labels(n: int, edges: np.ndarray) -> np.ndarray:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), (n, n))
+    return connected_components(graph, directed=False)[1]
 
+
+def _transfer_target(ctx: JobContext, p: TransferParams) -> tuple[np.ndarray, np.ndarray, str, dict]:
+    """Target nodes (N, 3) mm and edges (E, 2): coincident nodes merged, the largest piece
+    (by bone length) kept; where they come from; how many nodes were merged and dropped."""
     if p.target is not None:
         nodes, edges = _skeleton_arrays(ctx.store, p.target)
         what = f"target skeleton {p.target[:12]}"
@@ -259,14 +268,21 @@ def _transfer_target(ctx: JobContext, p: TransferParams) -> tuple[np.ndarray, np
         what = f"union skeleton of joints {p.joints[:12]}"
     if len(edges) == 0:
         raise JobFailed(f"{what}: has no bones ({len(nodes)} nodes, 0 edges); nothing to animate")
-    n = len(nodes)
-    _, label = connected_components(coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), (n, n)),
-                                    directed=False)
+    n_in = len(nodes)
+    short = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1) < COINCIDENT_MM
+    label = _graph_labels(len(nodes), edges[short])
+    _, first = np.unique(label, return_index=True)
+    nodes, edges = nodes[first], label[edges]
+    edges = np.unique(np.sort(edges[edges[:, 0] != edges[:, 1]], axis=1), axis=0)
+    merged = n_in - len(nodes)
+    if len(edges) == 0:
+        raise JobFailed(f"{what}: all its bones are shorter than {COINCIDENT_MM} mm; nothing to animate")
+    label = _graph_labels(len(nodes), edges)
     length = np.bincount(label[edges[:, 0]], np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1))
     keep = label == int(np.argmax(length))
     new = np.cumsum(keep) - 1
     edges = edges[keep[edges[:, 0]]]
-    return nodes[keep], new[edges], what, int(n - keep.sum())
+    return nodes[keep], new[edges], what, {"merged_nodes": merged, "dropped_nodes": int(len(keep) - keep.sum())}
 
 
 def _clip(anim, p: TransferParams):
@@ -333,7 +349,8 @@ def run_transfer(ctx: JobContext, p: TransferParams) -> Artefact:
     surface, skin it and write glb. Result metadata: ``format``, ``joints`` (of the written
     rig), ``frames``, ``fps`` / ``duration_s``, ``driven_bones`` (target bones a source bone
     drives; the others follow their parent rigidly), ``target_nodes`` (after subdivision),
-    ``target_input_nodes``, ``dropped_nodes`` (other pieces of the target),
+    ``target_input_nodes`` (nodes given to the transfer), ``merged_nodes`` (coincident nodes
+    joined), ``dropped_nodes`` (nodes of other pieces of the target),
     ``source_turned_deg`` (quarter turn found for the source), the input ids; for glb also
     ``vertices``, ``triangles`` and ``normals`` (from the cloud or estimated)."""
     import tempfile
@@ -353,7 +370,7 @@ def run_transfer(ctx: JobContext, p: TransferParams) -> Artefact:
         raise JobFailed(f"animation {src.name}: {e}") from None
     anim = _clip(anim, p)
     ctx.progress(0.15, f"{anim.n_frames} frames of {len(anim.names)} joints; reading the target")
-    nodes, edges, what, dropped = _transfer_target(ctx, p)
+    nodes, edges, what, cleaned = _transfer_target(ctx, p)
     ctx.progress(0.25, f"transferring onto the {len(nodes)}-node {what}")
     try:
         res = transfer_animation(anim, nodes, edges)
@@ -366,7 +383,7 @@ def run_transfer(ctx: JobContext, p: TransferParams) -> Artefact:
     inputs = {"animation": p.animation, "target": p.target, "target_joints": p.joints, "cloud": p.cloud}
     meta = {**{k: v for k, v in inputs.items() if v is not None},
             "frames": int(len(res.times)), "driven_bones": driven, "target_nodes": int(len(res.rest)),
-            "target_input_nodes": int(len(nodes)), "dropped_nodes": dropped,
+            "target_input_nodes": int(len(nodes)), **cleaned,
             "source_turned_deg": float(np.degrees(np.arctan2(res.placement[1][1, 0], res.placement[1][0, 0])))}
     base = f"transfer-{p.animation[:8]}-{(p.target or p.joints)[:8]}"
     with tempfile.TemporaryDirectory(dir=ctx.store.tmp, prefix="transfer-") as d:

@@ -15,7 +15,8 @@ from fastapi.testclient import TestClient
 
 from api.app import create_app
 from api.queue import JobQueue
-from api_fixtures import running_workers, settings, wait_for, write_ply
+from api.client import ScanrigClient
+from api_fixtures import live_server, running_workers, settings, skeleton_doc, wait_for
 from test_gltf import validate, validator  # noqa: F401  (validator is a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,6 +112,36 @@ def _glb_without_animation() -> bytes:
     return b"".join(g.save_to_bytes())
 
 
+def _fox_with(edit) -> bytes:
+    """The Fox glb with its JSON chunk (a dict) and BIN chunk (a bytearray) edited by `edit`."""
+    import struct
+    data = FOX.read_bytes()
+    n_json = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20:20 + n_json])
+    n_bin = struct.unpack_from("<I", data, 20 + n_json)[0]
+    blob = bytearray(data[28 + n_json:28 + n_json + n_bin])
+    edit(doc, blob)
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    body = struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", len(blob), 0x004E4942) + bytes(blob)
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+
+def _past_the_buffer(doc, blob):
+    doc["accessors"][doc["animations"][0]["samplers"][0]["output"]]["count"] = 10 ** 7
+
+
+def _buffer_uri(doc, blob):
+    doc["buffers"][0]["uri"] = "../../secrets.bin"
+
+
+def _nan_key(doc, blob):
+    acc = doc["accessors"][doc["animations"][0]["samplers"][0]["output"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    at = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+    blob[at:at + 4] = np.float32(np.nan).tobytes()
+
+
 def _bad_uploads() -> list[tuple[str, bytes, int, str]]:
     text = BVH.read_text()
     lines = text.splitlines()
@@ -137,6 +168,9 @@ def _bad_uploads() -> list[tuple[str, bytes, int, str]]:
         ("walk.glb", text.encode(), 422, "walk.glb: named .glb but the content is a BVH file"),
         ("fox.glb", FOX.read_bytes()[:-4000], 422, "fox.glb: header declares 162852 bytes but the file has 158852"),
         ("static.glb", _glb_without_animation(), 422, "static.glb: has no skin"),
+        ("past.glb", _fox_with(_past_the_buffer), 422, "past.glb: animation 0 ('Survey') cannot be read"),
+        ("uri.glb", _fox_with(_buffer_uri), 422, "uri.glb: must hold one buffer, the embedded BIN chunk"),
+        ("nan.glb", _fox_with(_nan_key), 422, "nan.glb: animation 0 ('Survey')"),
         ("big.bvh", text.encode() + b"0" * ANIMATION_LIMIT, 413, "exceeds the limit of 1000000 bytes"),
     ]
 
@@ -156,12 +190,20 @@ def test_a_bad_animation_is_refused_naming_the_problem_and_the_store_is_unchange
 # -- transfer jobs -------------------------------------------------------------------------------
 
 def _transfer_locally(sk, seconds: float, fps: float):
+    """The transfer the job must have done: the clip resampled, onto the skeleton with its
+    coincident nodes merged (first occurrence kept, order kept)."""
     from skeleton.bvh import read_bvh
     from skeleton.animation import Animation
     from skeleton.transfer import transfer_animation
     anim = Animation.from_bvh(read_bvh(BVH))
     anim = anim.resample(np.arange(int(np.floor(seconds * fps + 1e-9)) + 1) / fps)
-    return transfer_animation(anim, sk.nodes, sk.edges)
+    _, first, inverse = np.unique(sk.nodes, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    relabel = np.empty_like(order)
+    relabel[order] = np.arange(len(order))
+    edges = relabel[inverse.reshape(-1)[sk.edges]]
+    edges = np.unique(np.sort(edges[edges[:, 0] != edges[:, 1]], axis=1), axis=0)
+    return transfer_animation(anim, sk.nodes[first[order]], edges), len(order)
 
 
 def _target_nodes(names: list[str], parents: np.ndarray) -> dict[int, int]:
@@ -194,9 +236,11 @@ def test_transfer_to_bvh_is_the_transfer_of_the_clip_onto_the_target(service, hu
     path = tmp_path / "out.bvh"
     path.write_bytes(c.get(art["content_url"]).content)
     motion = read_bvh(path)
-    want = _transfer_locally(humanoid["sk"], 1.0, 30.0)
+    want, n_distinct = _transfer_locally(humanoid["sk"], 1.0, 30.0)
     nodes = _target_nodes(motion.names, want.parents)
-    assert sorted(nodes) == list(range(m["target_nodes"])) and m["target_nodes"] >= len(humanoid["sk"].nodes)
+    assert m["target_input_nodes"] + m["dropped_nodes"] == n_distinct
+    assert m["merged_nodes"] == len(humanoid["sk"].nodes) - n_distinct
+    assert sorted(nodes) == list(range(m["target_nodes"])) and m["target_nodes"] >= m["target_input_nodes"]
     assert motion.n_frames == 31 and m["driven_bones"] > 0.8 * (m["target_nodes"] - 1)
     # The file is the transfer itself: its forward kinematics (y up mm -> z up) give the
     # transferred node positions of every frame.
@@ -204,10 +248,10 @@ def test_transfer_to_bvh_is_the_transfer_of_the_clip_onto_the_target(service, hu
     ids = np.array(sorted(nodes))
     err = np.abs(got[:, [nodes[v] for v in ids]] - want.positions[:, ids]).max()
     assert err < 0.01, f"BVH differs from the transfer by {err:.4f} mm"
-    # Rest pose: the input skeleton's nodes, where they were extracted.
+    # Rest pose: every node of the input skeleton (of its one piece) where it was extracted.
     rest = Animation.from_bvh(motion, scale=1.0).rest
-    n_in = len(humanoid["sk"].nodes)
-    assert np.abs(rest[[nodes[v] for v in range(n_in)]] - humanoid["sk"].nodes).max() < 0.01
+    d = np.linalg.norm(humanoid["sk"].nodes[:, None] - rest[None], axis=2).min(axis=1)
+    assert np.sort(d)[len(d) - m["dropped_nodes"] - 1] < 0.01
     # The motion moves the figure: hands travel in a walk.
     assert np.ptp(want.positions[:, ids], axis=0).max() > 20
 
@@ -274,3 +318,66 @@ def test_transfer_parameters_are_checked_at_submit(service, humanoid, bvh_id):
         assert r.status_code == 422 and message in r.json()["message"], (extra, r.text)
     r = c.post("/api/v1/jobs", json={"kind": "transfer", "animation": humanoid["cloud"], "target": humanoid["skeleton"]})
     assert r.status_code == 422 and r.json()["fields"][0]["field"] == "body.animation", r.text
+
+
+def test_the_client_uploads_an_animation_to_a_live_server(tmp_path):
+    with live_server(settings(tmp_path / "data")) as url, ScanrigClient(url) as c:
+        art = c.upload_animation(BVH)
+        assert (art["kind"], art["name"], art["meta"]["frames"]) == ("animation", "131_03.bvh", 1102)
+        assert c.download(art["id"], tmp_path / "back.bvh").read_bytes() == BVH.read_bytes()
+
+
+def test_transfer_onto_the_union_skeleton_of_a_joints_result(service, bvh_id):
+    c, _ = service
+    ids = [c.post("/api/v1/skeletons", content=json.dumps(skeleton_doc(b))).json()["id"] for b in (0.0, 40.0, 80.0)]
+    joints = _done(c, c.post("/api/v1/jobs", json={"kind": "joints", "skeletons": ids}).json()["id"])
+    assert joints["state"] == "succeeded", joints["error"]
+    union = c.get(joints["result_url"]).json()["union_skeleton"]
+    job = _run(c, animation=bvh_id, joints=joints["result"], max_seconds=0.5)
+    assert job["state"] == "succeeded", job["error"]
+    m = c.get(f"/api/v1/artefacts/{job['result']}").json()["meta"]
+    held = sum(n["xyz"] is not None for n in union["nodes"])
+    assert m["target_joints"] == joints["result"] and m["target_input_nodes"] + m["dropped_nodes"] == held
+    assert m["driven_bones"] > 0
+
+
+def test_a_cloud_without_normals_gets_estimated_outward_normals(service, humanoid, bvh_id, validator, tmp_path):  # noqa: F811
+    import open3d as o3d
+    c, _ = service
+    pcd = o3d.io.read_point_cloud(str(_stored_ply(service, humanoid["cloud"], tmp_path)))
+    path = tmp_path / "bare.ply"
+    assert o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(pcd.points))
+    bare = c.post("/api/v1/clouds", content=path.read_bytes()).json()
+    assert "nx" not in bare["meta"]["properties"]
+    job = _run(c, animation=bvh_id, target=humanoid["skeleton"], cloud=bare["id"], format="glb",
+               max_seconds=0.2, poisson_depth=7)
+    assert job["state"] == "succeeded", job["error"]
+    art = c.get(f"/api/v1/artefacts/{job['result']}").json()
+    assert art["meta"]["normals"] == "estimated"
+    out = tmp_path / "bare.glb"
+    out.write_bytes(c.get(art["content_url"]).content)
+    assert validate(validator, out)["errors"] == 0
+    # Inward normals would give an inside-out or ballooned surface: the vertices must stay on
+    # the figure (within its box grown by 8 mm).
+    g = pygltflib.GLTF2().load(str(out))
+    pos = g.accessors[g.meshes[0].primitives[0].attributes.POSITION]
+    lo, hi = humanoid["fig"].vertices.min(0), humanoid["fig"].vertices.max(0)
+    file_lo = np.array(pos.min) * 1e3
+    assert file_lo[0] > lo[0] - 8 and file_lo[1] > lo[2] - 8 and -file_lo[2] < hi[1] + 8
+
+
+def _stored_ply(service, ident: str, tmp_path: Path) -> Path:
+    c, _ = service
+    path = tmp_path / f"{ident[:8]}.ply"
+    path.write_bytes(c.get(f"/api/v1/artefacts/{ident}/content").content)
+    return path
+
+
+def test_a_cloud_the_target_was_not_extracted_from_fails_the_glb_transfer(service, humanoid, bvh_id):
+    c, _ = service
+    doc = skeleton_doc(0.0)
+    for n in doc["nodes"]:
+        n["xyz"][0] += 2000.0
+    far = c.post("/api/v1/skeletons", content=json.dumps(doc)).json()["id"]
+    job = _run(c, animation=bvh_id, target=far, cloud=humanoid["cloud"], format="glb", max_seconds=0.2)
+    assert job["state"] == "failed" and "lie outside cloud" in job["error"], job["error"]
