@@ -22,6 +22,11 @@ What can stop a session, and what it leaves (every one resumable from the first 
   (`mark_stale`). `ScanSession.recover` adopts or drops what the kill left half-written.
 - the merge or storing the cloud failing: "failed"; a resume merges again.
 
+On the simulator a session may name a procedural figure (``sim_figure``): each run of the
+session (create, every resume) puts it on the turntable first (`sim.devices.SimWorld.place`,
+the table and its printed marker field kept). A session without one scans whatever stands on
+the simulated table: the rig configuration's scene, or the figure a session placed last.
+
 The service's record of a session lives in its ``session.json`` under ``"api"``: figure name,
 simulated figure, owner, merge options, plan as given, the cloud's artefact id and the start
 and end times, so a restarted service serves every session as it was. The latest progress
@@ -340,7 +345,7 @@ class SessionManager:
         if latched is not None:
             raise Conflict("estop_latched", f"emergency stop by {latched['by']!r} is latched; "
                            "POST /api/v1/rig/reset before scanning")
-        self.rig.acquire(holder, f"scan session{' of ' + repr(figure) if figure else ''}", self.lease_ttl_s)
+        self.rig.acquire(holder, _purpose(figure), self.lease_ttl_s)
         op = self.rig.operation
         if op is not None and op.holder != holder:
             self._release(holder)
@@ -413,13 +418,14 @@ class SessionManager:
                 raise ServiceStopping("the service stopped while the session was running")
             return run.cancel.is_set()
 
+        purpose = _purpose(session.doc["api"].get("figure"))
+
         def progress(ev: ScanEvent) -> None:
             self._progress[sid] = ev.to_json()
             now = time.monotonic()
             if now - self._renewed.get(holder, 0.0) > _LEASE_RENEW_S:
                 self._renewed[holder] = now
-                self.rig.acquire(holder, self.rig.current_lease().purpose if self.rig.current_lease()
-                                 else "scan session", self.lease_ttl_s)
+                self.rig.acquire(holder, purpose, self.lease_ttl_s)
 
         session.run(rig, progress=progress, cancel=check)
 
@@ -482,6 +488,10 @@ class SessionManager:
                 "pose_sources": merge.get("pose_sources"), "timings_s": merge.get("timings_s")},
             "created": s.doc["created_utc"], "updated": s.doc["updated_utc"],
             "started": api.get("started_utc"), "finished": api.get("finished_utc")}
+
+
+def _purpose(figure: str | None) -> str:
+    return f"scan session of {figure!r}" if figure else "scan session"
 
 
 def _merge_options_of(given: dict[str, Any]):

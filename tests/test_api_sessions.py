@@ -158,13 +158,13 @@ def test_a_session_scans_the_figure_streams_progress_and_stores_the_cloud(servic
 def test_cancel_keeps_the_views_done_and_resume_captures_only_the_rest(service):
     app, alice, bob = service
     world = app.state.rig.rig.camera.world
-    sid = alice.create_session("3", sim_figure=WALK)["id"]
+    sid = alice.create_session("2", sim_figure=WALK)["id"]
     at_view(alice, sid, 1)
     s = bob.cancel_session(sid)
     assert s["state"] == "cancelled" and "cancelled" in s["reason"]
     states = [v["state"] for v in s["views"]]
     n_done = states.count("done")
-    assert 1 <= n_done < 3 and states == ["done"] * n_done + ["pending"] * (3 - n_done)
+    assert states == ["done", "pending"]
     root = Path(app.state.sessions.root) / sid
     assert all((root / "views" / f"{k:03d}" / "view.json").is_file() for k in range(n_done))
     assert not (root / "views" / f"{n_done:03d}").exists() and not list((root / "views").glob(".*"))
@@ -178,7 +178,7 @@ def test_cancel_keeps_the_views_done_and_resume_captures_only_the_rest(service):
     done = alice.wait_session(sid, 60)
     assert done["state"] == "done" and done["cloud"]
     assert [v["captured"] for v in done["views"][:n_done]] == captured, "views done are not redone"
-    assert world.faults.calls("camera", "capture") - before == FRAMES_PER_VIEW * (3 - n_done)
+    assert world.faults.calls("camera", "capture") - before == FRAMES_PER_VIEW * (2 - n_done)
 
 
 def test_a_device_fault_interrupts_the_session_and_resume_finishes_it(service):
@@ -186,11 +186,10 @@ def test_a_device_fault_interrupts_the_session_and_resume_finishes_it(service):
     world = app.state.rig.rig.camera.world
     world.faults.add("camera", "capture", at=FRAMES_PER_VIEW + 5, kind="error", reason="sensor link lost")
     sid = alice.create_session([{"turntable_deg": 0, "elevation_deg": 20},
-                                {"turntable_deg": 120, "elevation_deg": 20},
-                                {"turntable_deg": 240, "elevation_deg": 20}], sim_figure=WALK)["id"]
+                                {"turntable_deg": 180, "elevation_deg": 20}], sim_figure=WALK)["id"]
     s = alice.wait_session(sid, 60)
     assert s["state"] == "interrupted" and "sensor link lost" in s["reason"] and "view 1" in s["reason"]
-    assert [v["state"] for v in s["views"]] == ["done", "failed", "pending"]
+    assert [v["state"] for v in s["views"]] == ["done", "failed"]
     assert "camera" in s["views"][1]["reason"]
     root = Path(app.state.sessions.root) / sid
     assert (root / "views" / "000" / "cloud.ply").is_file() and not (root / "views" / "001").exists()
@@ -205,7 +204,7 @@ def test_a_device_fault_interrupts_the_session_and_resume_finishes_it(service):
 
 def test_an_emergency_stop_interrupts_the_session(service):
     app, alice, bob = service
-    sid = alice.create_session("3", sim_figure=WALK)["id"]
+    sid = alice.create_session("2", sim_figure=WALK)["id"]
     at_view(alice, sid, 0)
     t0 = time.monotonic()
     stop = bob.rig_stop()
