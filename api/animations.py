@@ -179,7 +179,7 @@ def _glb_chunks(data: bytes, name: str) -> None:
     """Check the glb framing (glTF 2.0 spec, section 4.4 'GLB File Format Specification')."""
     if len(data) < 20:
         raise _bad(f"{name}: {len(data)} bytes cannot hold a glb header and a JSON chunk")
-    magic, version, length = struct.unpack_from("<4sII", data, 0)
+    _, version, length = struct.unpack_from("<4sII", data, 0)  # the magic was sniffed
     if version != 2:
         raise _bad(f"{name}: glb version {version}; only glTF 2.0 is read")
     if length != len(data):
@@ -217,7 +217,7 @@ def check_glb(path: Path, name: str, settings: Settings) -> dict:
     _glb_chunks(data, name)
     try:
         gltf = pygltflib.GLTF2.load_from_bytes(data)
-    except (ValueError, TypeError, KeyError, UnicodeDecodeError, RecursionError, struct.error) as e:
+    except (ValueError, TypeError, KeyError, AttributeError, IndexError, RecursionError, struct.error) as e:
         raise _bad(f"{name}: the JSON chunk is not a glTF document: {type(e).__name__}: {e}") from None
     if gltf is None or getattr(gltf.asset, "version", None) != "2.0":
         raise _bad(f"{name}: asset.version is not '2.0'")
@@ -232,8 +232,9 @@ def check_glb(path: Path, name: str, settings: Settings) -> dict:
         raise _bad(f"{name}: skin has {joints} joints, over the limit of {settings.max_animation_joints}")
     for i, anim in enumerate(gltf.animations):
         for s in anim.samplers:
-            acc = gltf.accessors[s.input] if 0 <= s.input < len(gltf.accessors) else None
-            if acc is None or acc.count > settings.max_animation_frames:
+            ok = isinstance(s.input, int) and 0 <= s.input < len(gltf.accessors)
+            acc = gltf.accessors[s.input] if ok else None
+            if acc is None or not isinstance(acc.count, int) or acc.count > settings.max_animation_frames:
                 raise _bad(f"{name}: animation {i}: a sampler input is missing or has more than "
                            f"{settings.max_animation_frames} keys")
     return glb_meta(path, name, gltf, path.parent)

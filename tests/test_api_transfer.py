@@ -12,6 +12,7 @@ import numpy as np
 import pygltflib
 import pytest
 from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
 
 from api.app import create_app
 from api.queue import JobQueue
@@ -185,6 +186,31 @@ def test_a_bad_animation_is_refused_naming_the_problem_and_the_store_is_unchange
     assert message in r.json()["message"], r.json()["message"]
     assert r.json()["fields"][0]["field"] == "body"
     assert (store.file_count(), store.list()[1]) == before, "a refused upload changed the store"
+
+
+_SMALL_BVH = BVH.read_bytes()[:BVH.read_bytes().index(b"MOTION")] + b"MOTION\nFrames: 2\nFrame Time: 0.01\n" + \
+    b"\n".join(BVH.read_bytes().split(b"\n")[188:190]) + b"\n"
+
+
+@hsettings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+@given(which=st.sampled_from(["glb", "bvh"]), flips=st.lists(st.tuples(st.floats(0, 1), st.integers(0, 255)),
+                                                            min_size=1, max_size=4))
+def test_a_corrupted_animation_is_described_or_refused_never_an_unexpected_error(tmp_path_factory, which, flips):
+    from api.animations import check_animation
+    from api.errors import InvalidInput
+    data = bytearray(FOX.read_bytes() if which == "glb" else _SMALL_BVH)
+    for at, value in flips:
+        # Most of the Fox is its BIN chunk; aim half the flips at the JSON chunk.
+        span = len(data) if which == "bvh" or value % 2 else 20 + int.from_bytes(data[12:16], "little")
+        data[min(int(at * span), span - 1)] = value
+    path = tmp_path_factory.mktemp("fuzz") / "upload"
+    path.write_bytes(bytes(data))
+    try:
+        meta = check_animation(path, f"x.{which}", settings(path.parent))
+    except InvalidInput as e:
+        assert e.message.startswith(f"x.{which}") and e.status == 422
+    else:
+        assert meta["format"] == which and meta["frames"] >= 1 and np.isfinite(meta["duration_s"])
 
 
 # -- transfer jobs -------------------------------------------------------------------------------
