@@ -209,10 +209,11 @@ class TransferParams(JobParams):
 
     The target is an uploaded or extracted skeleton (`target`) or the union skeleton of a
     joints result (`joints`, in its reference pose); coincident nodes are merged, and of a
-    target in several pieces the largest (by bone length) is animated. ``format="bvh"`` gives an ``animation`` artefact (BVH, y up,
-    mm); ``format="glb"`` needs `cloud`, the cloud the target was extracted from: its Poisson
-    surface is bound to the target's bones by nearest-bone weights and the result is a
-    ``model`` artefact (skinned, animated glTF binary).
+    target in several pieces the largest (by bone length) is animated. ``format="bvh"`` gives
+    an ``animation`` artefact (BVH, y up, mm); ``format="glb"`` needs `cloud`, the cloud the
+    target was extracted from: its Poisson surface is bound to the target's bones by
+    nearest-bone weights and the result is a ``model`` artefact (skinned, animated glTF
+    binary).
     """
 
     kind: Literal["transfer"]

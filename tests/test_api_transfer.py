@@ -17,7 +17,8 @@ from hypothesis import HealthCheck, given, settings as hsettings, strategies as 
 from api.app import create_app
 from api.queue import JobQueue
 from api.client import ScanrigClient
-from api_fixtures import live_server, running_workers, settings, skeleton_doc, wait_for
+from api_fixtures import (live_server, running_workers, settings, skeleton_doc, start_worker, stop_process,
+                          wait_for)
 from test_gltf import validate, validator  # noqa: F401  (validator is a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -176,7 +177,8 @@ def _bad_uploads() -> list[tuple[str, bytes, int, str]]:
     ]
 
 
-@pytest.mark.parametrize("name,content,status,message", _bad_uploads(), ids=lambda v: v if isinstance(v, str) and v.endswith(("bvh", "glb")) else "")
+@pytest.mark.parametrize("name,content,status,message", _bad_uploads(),
+                         ids=lambda v: v if isinstance(v, str) and v.endswith(("bvh", "glb")) else "")
 def test_a_bad_animation_is_refused_naming_the_problem_and_the_store_is_unchanged(
         service, name, content, status, message):
     c, store = service
@@ -342,15 +344,34 @@ def test_transfer_parameters_are_checked_at_submit(service, humanoid, bvh_id):
         body = {"kind": "transfer", "animation": bvh_id, "target": humanoid["skeleton"], **extra}
         r = c.post("/api/v1/jobs", json={k: v for k, v in body.items() if v is not None})
         assert r.status_code == 422 and message in r.json()["message"], (extra, r.text)
-    r = c.post("/api/v1/jobs", json={"kind": "transfer", "animation": humanoid["cloud"], "target": humanoid["skeleton"]})
+    r = c.post("/api/v1/jobs", json={"kind": "transfer", "animation": humanoid["cloud"],
+                                     "target": humanoid["skeleton"]})
     assert r.status_code == 422 and r.json()["fields"][0]["field"] == "body.animation", r.text
 
 
-def test_the_client_uploads_an_animation_to_a_live_server(tmp_path):
-    with live_server(settings(tmp_path / "data")) as url, ScanrigClient(url) as c:
-        art = c.upload_animation(BVH)
-        assert (art["kind"], art["name"], art["meta"]["frames"]) == ("animation", "131_03.bvh", 1102)
-        assert c.download(art["id"], tmp_path / "back.bvh").read_bytes() == BVH.read_bytes()
+def test_the_client_uploads_and_a_worker_process_transfers(tmp_path):
+    """uvicorn serving the API without worker threads, the job run by a separate worker
+    process on the SQLite queue, everything through `ScanrigClient`."""
+    from skeleton.bvh import read_bvh
+    s = settings(tmp_path / "data", workers=0)
+    worker = start_worker(s)
+    try:
+        with live_server(s) as url, ScanrigClient(url) as c:
+            art = c.upload_animation(BVH)
+            assert (art["kind"], art["name"], art["meta"]["frames"]) == ("animation", "131_03.bvh", 1102)
+            assert c.download(art["id"], tmp_path / "back.bvh").read_bytes() == BVH.read_bytes()
+            target = c.upload("skeleton", _write(tmp_path / "t.json", json.dumps(skeleton_doc(0.0))))
+            job = c.wait(c.submit("transfer", animation=art["id"], target=target["id"], max_seconds=0.5)["id"], 60)
+            assert job["state"] == "succeeded", job["error"]
+            motion = read_bvh(c.download(job["result"], tmp_path / "out.bvh"))
+            assert motion.n_frames == int(0.5 * 120) + 1 and np.isfinite(motion.frames).all()
+    finally:
+        stop_process(worker)
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
 
 
 def test_transfer_onto_the_union_skeleton_of_a_joints_result(service, bvh_id):
@@ -367,7 +388,8 @@ def test_transfer_onto_the_union_skeleton_of_a_joints_result(service, bvh_id):
     assert m["driven_bones"] > 0
 
 
-def test_a_cloud_without_normals_gets_estimated_outward_normals(service, humanoid, bvh_id, validator, tmp_path):  # noqa: F811
+def test_a_cloud_without_normals_gets_estimated_outward_normals(
+        service, humanoid, bvh_id, validator, tmp_path):  # noqa: F811
     import open3d as o3d
     c, _ = service
     pcd = o3d.io.read_point_cloud(str(_stored_ply(service, humanoid["cloud"], tmp_path)))
