@@ -333,7 +333,8 @@ def _rigid(src: np.ndarray, dst: np.ndarray, flat: float = 0.2) -> tuple[np.ndar
 
 
 def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set[int],
-                   branch_nodes: np.ndarray, scale: float, prior: float = 0.05) -> np.ndarray:
+                   branch_nodes: np.ndarray, scale: float, prior: float = 0.05,
+                   reference_weight: float = 10.0) -> np.ndarray:
     """(P, 3) position of the joint at `node` in every pose, mm: the centre the bone leaving
     it turns about.
 
@@ -345,10 +346,12 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
     joint) is brought into the reference pose by the rigid motion of the parent bone (the
     path from the previous joint up to `scale`/2 before this one, at most 6 `scale`; for
     the first joint of a limb, the 6 `scale` of trunk before the branch node the limb
-    leaves; `branch_nodes` (N,) bool marks the union's branch nodes), and the joint is the point
-    nearest all these lines, with a weak pull (`prior`) towards the reference node's
+    leaves; `branch_nodes` (N,) bool marks the union's branch nodes), and the joint is the
+    point nearest all these lines, with a weak pull (`prior`) towards the reference node's
     projection on its own axis, which decides when the lines are parallel (a joint that
-    never moved). The result is carried back to every pose by the same parent motions."""
+    never moved). The reference pose's own line weighs `reference_weight`: on the simulated
+    humanoid it passes within a millimetre of the joint, where the others, registered by a
+    parent that bends itself (a crouching trunk), pass 5–15 mm off. The result is carried back to every pose by the same parent motions."""
     k = path.index(node)
     P = union.n_poses
     out = union.positions[:, node].copy()
@@ -393,8 +396,9 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
         c = pts.mean(axis=0)
         d = np.linalg.svd(pts - c, full_matrices=False)[2][0]
         M = np.eye(3) - np.outer(d, d)
-        A += M
-        b += M @ c
+        wgt = reference_weight if p == ref_i else 1.0
+        A += wgt * M
+        b += wgt * M @ c
         if p == ref_i:
             x0 = c + d * np.dot(ref[k] - c, d)
     n_lines = sum(m is not None for m in motions)
