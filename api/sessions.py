@@ -41,6 +41,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +51,7 @@ from api.session_schemas import RESUMABLE, SessionCreate
 from api.settings import Settings
 from api.storage import Artefact, ArtefactStore
 from reconstruction.session import (SESSION_FILE, ScanCancelled, ScanEvent, ScanPlan, ScanSession,
-                                    SessionError, Viewpoint, _utc_now)
+                                    SessionError, Viewpoint)
 
 log = logging.getLogger(__name__)
 
@@ -150,7 +151,7 @@ class SessionManager:
                     was = _API_STATE.get(s.state, s.state)
                     s.doc["state"] = "interrupted"
                     s.doc["reason"] = f"the service stopped while the session was {was}"
-                    s.doc.setdefault("api", {})["finished_utc"] = _utc_now()
+                    s.doc.setdefault("api", {})["finished_utc"] = _now()
                     s.save()
                     stale.append(d.name)
         if stale:
@@ -168,12 +169,19 @@ class SessionManager:
             if r.thread is not None:
                 r.thread.join(max(0.0, deadline - time.monotonic()))
 
-    def join(self, sid: str, timeout_s: float | None = None) -> None:
-        """Wait for the session's thread, if it runs (tests, shutdown)."""
+    def _settle(self, timeout_s: float = 10.0) -> None:
+        """Wait for the threads of sessions that have saved their end (a cancel, a fault) but
+        are still making the rig safe and giving it back, so that a client that saw the
+        session end and starts the next one is not refused by the one that ended."""
         with self._lock:
-            r = self._live.get(sid)
-        if r is not None and r.thread is not None:
-            r.thread.join(timeout_s)
+            runs = list(self._live.items())
+        for sid, run in runs:
+            try:
+                state = ScanSession.load(self.root / sid).state
+            except SessionError:
+                continue
+            if state in RESUMABLE and run.thread is not None:
+                run.thread.join(timeout_s)
 
     # -- requests ------------------------------------------------------------------------------
     def create(self, req: SessionCreate, owner: str) -> dict[str, Any]:
@@ -183,6 +191,7 @@ class SessionManager:
         sim_figure = self._check_sim_figure(req)
         sid = uuid.uuid4().hex
         holder = f"session {sid}"
+        self._settle()
         with self._lock:
             self._take_rig(holder, req.figure)
             try:
@@ -201,6 +210,7 @@ class SessionManager:
 
     def resume(self, sid: str, caller: str) -> dict[str, Any]:
         """Continue a cancelled, interrupted or failed session from its first view not done."""
+        self._settle()
         with self._lock:
             if sid in self._live:
                 raise Conflict("session_running", f"session {sid} is running already")
@@ -373,7 +383,7 @@ class SessionManager:
         session = ScanSession.load(self.root / sid)
         api = session.doc.setdefault("api", {})
         try:
-            api["started_utc"] = _utc_now()
+            api["started_utc"] = _now()
             session.save()
             if session.missing():
                 try:
@@ -397,9 +407,9 @@ class SessionManager:
                 session.doc["reason"] = f"emergency stop by {latched['by']!r}: {session.doc['reason']}"
             log.warning("session %s: %s (%s)", sid, session.state, session.doc["reason"])
         finally:
-            api["finished_utc"] = _utc_now()
-            session.save()
-            with self._lock:
+            api["finished_utc"] = _now()
+            with self._lock:  # saved and gone together: a resume never sees one without the other
+                session.save()
                 self._live.pop(sid, None)
 
     def _capture(self, session: ScanSession, rig: Any, run: _Run) -> None:
@@ -488,6 +498,11 @@ class SessionManager:
                 "pose_sources": merge.get("pose_sources"), "timings_s": merge.get("timings_s")},
             "created": s.doc["created_utc"], "updated": s.doc["updated_utc"],
             "started": api.get("started_utc"), "finished": api.get("finished_utc")}
+
+
+def _now() -> str:
+    """ISO 8601 UTC, as the session file's own times."""
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
 
 
 def _purpose(figure: str | None) -> str:

@@ -4,22 +4,21 @@ events, cancel, a device fault, an emergency stop and a restart, each resumed to
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import threading
 import time
 import zipfile
+from collections.abc import Iterator
 from datetime import datetime
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pytest
 import uvicorn
+from api_fixtures import free_port, settings, wait_for
 
 from api.app import create_app
 from api.client import ApiClientError, ScanrigClient
-from api_fixtures import free_port, settings, wait_for
 from sim.figures import make_figure
 
 FRAMES_PER_VIEW = 32            # the default PatternSet at quarter resolution, no HDR
@@ -258,7 +257,7 @@ def test_unknown_and_malformed_session_ids(idle_service, tmp_path):
         e = error(call)
         assert e.status == 404 and unknown in e.message
     for bad in ("..%2F..%2Fetc", "0123", unknown.upper()):
-        e = error(lambda: alice.session(bad))
+        e = error(lambda bad=bad: alice.session(bad))
         assert e.status in (404, 422), e
         if e.status == 422:
             assert fields(e) == ["path.session_id"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import tempfile
 import zipfile
-from typing import Iterator
+from collections.abc import Iterator
 
 from fastapi import APIRouter, Depends, Path, Query, Request
 from fastapi.responses import FileResponse, StreamingResponse
@@ -18,7 +18,13 @@ from starlette.concurrency import run_in_threadpool
 from api.auth import Caller, get_caller
 from api.events import poll_events, sse_response
 from api.schemas import ERRORS
-from api.session_schemas import TERMINAL, SessionCreate, SessionList, SessionOut, SessionState
+from api.session_schemas import (
+    TERMINAL,
+    SessionCreate,
+    SessionList,
+    SessionOut,
+    SessionState,
+)
 from api.sessions import ID_PATTERN, SessionManager
 
 router = APIRouter(prefix="/sessions", tags=["sessions"], responses=ERRORS)
