@@ -406,8 +406,9 @@ def run_transfer(ctx: JobContext, p: TransferParams) -> Artefact:
             write_glb(out, rig, verts, faces, carrier[bones[idx]], w)
             meta = {"format": "glb", "joints": len(rig.names), **meta,
                     "vertices": int(len(verts)), "triangles": int(len(faces)),
-                    "normals": "estimated" if estimated else "from the cloud",
-                    "duration_s": float(res.times[-1] - res.times[0])}
+                    "normals": "estimated" if estimated else "from the cloud"}
+            span = float(res.times[-1] - res.times[0])
+            meta.update(duration_s=span, fps=(len(res.times) - 1) / span if span > 0 else 0.0)
             kind, name = "model", f"{base}.glb"
         ctx.progress(0.95, f"storing the {p.format}")
         return ctx.store.put_bytes(out.read_bytes(), kind, name, meta)

@@ -304,7 +304,7 @@ def test_transfer_with_a_cloud_gives_a_skinned_glb_that_passes_the_khronos_valid
     prim = g.meshes[0].primitives[0]
     assert g.accessors[prim.indices].count == 3 * m["triangles"] and m["triangles"] > 5000
     assert g.accessors[g.animations[0].samplers[0].input].count == m["frames"] == 13
-    assert m["normals"] == "from the cloud" and m["driven_bones"] > 0
+    assert m["normals"] == "from the cloud" and m["driven_bones"] > 0 and m["fps"] == pytest.approx(24)
     # The surface is the figure's: its vertices lie within a few mm of the true mesh.
     lo, hi = humanoid["fig"].vertices.min(0), humanoid["fig"].vertices.max(0)
     pos = g.accessors[prim.attributes.POSITION]
