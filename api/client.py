@@ -210,8 +210,9 @@ class ScanrigClient:
         return self._call("POST", f"/sessions/{session_id}/resume")
 
     def session_events(self, session_id: str, poll_s: float = 0.2) -> Iterator[dict]:
-        """The session each time it changes (server-sent events), ending with its first
-        terminal state (done, cancelled, interrupted or failed)."""
+        """The session each time it changes (server-sent events), until it has ended (the
+        last one done, cancelled, interrupted or failed, with its finish time; an interrupted
+        session may show its end once more as it gives the rig back)."""
         with self._http.stream("GET", f"/sessions/{session_id}/events", params={"poll_s": poll_s}) as r:
             if r.status_code >= 400:
                 r.read()

@@ -250,9 +250,25 @@ class SessionManager:
             run.thread.join(self.cancel_wait_s)
         return self.get(sid)
 
-    def get(self, sid: str) -> dict[str, Any]:
-        """The session as the API shows it (`api.session_schemas.SessionOut`)."""
-        return self._out(self._load(sid), sid)
+    def get(self, sid: str, settle: bool = True) -> dict[str, Any]:
+        """The session as the API shows it (`api.session_schemas.SessionOut`).
+
+        A session saves its end (cancelled, interrupted) before its thread has made the rig
+        safe and given it back; with `settle` the answer waits for that, so whoever sees the
+        end can use the rig at once. Without (on the event loop), see `running`."""
+        s = self._load(sid)
+        if settle and s.state in RESUMABLE:
+            with self._lock:
+                run = self._live.get(sid)
+            if run is not None and run.thread is not None:
+                run.thread.join(self.cancel_wait_s)
+                s = self._load(sid)
+        return self._out(s, sid)
+
+    def running(self, sid: str) -> bool:
+        """Whether the session's thread still runs (it may have saved its end already)."""
+        with self._lock:
+            return sid in self._live
 
     def list(self, state: str | None = None, limit: int = 50, offset: int = 0
              ) -> tuple[list[dict[str, Any]], int]:
@@ -270,9 +286,6 @@ class SessionManager:
                 out.append((s.doc["created_utc"], d.name, s))
         out.sort(key=lambda t: (t[0], t[1]))
         return [self._out(s, sid) for _, sid, s in out[offset:offset + limit]], len(out)
-
-    def progress(self, sid: str) -> dict[str, Any] | None:
-        return self._progress.get(sid)
 
     # -- files ---------------------------------------------------------------------------------
     def cloud_file(self, sid: str) -> Path:

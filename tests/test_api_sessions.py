@@ -143,6 +143,8 @@ def test_a_session_scans_the_figure_streams_progress_and_stores_the_cloud(servic
     assert sum(n.endswith(".png") for n in names) == FRAMES_PER_VIEW and "stack.json" in names
     # The rig is free again.
     assert bob.rig_move(turntable_deg=10)["turntable_deg"] == pytest.approx(10)
+    job = bob.submit("skeleton", cloud=done["cloud"])
+    assert job["state"] == "queued" and job["params"]["cloud"] == done["cloud"]
     e = error(lambda: alice.resume_session(sid))
     assert e.status == 409 and e.body["error"] == "not_resumable"
     e = error(lambda: alice.cancel_session(sid))

@@ -80,10 +80,13 @@ async def events(session_id: str = _SESSION_ID, poll_s: float = Query(0.2, ge=0.
     await run_in_threadpool(sessions.get, session_id)  # 404 before the stream starts
 
     def snapshot() -> dict:
-        return SessionOut(**sessions.get(session_id)).model_dump(mode="json")
+        return SessionOut(**sessions.get(session_id, settle=False)).model_dump(mode="json")
 
-    return sse_response(poll_events(snapshot, lambda s: s["state"] in TERMINAL, "session", poll_s,
-                                    ignore=("updated",)))
+    def ended(s: dict) -> bool:
+        # Its last save (the finish time) comes as the thread ends: the stream ends with it.
+        return s["state"] in TERMINAL and not sessions.running(session_id)
+
+    return sse_response(poll_events(snapshot, ended, "session", poll_s, ignore=("updated",)))
 
 
 @router.get("/{session_id}/cloud", summary="The merged cloud (PLY, world frame, mm), once done",
