@@ -44,7 +44,6 @@ from api.settings import Settings
 
 _GLB_MAGIC = b"glTF"
 _JSON_CHUNK, _BIN_CHUNK = 0x4E4F534A, 0x004E4942
-_SUFFIX = {".bvh": "bvh", ".glb": "glb"}
 
 
 def _bad(message: str, field: str = "body") -> InvalidInput:
@@ -53,21 +52,23 @@ def _bad(message: str, field: str = "body") -> InvalidInput:
 
 def sniff_format(path: Path, name: str) -> str:
     """"bvh" or "glb" from the first bytes; `InvalidInput` if neither or if `name`'s suffix
-    names the other format."""
+    names another format."""
     with open(path, "rb") as f:
         head = f.read(64)
+    suffix = Path(name).suffix.lower()
     if head.startswith(_GLB_MAGIC):
         found = "glb"
     elif head.lstrip(b" \t\r\n").startswith(b"HIERARCHY"):
         found = "bvh"
     else:
+        hint = ("; .gltf JSON with side files is not accepted: upload the .glb"
+                if suffix == ".gltf" or head.lstrip().startswith(b"{") else "")
         raise _bad(f"{name}: neither a BVH file (starts with HIERARCHY) nor a glTF binary "
-                   f"(starts with 'glTF'); it starts with {head[:8]!r}")
-    said = _SUFFIX.get(Path(name).suffix.lower())
+                   f"(starts with 'glTF'); it starts with {head[:8]!r}{hint}")
+    said = {".bvh": "bvh", ".glb": "glb", ".gltf": "gltf"}.get(suffix)
     if said is not None and said != found:
-        raise _bad(f"{name}: named .{said} but the content is a {'glTF binary' if found == 'glb' else 'BVH file'}")
-    if Path(name).suffix.lower() == ".gltf":
-        raise _bad(f"{name}: .gltf with side files is not accepted; upload the .glb")
+        raise _bad(f"{name}: named .{said} but the content is a "
+                   f"{'glTF binary (.glb)' if found == 'glb' else 'BVH file'}")
     return found
 
 

@@ -168,6 +168,8 @@ def _bad_uploads() -> list[tuple[str, bytes, int, str]]:
         ("texture.glb", (DATA / "gltf" / "Fox" / "glTF" / "Texture.png").read_bytes(), 422,
          "texture.glb: neither a BVH file"),
         ("walk.glb", text.encode(), 422, "walk.glb: named .glb but the content is a BVH file"),
+        ("Fox.gltf", (DATA / "gltf" / "Fox" / "glTF" / "Fox.gltf").read_bytes(), 422,
+         ".gltf JSON with side files is not accepted: upload the .glb"),
         ("fox.glb", FOX.read_bytes()[:-4000], 422, "fox.glb: header declares 162852 bytes but the file has 158852"),
         ("static.glb", _glb_without_animation(), 422, "static.glb: has no skin"),
         ("past.glb", _fox_with(_past_the_buffer), 422, "past.glb: animation 0 ('Survey') cannot be read"),
