@@ -236,9 +236,13 @@ class ScanrigClient:
                 raise TimeoutError(f"session {session_id} still {s['state']} after {timeout_s} s")
             time.sleep(poll_s)
 
-    def download_session_cloud(self, session_id: str, dest: str | Path) -> Path:
-        """The merged cloud of a done session (PLY, world frame, mm) into `dest`."""
-        return self._fetch(f"/sessions/{session_id}/cloud", dest)
+    def download_session(self, session_id: str, dest: str | Path, what: str = "cloud") -> Path:
+        """A done session's merge into `dest`: ``"cloud"`` (PLY, world frame, mm; the same
+        bytes as its cloud artefact), ``"preview"`` (PNG) or ``"mesh"`` (Poisson mesh PLY, when
+        created with ``merge={"poisson_depth": ...}``)."""
+        if what not in ("cloud", "preview", "mesh"):
+            raise ValueError(f"what = {what!r}: 'cloud', 'preview' or 'mesh'")
+        return self._fetch(f"/sessions/{session_id}/{what}", dest)
 
     def download_view(self, session_id: str, index: int, dest: str | Path, what: str = "cloud") -> Path:
         """A view's cloud (``what="cloud"``, PLY, camera frame) or its captures

@@ -62,6 +62,8 @@ _CHUNK = 1 << 20
 #: States of `reconstruction.session` / `reconstruction.merge` the API shows as its own: the
 #: views captured, or merged but the cloud not stored yet, are both still "merging".
 _API_STATE = {"captured": "merging", "merged": "merging"}
+#: What a done session's merge wrote, by the name the API gives it.
+MERGED_FILES = {"cloud": "cloud.ply", "preview": "preview.png", "mesh": "mesh.ply"}
 _IN_PROGRESS = ("pending", "running", "captured", "merging", "merged")
 
 
@@ -288,11 +290,18 @@ class SessionManager:
         return [self._out(s, sid) for _, sid, s in out[offset:offset + limit]], len(out)
 
     # -- files ---------------------------------------------------------------------------------
-    def cloud_file(self, sid: str) -> Path:
+    def merged_file(self, sid: str, what: str) -> Path:
+        """A file of a done session's merge: "cloud" (``cloud.ply``), "preview"
+        (``preview.png``) or "mesh" (``mesh.ply``, when the merge options asked for one)."""
+        name = MERGED_FILES[what]
         s = self._load(sid)
-        path = s.directory / "cloud.ply"
-        if s.state != "done" or not path.is_file():
-            raise NotFound("merged cloud of session", f"{sid} (the session is {s.state})", "path.session_id")
+        path = s.directory / name
+        if s.state != "done":
+            raise NotFound(f"merged {what} of session", f"{sid} (the session is {_API_STATE.get(s.state, s.state)})",
+                           "path.session_id")
+        if not path.is_file():
+            raise NotFound(f"merged {what} of session", f"{sid} (not asked for: see the merge options)",
+                           "path.session_id")
         return path
 
     def view_dir(self, sid: str, index: int) -> Path:

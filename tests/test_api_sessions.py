@@ -97,7 +97,7 @@ def fields(e: ApiClientError) -> list[str]:
 
 def test_a_session_scans_the_figure_streams_progress_and_stores_the_cloud(service, tmp_path):
     app, alice, bob = service
-    s = alice.create_session("3", figure="walker", sim_figure=WALK)
+    s = alice.create_session("3", figure="walker", sim_figure=WALK, merge={"poisson_depth": 6})
     sid = s["id"]
     assert s["state"] == "pending" and s["owner"] == "alice" and s["figure"] == "walker"
     assert s["sim_figure"]["body"] == "humanoid" and s["sim_figure"]["pose"] == "walk"
@@ -125,9 +125,15 @@ def test_a_session_scans_the_figure_streams_progress_and_stores_the_cloud(servic
     art = alice._call("GET", f"/artefacts/{done['cloud']}")
     assert art["kind"] == "cloud" and art["meta"]["session"] == sid and art["meta"]["points"] == done["merge"]["points"]
     alice.download(done["cloud"], tmp_path / "cloud.ply")
-    alice.download_session_cloud(sid, tmp_path / "same.ply")
+    alice.download_session(sid, tmp_path / "same.ply")
     assert (tmp_path / "cloud.ply").read_bytes() == (tmp_path / "same.ply").read_bytes()
+    alice.download_session(sid, tmp_path / "preview.png", what="preview")
+    assert (tmp_path / "preview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     import open3d as o3d
+    alice.download_session(sid, tmp_path / "mesh.ply", what="mesh")
+    mesh = o3d.io.read_triangle_mesh(str(tmp_path / "mesh.ply"))
+    assert len(mesh.triangles) > 1000
+    assert np.median(surface_distance(np.asarray(mesh.vertices), make_figure("humanoid", "walk"))) < 2.0
     pts = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "cloud.ply")).points)
     assert len(pts) == art["meta"]["points"] > 5000
     d = surface_distance(pts, make_figure("humanoid", "walk"))
@@ -170,8 +176,8 @@ def test_cancel_keeps_the_views_done_and_resume_captures_only_the_rest(service):
     assert all((root / "views" / f"{k:03d}" / "view.json").is_file() for k in range(n_done))
     assert not (root / "views" / f"{n_done:03d}").exists() and not list((root / "views").glob(".*"))
     assert s["cloud"] is None
-    e = error(lambda: alice.download_session_cloud(sid, root / "x.ply"))
-    assert e.status == 404
+    e = error(lambda: alice.download_session(sid, root / "x.ply"))
+    assert e.status == 404 and "cancelled" in e.message
     captured = [v["captured"] for v in s["views"][:n_done]]
     before = world.faults.calls("camera", "capture")
 
@@ -179,6 +185,8 @@ def test_cancel_keeps_the_views_done_and_resume_captures_only_the_rest(service):
     done = alice.wait_session(sid, 60)
     assert done["state"] == "done" and done["cloud"]
     assert [v["captured"] for v in done["views"][:n_done]] == captured, "views done are not redone"
+    e = error(lambda: alice.download_session(sid, root / "mesh.ply", what="mesh"))
+    assert e.status == 404 and "merge options" in e.message
     assert world.faults.calls("camera", "capture") - before == FRAMES_PER_VIEW * (2 - n_done)
 
 
@@ -255,7 +263,7 @@ def test_unknown_and_malformed_session_ids(idle_service, tmp_path):
     unknown = "0123456789abcdef0123456789abcdef"
     for call in (lambda: alice.session(unknown), lambda: alice.resume_session(unknown),
                  lambda: alice.cancel_session(unknown), lambda: list(alice.session_events(unknown)),
-                 lambda: alice.download_session_cloud(unknown, tmp_path / "x.ply")):
+                 lambda: alice.download_session(unknown, tmp_path / "x.ply")):
         e = error(call)
         assert e.status == 404 and unknown in e.message
     for bad in ("..%2F..%2Fetc", "0123", unknown.upper()):

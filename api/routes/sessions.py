@@ -1,6 +1,6 @@
 """Scan sessions: create (one at a time on the rig), list, get with per-view state, cancel,
-resume, follow as server-sent events, and download the merged cloud, a view's cloud and a
-view's captures.
+resume, follow as server-sent events, and download the merged cloud (its preview, its mesh), a
+view's cloud and a view's captures.
 
 Only the session id (32 hex digits) and the view index (an integer checked against the plan)
 come from the request; every file path is built from them by `api.sessions.SessionManager`.
@@ -93,8 +93,24 @@ async def events(session_id: str = _SESSION_ID, poll_s: float = Query(0.2, ge=0.
             response_class=FileResponse, responses={200: {"content": {"application/octet-stream": {}}}})
 def cloud(session_id: str = _SESSION_ID, sessions: SessionManager = Depends(get_sessions),
           caller: Caller = Depends(get_caller)) -> FileResponse:
-    return FileResponse(sessions.cloud_file(session_id), media_type="application/octet-stream",
+    return FileResponse(sessions.merged_file(session_id, "cloud"), media_type="application/octet-stream",
                         filename=f"session-{session_id}.ply")
+
+
+@router.get("/{session_id}/preview", summary="A PNG rendering of the merged cloud, once done",
+            response_class=FileResponse, responses={200: {"content": {"image/png": {}}}})
+def preview(session_id: str = _SESSION_ID, sessions: SessionManager = Depends(get_sessions),
+            caller: Caller = Depends(get_caller)) -> FileResponse:
+    return FileResponse(sessions.merged_file(session_id, "preview"), media_type="image/png",
+                        filename=f"session-{session_id}.png")
+
+
+@router.get("/{session_id}/mesh", summary="The Poisson mesh of the merge (PLY, mm), if the merge options asked for one",
+            response_class=FileResponse, responses={200: {"content": {"application/octet-stream": {}}}})
+def mesh(session_id: str = _SESSION_ID, sessions: SessionManager = Depends(get_sessions),
+         caller: Caller = Depends(get_caller)) -> FileResponse:
+    return FileResponse(sessions.merged_file(session_id, "mesh"), media_type="application/octet-stream",
+                        filename=f"session-{session_id}-mesh.ply")
 
 
 @router.get("/{session_id}/views/{index}/cloud", summary="One view's cloud (PLY, camera frame, mm)",
