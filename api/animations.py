@@ -18,7 +18,9 @@ What an upload must be before it is stored (`check_animation`; every refusal is 
   (a buffer URI would make the service read a path named by the upload, so none is accepted);
   a skin (`skeleton.gltf` reads skin animations: node animations without a skin are refused)
   and at least one animation, each read completely by `skeleton.gltf.read_gltf_animation`
-  (accessors inside the buffer, finite keys); the same joint and frame limits. ``.gltf`` JSON
+  (accessors inside the buffer, finite keys); the same joint and frame limits.
+- Both: joints × keyframes at most `Settings.max_animation_joint_frames` (a transfer holds a
+  rotation per joint and frame). ``.gltf`` JSON
   with side files is not accepted: upload the ``.glb``.
 
 Metadata kept with the artefact (`bvh_meta`, `glb_meta`): ``format`` ("bvh" | "glb"),
@@ -155,6 +157,9 @@ def check_bvh(path: Path, name: str, settings: Settings) -> dict:
         raise _bad(f"{name}: 'Frames: 0': the motion has no frame")
     if motion.n_frames > settings.max_animation_frames:
         raise _bad(f"{name}: {motion.n_frames} frames exceed the limit of {settings.max_animation_frames}")
+    if len(motion.names) * motion.n_frames > settings.max_animation_joint_frames:
+        raise _bad(f"{name}: {len(motion.names)} joints (end sites included) × {motion.n_frames} frames "
+                   f"exceed the limit of {settings.max_animation_joint_frames}")
     if not np.isfinite(motion.offsets).all():
         j = int(np.flatnonzero(~np.isfinite(motion.offsets).all(axis=1))[0])
         raise _bad(f"{name}: OFFSET of joint {motion.names[j]!r} is not finite")
@@ -211,7 +216,8 @@ def glb_path(path: Path, tmp_dir: Path) -> Iterator[Path]:
 
 
 def check_glb(path: Path, name: str, settings: Settings) -> dict:
-    """Check a glTF binary completely; its metadata (`glb_meta`)."""
+    """Check a glTF binary completely; its metadata (`glb_meta`). The readers get a ``.glb``
+    link to `path` made beside it (uploads wait in the store's tmp dir)."""
     import pygltflib
 
     data = path.read_bytes()
@@ -232,12 +238,19 @@ def check_glb(path: Path, name: str, settings: Settings) -> dict:
     if joints > settings.max_animation_joints:
         raise _bad(f"{name}: skin has {joints} joints, over the limit of {settings.max_animation_joints}")
     for i, anim in enumerate(gltf.animations):
-        for s in anim.samplers:
-            ok = isinstance(s.input, int) and 0 <= s.input < len(gltf.accessors)
-            acc = gltf.accessors[s.input] if ok else None
-            if acc is None or not isinstance(acc.count, int) or acc.count > settings.max_animation_frames:
-                raise _bad(f"{name}: animation {i}: a sampler input is missing or has more than "
-                           f"{settings.max_animation_frames} keys")
+        inputs = {s.input for s in anim.samplers}
+        counts = [gltf.accessors[k].count if isinstance(k, int) and 0 <= k < len(gltf.accessors) else None
+                  for k in inputs]
+        if not all(isinstance(n, int) for n in counts):
+            raise _bad(f"{name}: animation {i}: a sampler input accessor is missing")
+        # The clip is read at the union of its key times: at most this many.
+        keys = sum(counts)
+        if max(counts, default=0) > settings.max_animation_frames:
+            raise _bad(f"{name}: animation {i}: {max(counts)} keys exceed the limit of "
+                       f"{settings.max_animation_frames} frames")
+        if keys * joints > settings.max_animation_joint_frames:
+            raise _bad(f"{name}: animation {i}: {joints} joints × up to {keys} keys exceed the limit of "
+                       f"{settings.max_animation_joint_frames}")
     return glb_meta(path, name, gltf, path.parent)
 
 

@@ -49,6 +49,8 @@ class Settings(BaseSettings):
     max_animation_bytes: int = Field(32 * 2**20, gt=0, description="largest BVH / glb upload")
     max_animation_frames: int = Field(200_000, gt=0, description="keyframes of an uploaded clip")
     max_animation_joints: int = Field(1024, gt=0, description="joints of an uploaded animation")
+    max_animation_joint_frames: int = Field(
+        2_000_000, gt=0, description="joints × keyframes of an uploaded clip (bounds a transfer's memory)")
 
     job_max_attempts: int = Field(3, ge=1, le=20, description="runs of one job before it fails")
     job_timeout_s: float = Field(6 * 3600.0, gt=0, description="a run longer than this fails")

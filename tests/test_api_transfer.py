@@ -31,7 +31,7 @@ ANIMATION_LIMIT = 1_000_000  # bytes: 131_03.bvh (794 kB) fits
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
     s = settings(tmp_path_factory.mktemp("transfer") / "data", max_animation_bytes=ANIMATION_LIMIT,
-                 max_animation_frames=5000)
+                 max_animation_frames=5000, max_animation_joint_frames=100_000)
     queue = JobQueue(s)
     app = create_app(s, queue)
     with TestClient(app) as c, running_workers(queue, 2):
@@ -155,6 +155,9 @@ def _bad_uploads() -> list[tuple[str, bytes, int, str]]:
     tiny = ["HIERARCHY", "ROOT a", "{", "OFFSET 0 0 0", "CHANNELS 3 Zrotation Yrotation Xrotation",
             "End Site", "{", "OFFSET 0 1 0", "}", "}", "MOTION", "Frames: 6000", "Frame Time: 0.01"]
     many = "\n".join(tiny + ["0 0 0"] * 6000) + "\n"
+    ends = ["HIERARCHY", "ROOT a", "{", "OFFSET 0 0 0", "CHANNELS 1 Xrotation"] + \
+        ["End Site", "{", "OFFSET 0 1 0", "}"] * 100 + ["}", "MOTION", "Frames: 1000", "Frame Time: 0.01"]
+    wide = "\n".join(ends + ["0"] * 1000) + "\n"
     return [
         ("truncated.bvh", "\n".join(lines[:motion + 50]).encode(), 422,
          f"truncated.bvh:{motion + 50}: 'Frames: 1102' but only 47 frame lines"),
@@ -165,6 +168,7 @@ def _bad_uploads() -> list[tuple[str, bytes, int, str]]:
                                       "CHANNELS 3 Zrotation Yrotation", 1).encode(), 422,
          "declared.bvh:9: bad CHANNELS line"),
         ("frames.bvh", many.encode(), 422, "frames.bvh: 6000 frames exceed the limit of 5000"),
+        ("wide.bvh", wide.encode(), 422, "wide.bvh: 101 joints (end sites included) × 1000 frames exceed"),
         ("texture.glb", (DATA / "gltf" / "Fox" / "glTF" / "Texture.png").read_bytes(), 422,
          "texture.glb: neither a BVH file"),
         ("walk.glb", text.encode(), 422, "walk.glb: named .glb but the content is a BVH file"),
@@ -431,3 +435,13 @@ def test_a_cloud_the_target_was_not_extracted_from_fails_the_glb_transfer(servic
     far = c.post("/api/v1/skeletons", content=json.dumps(doc)).json()["id"]
     job = _run(c, animation=bvh_id, target=far, cloud=humanoid["cloud"], format="glb", max_seconds=0.2)
     assert job["state"] == "failed" and "lie outside cloud" in job["error"], job["error"]
+
+
+def test_a_glb_is_bounded_by_joints_times_keys_before_its_clips_are_read(tmp_path):
+    from api.animations import check_animation
+    from api.errors import InvalidInput
+    upload = tmp_path / "upload"  # as in the store's tmp dir: the reader links it there
+    upload.write_bytes(FOX.read_bytes())
+    with pytest.raises(InvalidInput, match=r"Fox.glb: animation 0: 24 joints × up to \d+ keys exceed the limit of 1000"):
+        check_animation(upload, "Fox.glb", settings(tmp_path, max_animation_joint_frames=1000))
+    assert check_animation(upload, "Fox.glb", settings(tmp_path, max_animation_joint_frames=6000))["frames"] == 83
