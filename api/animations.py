@@ -20,11 +20,13 @@ What an upload must be before it is stored (`check_animation`; every refusal is 
   and at least one animation, each read completely by `skeleton.gltf.read_gltf_animation`
   (accessors inside the buffer, finite keys); the same joint and frame limits.
 - Both: joints × keyframes at most `Settings.max_animation_joint_frames` (a transfer holds a
-  rotation per joint and frame). ``.gltf`` JSON
-  with side files is not accepted: upload the ``.glb``.
+  rotation per joint and frame).
+
+``.gltf`` JSON with side files is not accepted: upload the ``.glb``.
 
 Metadata kept with the artefact (`bvh_meta`, `glb_meta`): ``format`` ("bvh" | "glb"),
-``joints`` (BVH: ROOT/JOINT entries, end sites not counted; glb: joints of the skin),
+``joints`` (BVH: entries with channels or children, so end sites are not counted; glb: joints
+of the skin),
 ``frames`` (keyframes of the first clip), ``duration_s`` (last key time − first),
 ``fps`` (1 / frame time for BVH; keys per second of the first clip for glb) and, for glb,
 ``clips`` (per animation: index, name, frames, duration_s).
@@ -149,10 +151,9 @@ def check_bvh(path: Path, name: str, settings: Settings) -> dict:
         motion = read_bvh(path)
     except BvhError as e:
         raise _bad(str(e).replace(str(path), name)) from None
-    joints = sum(1 for ch, nm in zip(motion.channels, motion.names)
-                 if ch or not nm.endswith("_end"))
     if len(motion.names) > settings.max_animation_joints:
-        raise _bad(f"{name}: {len(motion.names)} joints exceed the limit of {settings.max_animation_joints}")
+        raise _bad(f"{name}: {len(motion.names)} joints and end sites exceed the limit of "
+                   f"{settings.max_animation_joints}")
     if motion.n_frames == 0:
         raise _bad(f"{name}: 'Frames: 0': the motion has no frame")
     if motion.n_frames > settings.max_animation_frames:
@@ -167,13 +168,15 @@ def check_bvh(path: Path, name: str, settings: Settings) -> dict:
         raise _bad(f"{name}: Frame Time {motion.frame_time} s is not in (0, 1]")
     if not (np.linalg.norm(motion.offsets[motion.parents >= 0], axis=1) > 0).any():
         raise _bad(f"{name}: every bone has zero length; there is nothing to animate")
-    return bvh_meta(motion, joints)
+    return bvh_meta(motion)
 
 
-def bvh_meta(motion, joints: int | None = None) -> dict:
-    """Metadata of a `skeleton.bvh.BvhMotion` (module docstring)."""
-    if joints is None:
-        joints = sum(1 for ch, nm in zip(motion.channels, motion.names) if ch or not nm.endswith("_end"))
+def bvh_meta(motion) -> dict:
+    """Metadata of a `skeleton.bvh.BvhMotion` (module docstring). End sites are the entries
+    without channels or children."""
+    has_child = np.zeros(len(motion.names), bool)
+    has_child[motion.parents[motion.parents >= 0]] = True
+    joints = sum(1 for j, ch in enumerate(motion.channels) if ch or has_child[j])
     return {"format": "bvh", "joints": int(joints), "frames": int(motion.n_frames),
             "duration_s": float((motion.n_frames - 1) * motion.frame_time),
             "fps": float(1.0 / motion.frame_time)}
