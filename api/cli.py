@@ -6,6 +6,7 @@ Every stage can be run alone from here. Heavy imports happen inside each command
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -294,10 +295,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from api.demo import DemoPlan, run_demo
     plan = DemoPlan()
     if args.quick:
-        plan = DemoPlan(poses=("tpose", "walk"), turntable_deg=(0.0, 90.0, 180.0, 270.0),
-                        elevations_deg=(30.0,), resolution_scale=0.25, skeleton_points=8000)
+        plan = DemoPlan(poses=("tpose", "walk"), scan_plan="4@30", hdr=None, resolution_scale=0.25,
+                        skeleton_points=8000, seconds=1.0)
+    overrides = {k: v for k, v in {"poses": tuple(args.poses.split(",")) if args.poses else None,
+                                   "scan_plan": args.plan}.items() if v is not None}
+    if args.hdr is not None:
+        overrides["hdr"] = None if args.hdr == "off" else args.hdr
+    plan = dataclasses.replace(plan, **overrides)
     report = run_demo(args.out, plan, say=lambda msg: print(msg, flush=True))
-    print(json.dumps({"out": args.out, "joints_found": report["joints"]["true_found_within_3pct"]}))
+    print(json.dumps({"out": args.out, "seconds": report["seconds"],
+                      "joints_found": report["joints"]["true_found_within_3pct"],
+                      "false_joints": report["joints"]["false"]}))
     return 0
 
 
@@ -424,7 +432,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("demo", help="scan -> skeleton -> joints -> animation on the simulated rig")
     e.add_argument("--out", default="demo-out")
-    e.add_argument("--quick", action="store_true", help="fewer poses and views at low resolution")
+    e.add_argument("--quick", action="store_true", help="two poses, four views, quarter resolution, no HDR")
+    e.add_argument("--poses", help="comma-separated humanoid poses (default walk,wave,crouch)")
+    e.add_argument("--plan", help="viewpoint plan per pose, as `scan --plan` (default 12x2)")
+    e.add_argument("--hdr", choices=["weights", "exposures", "off"], help="HDR mode (default weights)")
     e.set_defaults(run=cmd_demo)
     return p
 
@@ -434,7 +445,8 @@ def _known_errors() -> tuple[type[BaseException], ...]:
     from reconstruction.errors import ReconstructionError
     from skeleton.errors import SkeletonError
     from api.client import ApiClientError
-    return (RigError, ReconstructionError, SkeletonError, ApiClientError, ValueError, OSError)
+    from api.demo import DemoError
+    return (RigError, ReconstructionError, SkeletonError, ApiClientError, DemoError, ValueError, OSError)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -127,6 +127,10 @@ class ScanrigClient:
         q = {"limit": limit, "offset": offset, **({"kind": kind} if kind else {})}
         return self._call("GET", "/artefacts", params=q)
 
+    def artefact(self, artefact_id: str) -> dict:
+        """An artefact's metadata: id, kind, name, size, created, meta."""
+        return self._call("GET", f"/artefacts/{artefact_id}")
+
     def download(self, artefact_id: str, dest: str | Path) -> Path:
         return self._fetch(f"/artefacts/{artefact_id}/content", dest)
 

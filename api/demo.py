@@ -1,22 +1,41 @@
-"""The end-to-end demo on the simulated rig: scan → skeleton → joints → animation.
+"""The end-to-end demo on the simulated rig, every stage through the scanrig service:
+scan → skeleton → match → union and joints → animation transfer.
 
-For each pose of a procedural humanoid, a scan session drives the simulated rig (projector,
-camera, turntable and arm over one ray-cast world, the coded marker field printed on the
-table) through a plan of viewpoints; at each one the structured-light stack is captured,
-decoded, triangulated and posed by the marker field, and the session merges the views (ICP
-and pose graph, table removed, fused). The curve skeleton of each merged cloud is extracted,
-the skeletons of all poses give the union skeleton and its joints, and a real BVH clip is
-transferred onto the first pose's skeleton and written as BVH and as a skinned glTF binary
-over a Poisson mesh of the first scan. Every figure is measured
-against the simulator's ground truth and written to ``report.md``.
+An embedded service (`api.embedded.EmbeddedService`: the REST API on a loopback port and its
+Huey workers over SQLite, as ``scanrig serve`` runs them) drives an all-simulated rig
+(projector, camera, turntable and arm over one ray-cast world, the coded marker field printed
+on the table). The demo is only a client of it (`api.client.ScanrigClient`), as a lab UI is:
+
+1. for each pose of a procedural humanoid, a scan session (``POST /sessions``) places the
+   figure on the simulated turntable, captures the plan (default 12 × 2 viewpoints, HDR by
+   projector weight maps), poses each view by the marker field and merges the views into a
+   cloud artefact; a bar follows the session's server-sent events;
+2. one skeleton job per cloud (``POST /jobs`` kind ``skeleton``), run by the workers side by
+   side, a bar per job;
+3. a match job between the first two skeletons, and a joints job over all of them (union
+   skeleton, joints);
+4. a real BVH clip from ``shared/data/bvh`` uploaded as an animation artefact and transferred
+   onto the first pose's skeleton twice: as BVH, and as a skinned glTF binary over a mesh of
+   the first pose's cloud.
+
+Every result is downloaded into the output directory, drawn as a PNG, and measured against
+the simulator's ground truth in ``report.md`` / ``report.json``::
+
+    DIR/service/            the service's data dir (artefacts, job table, sessions)
+    DIR/POSE/truth/         the figure's ground truth (mesh, skeleton, joints)
+    DIR/POSE/cloud.ply      merged scan, and cloud.png
+    DIR/POSE/skeleton.json  extracted skeleton, and skeleton.png over the cloud
+    DIR/match.json, joints.json, joints.png, animation.bvh, animated.glb
+    DIR/report.md, report.json
 """
 from __future__ import annotations
 
 import json
+import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -25,168 +44,322 @@ TRUE_JOINTS = ["neck", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_hip"
                "l_knee", "r_knee"]
 
 
+class DemoError(RuntimeError):
+    """A stage of the demo failed; the message names the stage, the job or session, and why."""
+
+
 @dataclass
 class DemoPlan:
-    """What the demo does; the defaults take a few minutes on 2 cores."""
+    """What the demo does; the defaults take a few minutes on 2 cores.
+
+    Attributes
+    ----------
+    poses : procedural humanoid poses (`sim.figures`), one scan session each.
+    scan_plan : viewpoint plan as ``scanrig scan --plan`` takes it (``"12x2"``).
+    hdr : ``"weights"`` (projector weight maps), ``"exposures"`` or None.
+    resolution_scale : camera and projector resolution, as a fraction of the full head's.
+    skeleton_points : each cloud is subsampled to this many points for its skeleton job.
+    bvh : the animation transferred onto the first pose's skeleton.
+    seconds : length of the transferred clip, s.
+    workers : job worker threads of the embedded service.
+    seed : noise of the simulated camera and the subsampling.
+    """
 
     poses: tuple[str, ...] = ("walk", "wave", "crouch")
-    turntable_deg: tuple[float, ...] = tuple(float(a) for a in range(0, 360, 45))
-    elevations_deg: tuple[float, ...] = (15.0, 45.0)
+    scan_plan: str = "12x2"
+    hdr: str | None = "weights"
     resolution_scale: float = 0.5
     skeleton_points: int = 20000
     bvh: Path = DEFAULT_BVH
+    seconds: float = 4.0
+    workers: int = 2
     seed: int = 0
+    body: str = field(default="humanoid", init=False)
 
 
-def _scan_pose(pose: str, plan: DemoPlan, out: Path, say: Callable[[str], None]):
-    """Scan one pose with a scan session on the simulated rig (marker field printed on the
-    table, so views are posed by it); returns the figure and the merged cloud."""
-    import open3d as o3d
+# -- progress -----------------------------------------------------------------------------------
 
-    from reconstruction.patterns import PatternSet
-    from reconstruction.session import ScanPlan, Viewpoint, run_scan
-    from rig.config import HeadConfig, RigDescription, SimSceneConfig
-    from sim.figures import make_figure
+def _bar(desc: str, position: int = 0):
+    from tqdm import tqdm
+    return tqdm(total=100.0, desc=desc, position=position, leave=True, file=sys.stderr,
+                bar_format="{desc:<22} {bar}| {n:3.0f}% [{elapsed}] {postfix}")
 
-    fig = make_figure("humanoid", pose)
-    out.mkdir(parents=True, exist_ok=True)
-    fig.save(out / "truth")
-    desc = RigDescription(head=HeadConfig(resolution_scale=plan.resolution_scale),
-                          sim=SimSceneConfig(mesh=str(out / "truth" / "mesh.ply"), seed=plan.seed,
-                                             print_markers=True))
-    w, h = desc.head.geometry().projector.size
-    patterns = PatternSet(width=w, height=h, period_px=max(4, int(round(16 * plan.resolution_scale / 2)) * 2))
-    views = [Viewpoint(turntable_deg=t, elevation_deg=e) for e in plan.elevations_deg for t in plan.turntable_deg]
-    last = [-1]
 
-    def progress(ev) -> None:
-        if ev.stage == "done" and ev.view != last[0]:
-            last[0] = ev.view
-            say(f"{pose}: view {ev.view + 1}/{ev.n_views} done")
+def _follow_session(client, session_id: str, label: str) -> dict:
+    """Follow a session's events with a bar until it ends; its final record."""
+    with _bar(label) as bar:
+        for snap in client.session_events(session_id):
+            p = snap.get("progress") or {}
+            if p:
+                bar.n = round(100.0 * float(p.get("fraction", 0.0)), 1)
+                bar.set_postfix_str(f"view {int(p.get('view', 0)) + 1}/{p.get('n_views', '?')} "
+                                    f"{p.get('stage', '')}", refresh=False)
+            bar.set_description_str(f"{label} {snap.get('state', '')}", refresh=False)
+            bar.refresh()
+        final = client.session(session_id)
+        if final.get("state") == "done":
+            bar.n = 100.0
+            bar.refresh()
+    return final
 
-    session = run_scan(out / "session", desc, ScanPlan(viewpoints=views, patterns=patterns), progress=progress)
-    sources = [v["pose"]["source"] for v in session.views]
-    pcd = o3d.io.read_point_cloud(str(out / "session" / "cloud.ply"))
-    return fig, pcd, sources
 
+def _follow_jobs(client, jobs: dict[str, str], timeout_s: float = 3600.0) -> dict[str, dict]:
+    """Follow several jobs at once, a bar each, until all have ended; label -> final job.
+
+    Raises `DemoError` naming every job that did not succeed, with its error."""
+    from api.jobs import TERMINAL
+
+    bars = {label: _bar(label, i) for i, label in enumerate(jobs)}
+    done: dict[str, dict] = {}
+    deadline = time.monotonic() + timeout_s
+    try:
+        while len(done) < len(jobs):
+            for label, job_id in jobs.items():
+                if label in done:
+                    continue
+                j = client.job(job_id)
+                bars[label].n = round(100.0 * j["progress"], 1)
+                bars[label].set_postfix_str(j["message"][:40] or j["state"], refresh=False)
+                bars[label].refresh()
+                if j["state"] in TERMINAL:
+                    done[label] = j
+            if time.monotonic() > deadline:
+                raise DemoError(f"jobs {sorted(set(jobs) - set(done))} did not end within {timeout_s} s")
+            time.sleep(0.25)
+    finally:
+        for b in bars.values():
+            b.close()
+    failed = {label: j for label, j in done.items() if j["state"] != "succeeded"}
+    if failed:
+        raise DemoError("; ".join(f"{label} job {j['id']} {j['state']}: {j['error']}" for label, j in failed.items()))
+    return done
+
+
+# -- ground truth ---------------------------------------------------------------------------------
 
 def _surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N,) distance of each point to the mesh, mm."""
     import open3d as o3d
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
     return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
 
 
-def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
-             say: Callable[[str], None] = print) -> dict:
-    """Run the demo into `out_dir`; returns the figures also written to ``report.json``."""
-    import open3d as o3d
+def _bone_distance(points: np.ndarray, joints: np.ndarray, bones: list[tuple[int, int]]) -> np.ndarray:
+    """(N,) distance of each point to the nearest true bone segment, mm."""
+    a, b = joints[[p for p, _ in bones]], joints[[c for _, c in bones]]
+    ab = b - a
+    t = np.clip(np.einsum("nbk,bk->nb", points[:, None] - a[None], ab) / np.maximum((ab ** 2).sum(1), 1e-12), 0, 1)
+    return np.linalg.norm(points[:, None] - (a[None] + t[..., None] * ab[None]), axis=2).min(axis=1)
+
+
+def _cloud_figures(cloud: np.ndarray, fig, rng: np.random.Generator) -> dict[str, float]:
     from scipy.spatial import cKDTree
 
-    from skeleton.extract import run_extraction
-    from skeleton.joints import detect_joints
-    from skeleton.preview import render_joints_preview, render_preview
-    from skeleton.retarget import load_animation
-    from skeleton.skinning import bone_weights
-    from skeleton.transfer import transfer_animation
-    from skeleton.gltf import write_glb
-    from skeleton.union import union_skeleton
+    dist = _surface_distance(cloud, fig.vertices, fig.faces)
+    truth = fig.vertices[rng.choice(len(fig.vertices), min(20000, len(fig.vertices)), replace=False)]
+    cover, _ = cKDTree(cloud).query(truth)
+    return {"cloud_to_surface_rms_mm": float(np.sqrt(np.mean(dist ** 2))),
+            "cloud_to_surface_p99_mm": float(np.percentile(dist, 99)),
+            "surface_within_0.5mm": float((cover < 0.5).mean()),
+            "surface_within_1mm": float((cover < 1.0).mean())}
+
+
+def _skeleton_figures(skel, fig) -> dict[str, Any]:
+    err = 100.0 * _bone_distance(skel.nodes, fig.joints, fig.bones) / fig.height_mm
+    return {"skeleton_nodes": int(len(skel.nodes)), "skeleton_ends": int(len(skel.ends())),
+            "skeleton_cycles": int(skel.cycle_count()),
+            "node_to_bone_mean_pct": round(float(err.mean()), 3),
+            "node_to_bone_p95_pct": round(float(np.percentile(err, 95)), 3)}
+
+
+def _joint_figures(doc: dict, fig) -> dict[str, Any]:
+    """Detected joints (in the union's reference pose, which is `fig`'s) against the true ones."""
+    xyz = np.array([j["xyz"] for j in doc["joints"]], np.float64).reshape(-1, 3)
+    truth = np.array([fig.joints[fig.joint_names.index(n)] for n in TRUE_JOINTS])
+    tol = 0.03 * fig.height_mm
+    d = (np.linalg.norm(truth[:, None] - xyz[None], axis=2) if len(xyz)
+         else np.full((len(truth), 1), np.inf))
+    d_any = (np.linalg.norm(fig.joints[:, None] - xyz[None], axis=2).min(axis=0) if len(xyz)
+             else np.zeros(0))
+    return {"detected": int(len(xyz)), "true_found_within_3pct": float((d.min(axis=1) < tol).mean()),
+            "false": int((d.min(axis=0) >= tol).sum()) if len(xyz) else 0,
+            "away_from_any_figure_joint": int((d_any >= tol).sum()),
+            "distance_pct_of_height": {n: round(100 * float(x) / fig.height_mm, 1)
+                                       for n, x in zip(TRUE_JOINTS, d.min(axis=1))}}
+
+
+# -- previews ---------------------------------------------------------------------------------------
+
+def _joints_preview(doc: dict, path: Path) -> None:
+    """The union skeleton's shared nodes with the joints as red discs."""
+    from skeleton.model import Skeleton
+    from skeleton.preview import render_preview
+
+    union = doc["union_skeleton"]
+    keep = np.array([n["shared"] for n in union["nodes"]])
+    index = np.cumsum(keep) - 1
+    nodes = np.array([n["xyz"] for n, k in zip(union["nodes"], keep) if k], np.float64)
+    edges = np.array([(index[a], index[b]) for a, b in union["edges"] if keep[a] and keep[b]], np.int64)
+    skel = Skeleton(nodes=nodes, edges=edges.reshape(-1, 2), root=int(index[union["root"]]) if keep[union["root"]] else 0)
+    render_preview(nodes, skel, path, highlight=np.array([j["xyz"] for j in doc["joints"]]).reshape(-1, 3))
+
+
+# -- the demo ---------------------------------------------------------------------------------------
+
+def _rig_description(plan: DemoPlan):
+    from rig.config import HeadConfig, RigDescription, SimSceneConfig
+    return RigDescription(head=HeadConfig(resolution_scale=plan.resolution_scale),
+                          sim=SimSceneConfig(seed=plan.seed, print_markers=True))
+
+
+def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
+             say: Callable[[str], None] = print) -> dict:
+    """Run the demo into `out_dir` through an embedded service; returns the figures also
+    written to ``report.json``.
+
+    Raises
+    ------
+    DemoError
+        A session or job did not succeed (the message says which and why); what was done
+        so far stays in `out_dir`.
+    """
+    import open3d as o3d
+
+    from api.client import ScanrigClient
+    from api.embedded import EmbeddedService
+    from api.rig_control import RigControl
+    from api.settings import Settings
+    from reconstruction.cloud_preview import save_preview
+    from rig.rig import Rig
+    from sim.figures import make_figure
+    from skeleton.model import Skeleton
+    from skeleton.preview import render_preview
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(plan.seed)
-    report: dict = {"plan": {"poses": list(plan.poses), "views_per_pose": len(plan.turntable_deg) * len(plan.elevations_deg),
-                             "resolution_scale": plan.resolution_scale}, "poses": {}}
-    skeletons, figures = [], []
-    for pose in plan.poses:
-        t0 = time.perf_counter()
-        fig, pcd, sources = _scan_pose(pose, plan, out / pose, say)
-        t_scan = time.perf_counter() - t0
-        cloud = np.asarray(pcd.points)
-        dist = _surface_distance(cloud, fig.vertices, fig.faces)
-        truth_samples = fig.vertices[rng.choice(len(fig.vertices), min(20000, len(fig.vertices)), replace=False)]
-        cover, _ = cKDTree(cloud).query(truth_samples)
-        t0 = time.perf_counter()
-        sub = cloud[rng.choice(len(cloud), min(plan.skeleton_points, len(cloud)), replace=False)]
-        result = run_extraction(sub)
-        t_skel = time.perf_counter() - t0
-        skel = result.skeleton
-        skel.save(out / pose / "skeleton.json")
-        render_preview(sub, skel, out / pose / "skeleton.png")
-        skeletons.append(skel)
-        figures.append(fig)
-        report["poses"][pose] = {
-            "scan_seconds": round(t_scan, 1), "points": int(len(cloud)),
-            "views_posed_by_markers": int(sum(src == "markers" for src in sources)), "views": len(sources),
-            "cloud_to_surface_rms_mm": float(np.sqrt(np.mean(dist ** 2))),
-            "cloud_to_surface_p99_mm": float(np.percentile(dist, 99)),
-            "surface_within_0.5mm": float((cover < 0.5).mean()),
-            "surface_within_1mm": float((cover < 1.0).mean()),
-            "skeleton_seconds": round(t_skel, 1), "skeleton_nodes": int(len(skel.nodes)),
-            "skeleton_ends": int(len(skel.ends())), "skeleton_cycles": int(skel.cycle_count()),
-        }
-        say(f"{pose}: {len(cloud)} points, skeleton with {len(skel.ends())} ends")
+    t_start = time.perf_counter()
+    report: dict[str, Any] = {"plan": {"poses": list(plan.poses), "scan_plan": plan.scan_plan, "hdr": plan.hdr,
+                                       "resolution_scale": plan.resolution_scale,
+                                       "skeleton_points": plan.skeleton_points}, "poses": {}}
+    settings = Settings(data_dir=out / "service", workers=plan.workers)
+    rig = RigControl(Rig.from_description(_rig_description(plan)), settings.rig_stop_timeout_s)
+    figures = {pose: make_figure(plan.body, pose) for pose in plan.poses}
+    with EmbeddedService(settings, rig) as url, ScanrigClient(url, client_name="demo", timeout_s=120) as c:
+        say(f"scanrig service at {url} (data in {settings.data_dir})")
 
-    union = union_skeleton([(s.nodes, s.edges) for s in skeletons])
-    joints = detect_joints(union)
-    joints.save(out / "joints.json")
-    render_joints_preview(joints, out / "joints.png")
-    ref = figures[union.reference]
-    truth = np.array([ref.joints[ref.joint_names.index(n)] for n in TRUE_JOINTS])
-    d = np.linalg.norm(truth[:, None] - joints.xyz()[None], axis=2) if len(joints.nodes) else np.full((len(truth), 1), np.inf)
-    tol = 0.03 * ref.height_mm
-    report["joints"] = {"detected": int(len(joints.nodes)),
-                        "true_found_within_3pct": float((d.min(axis=1) < tol).mean()),
-                        "false": int((d.min(axis=0) >= tol).sum()),
-                        "distance_pct_of_height": {n: round(100 * float(x) / ref.height_mm, 1)
-                                                   for n, x in zip(TRUE_JOINTS, d.min(axis=1))}}
-    say(f"joints: {len(joints.nodes)} detected, {report['joints']['true_found_within_3pct']:.0%} of the true ones found")
+        # 1. One scan session per pose; the rig serves one session at a time.
+        clouds: dict[str, str] = {}
+        # The phase period scales with the projector (16 px at full resolution), even, >= 4.
+        period_px = max(4, int(round(8 * plan.resolution_scale)) * 2)
+        for pose in plan.poses:
+            figures[pose].save(out / pose / "truth")
+            t0 = time.perf_counter()
+            s = c.create_session(plan=plan.scan_plan, hdr=plan.hdr, figure=f"{plan.body}:{pose}",
+                                 sim_figure={"body": plan.body, "pose": pose, "seed": plan.seed},
+                                 patterns={"period_px": period_px})
+            final = _follow_session(c, s["id"], f"scan {pose}")
+            if final["state"] != "done" or not final.get("cloud"):
+                raise DemoError(f"scan session {s['id']} ({pose}) ended {final['state']}: {final.get('reason')}")
+            clouds[pose] = final["cloud"]
+            c.download(final["cloud"], out / pose / "cloud.ply")
+            pcd = o3d.io.read_point_cloud(str(out / pose / "cloud.ply"))
+            cloud = np.asarray(pcd.points)
+            save_preview(out / pose / "cloud.png", cloud, np.asarray(pcd.normals))
+            sources = [v.get("pose_source") for v in final["views"]]
+            report["poses"][pose] = {"session": s["id"], "scan_seconds": round(time.perf_counter() - t0, 1),
+                                     "points": int(len(cloud)), "views": len(sources),
+                                     "views_posed_by_markers": int(sum(src == "markers" for src in sources)),
+                                     **_cloud_figures(cloud, figures[pose], rng)}
 
-    # Animation: a real BVH onto the first pose's skeleton, skinned over a Poisson mesh.
-    t0 = time.perf_counter()
-    anim = load_animation(plan.bvh)
-    anim = anim.resample(np.arange(anim.times[0], min(anim.times[-1], 4.0), 1 / 30))
-    first = skeletons[0]
-    res = transfer_animation(anim, first.nodes, first.edges)
-    res.save_bvh(out / "animation.bvh")
-    pcd = o3d.io.read_point_cloud(str(out / plan.poses[0] / "session" / "cloud.ply"))
-    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=8)
-    dens = np.asarray(dens)
-    mesh.remove_vertices_by_mask(dens < np.quantile(dens, 0.02))
-    v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
-    bones = np.flatnonzero(res.parents >= 0)
-    idx, w = bone_weights(v, res.rest[res.parents[bones]], res.rest[bones])
-    rig_joints, carrier = res.joint_rig()
-    write_glb(out / "animated.glb", rig_joints, v, f, carrier[bones[idx]], w)
-    report["transfer"] = {"bvh": plan.bvh.name, "frames": int(len(res.times)),
-                          "driven_bones": int((res.source_joint >= 0).sum()),
-                          "target_nodes": int(len(res.rest)), "mesh_triangles": int(len(f)),
-                          "seconds": round(time.perf_counter() - t0, 1)}
+        # 2. Skeleton jobs, side by side on the workers.
+        t0 = time.perf_counter()
+        jobs = {f"skeleton {pose}": c.submit("skeleton", cloud=clouds[pose], max_points=plan.skeleton_points,
+                                             seed=plan.seed)["id"] for pose in plan.poses}
+        done = _follow_jobs(c, jobs)
+        skeleton_ids = {pose: done[f"skeleton {pose}"]["result"] for pose in plan.poses}
+        for pose in plan.poses:
+            path = c.download(skeleton_ids[pose], out / pose / "skeleton.json")
+            skel = Skeleton.from_json(json.loads(path.read_text()), source=str(path))
+            cloud = np.asarray(o3d.io.read_point_cloud(str(out / pose / "cloud.ply")).points)
+            render_preview(cloud, skel, out / pose / "skeleton.png")
+            report["poses"][pose].update(_skeleton_figures(skel, figures[pose]))
+        report["skeleton_jobs_seconds"] = round(time.perf_counter() - t0, 1)
+
+        # 3. Match (first two poses) and joints (all poses).
+        t0 = time.perf_counter()
+        ids = [skeleton_ids[p] for p in plan.poses]
+        jobs = {"match": c.submit("match", skeleton_a=ids[0], skeleton_b=ids[1])["id"],
+                "joints": c.submit("joints", skeletons=ids)["id"]}
+        done = _follow_jobs(c, jobs)
+        match = json.loads(c.download(done["match"]["result"], out / "match.json").read_text())
+        joints = json.loads(c.download(done["joints"]["result"], out / "joints.json").read_text())
+        _joints_preview(joints, out / "joints.png")
+        # The union is embedded in its reference pose (the skeleton with the fewest nodes).
+        ref_id = c.artefact(done["joints"]["result"])["meta"]["reference_skeleton"]
+        reference = next(p for p in plan.poses if skeleton_ids[p] == ref_id)
+        report["match"] = {"poses": list(plan.poses[:2]), "error": round(match["error"], 2),
+                           "geometry_mm": round(match["geometry_mm"], 1), "node_pairs": len(match["node_pairs"]),
+                           "branch_pairs": len(match["branch_pairs"]), "unmatched": len(match["unmatched_a"])}
+        report["joints"] = {"reference_pose": reference, **_joint_figures(joints, figures[reference])}
+        report["match_joints_seconds"] = round(time.perf_counter() - t0, 1)
+
+        # 4. A real BVH onto the first pose's skeleton: as BVH, and skinned over its scan as .glb.
+        t0 = time.perf_counter()
+        anim = c.upload_animation(plan.bvh)
+        target = dict(animation=anim["id"], target=skeleton_ids[plan.poses[0]], max_seconds=plan.seconds,
+                      fps=30.0)
+        jobs = {"transfer bvh": c.submit("transfer", format="bvh", **target)["id"],
+                "transfer glb": c.submit("transfer", format="glb", cloud=clouds[plan.poses[0]], **target)["id"]}
+        done = _follow_jobs(c, jobs)
+        c.download(done["transfer bvh"]["result"], out / "animation.bvh")
+        c.download(done["transfer glb"]["result"], out / "animated.glb")
+        meta = c.artefact(done["transfer glb"]["result"])["meta"]
+        report["transfer"] = {"bvh": plan.bvh.name, "seconds": round(time.perf_counter() - t0, 1),
+                              **{k: meta[k] for k in ("frames", "fps", "driven_bones", "target_nodes",
+                                                      "vertices", "triangles")}}
+    report["seconds"] = round(time.perf_counter() - t_start, 1)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     (out / "report.md").write_text(_markdown(report))
-    say(f"done: {out / 'report.md'}")
+    say(f"done in {report['seconds']} s: {out / 'report.md'}")
     return report
 
 
 def _markdown(r: dict) -> str:
+    p = r["plan"]
     lines = ["# scanrig demo report", "",
-             f"Simulated rig, {r['plan']['views_per_pose']} views per pose, camera and projector at "
-             f"{r['plan']['resolution_scale']}× their full resolution. Views posed by the marker field "
-             "(encoders where it is not seen), merged by ICP and a pose graph. All figures against the "
-             "simulator's ground truth.",
-             "", "| pose | points | views posed by markers | cloud→surface RMS (mm) | p99 (mm) | surface within 0.5 / 1 mm of a point | skeleton ends | cycles | scan (s) | skeleton (s) |",
+             f"Simulated rig driven through the embedded scanrig service: plan {p['scan_plan']} per pose, "
+             f"HDR {p['hdr'] or 'off'}, camera and projector at {p['resolution_scale']}× their full resolution. "
+             "Views posed by the marker field (encoders where it is not seen), merged by ICP and a pose graph; "
+             f"skeletons from {p['skeleton_points']} points of each cloud. All figures against the simulator's "
+             f"ground truth. Whole run {r['seconds']} s.",
+             "", "## Scans and skeletons", "",
+             "| pose | points | views posed by markers | cloud→surface RMS (mm) | p99 (mm) | surface within 0.5 / 1 mm "
+             "| skeleton ends | cycles | node→bone mean / p95 (% height) | scan (s) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    for pose, p in r["poses"].items():
-        lines.append(f"| {pose} | {p['points']} | {p['views_posed_by_markers']}/{p['views']} | {p['cloud_to_surface_rms_mm']:.3f} | {p['cloud_to_surface_p99_mm']:.3f} | "
-                     f"{p['surface_within_0.5mm']:.1%} / {p['surface_within_1mm']:.1%} | {p['skeleton_ends']} | {p['skeleton_cycles']} | "
-                     f"{p['scan_seconds']} | {p['skeleton_seconds']} |")
-    j = r["joints"]
-    lines += ["", "## Joints", "",
-              f"{j['detected']} detected; {j['true_found_within_3pct']:.0%} of the 9 true joints within 3 % of the height; "
-              f"{j['false']} false.", "", "| joint | distance to nearest detection (% of height) |", "|---|---|"]
+    for pose, q in r["poses"].items():
+        lines.append(f"| {pose} | {q['points']} | {q['views_posed_by_markers']}/{q['views']} | "
+                     f"{q['cloud_to_surface_rms_mm']:.3f} | {q['cloud_to_surface_p99_mm']:.3f} | "
+                     f"{q['surface_within_0.5mm']:.1%} / {q['surface_within_1mm']:.1%} | {q['skeleton_ends']} | "
+                     f"{q['skeleton_cycles']} | {q['node_to_bone_mean_pct']} / {q['node_to_bone_p95_pct']} | "
+                     f"{q['scan_seconds']} |")
+    lines += ["", f"Skeleton jobs: {r['skeleton_jobs_seconds']} s for all poses.", ""]
+    m, j = r["match"], r["joints"]
+    lines += ["## Matching and joints", "",
+              f"Match {m['poses'][0]} → {m['poses'][1]} (Algorithm 1): {m['node_pairs']} key nodes (branch nodes and ends) and "
+              f"{m['branch_pairs']} topological branches paired, {m['unmatched']} left unmatched; error "
+              f"{m['error']} % (Algorithm 4), matched key nodes {m['geometry_mm']} mm apart on average after centring.", "",
+              f"{j['detected']} joints detected on the union skeleton (reference pose {j['reference_pose']}); "
+              f"{j['true_found_within_3pct']:.0%} of the 9 true joints within 3 % of the height; {j['false']} "
+              f"detections away from those 9, {j['away_from_any_figure_joint']} away from any joint of the figure "
+              f"({r['match_joints_seconds']} s).", "",
+              "| joint | distance to nearest detection (% of height) |", "|---|---|"]
     lines += [f"| {n} | {v} |" for n, v in j["distance_pct_of_height"].items()]
     t = r["transfer"]
     lines += ["", "## Animation", "",
-              f"{t['bvh']}: {t['frames']} frames onto a {t['target_nodes']}-node skeleton ({t['driven_bones']} bones driven), "
-              f"skinned over a Poisson mesh of {t['mesh_triangles']} triangles: `animation.bvh`, `animated.glb` ({t['seconds']} s).", ""]
+              f"{t['bvh']} ({t['frames']} frames at {t['fps']:.0f} fps) onto the {r['plan']['poses'][0]} skeleton "
+              f"({t['target_nodes']} nodes, {t['driven_bones']} bones driven), skinned over a Poisson mesh of its "
+              f"scan ({t['vertices']} vertices, {t['triangles']} triangles): `animation.bvh`, `animated.glb` "
+              f"({t['seconds']} s).", ""]
     return "\n".join(lines)

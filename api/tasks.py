@@ -114,6 +114,9 @@ class SkeletonParams(JobParams):
     cloud: ArtefactRef
     k: int | None = Field(None, ge=4, le=64, description="kNN size; default 0.02 n clamped to [8, 12]")
     components: Literal["largest", "all", "error"] = "largest"
+    max_points: int | None = Field(None, ge=100, description="extract from at most this many points, "
+                                   "drawn at random (a merged scan often has 10x what a skeleton needs)")
+    seed: int = Field(0, ge=0, description="of the random subsample")
 
 
 @job_kind(SkeletonParams, inputs={"cloud": "cloud"})
@@ -126,11 +129,17 @@ def run_skeleton(ctx: JobContext, p: SkeletonParams) -> Artefact:
     from skeleton.errors import SkeletonError
 
     points = read_ply_points(ctx.store.path(p.cloud), ctx.max_cloud_points)
+    chosen = None
+    if p.max_points is not None and len(points) > p.max_points:
+        chosen = np.sort(np.random.default_rng(p.seed).choice(len(points), p.max_points, replace=False))
+        points = points[chosen]
     ctx.progress(0.1, f"extracting the skeleton of {len(points)} points")
     try:
         sk = extract_skeleton(points, p.k, components=p.components)
     except SkeletonError as e:
         raise JobFailed(str(e)) from None
+    if chosen is not None:  # node point ids refer to the stored cloud, not to the subsample
+        sk.points = [chosen[ids] for ids in sk.points]
     ctx.progress(0.95, "storing the skeleton")
     return ctx.store.put_json(sk.to_json(), "skeleton", f"skeleton-{p.cloud[:12]}.json",
                               {"nodes": len(sk.nodes), "edges": len(sk.edges), "source": p.cloud})
@@ -195,7 +204,8 @@ def run_joints(ctx: JobContext, p: JointsParams) -> Artefact:
     ctx.progress(0.95, "storing the joints")
     doc = joints.to_json()
     return ctx.store.put_json(doc, "joints", f"joints-{len(poses)}-poses.json",
-                              {"skeletons": p.skeletons, "joints": len(doc["joints"])})
+                              {"skeletons": p.skeletons, "joints": len(doc["joints"]),
+                               "reference_skeleton": p.skeletons[union.reference]})
 
 
 # -- transfer: animation + target skeleton -> animated BVH or skinned .glb (section 6.2) -------
