@@ -39,10 +39,10 @@ from skeleton.contraction import ContractionParams, ContractionResult, contract
 from skeleton.errors import ComponentsError, InputError
 from skeleton.model import Skeleton
 from skeleton.neighbourhood import default_k, local_delaunay_one_rings
-from skeleton.simplification import (SimplificationParams, break_spurious_cycles, cluster_contracted, collapse_to_skeleton,
-                                     merge_close_branch_nodes, node_means, point_to_skeleton_distances,
-                                     prune_short_branches, refine_embedding, refine_ends,
-                                     refine_junctions)
+from skeleton.simplification import (SimplificationParams, break_spurious_cycles, centre_junctions, cluster_contracted,
+                                     collapse_to_skeleton, merge_close_branch_nodes, node_means,
+                                     point_to_skeleton_distances, prune_short_branches, refine_embedding,
+                                     refine_ends, refine_junctions)
 
 #: Smallest cloud (or component) that is skeletonised.
 MIN_POINTS = 50
@@ -290,6 +290,7 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     nodes = refine_embedding(P, normals, labels, node_means(C, labels, count), sparams.anchor_weight)
     radii = _radii(P, labels, nodes, kedges, count)
     nodes = refine_junctions(nodes, kedges, radii)
+    nodes = centre_junctions(P, nodes, kedges, radii, sparams.junction_reach, sparams.junction_tolerance)
     nodes = refine_ends(P, labels, nodes, kedges, radii)
     radii = _radii(P, labels, nodes, kedges, count)
     timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t

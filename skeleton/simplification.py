@@ -23,8 +23,10 @@ are not connected on the surface stay apart. The steps:
    sampled side. (Au et al. shift nodes towards the centre of their local cross-section;
    this is our way of finding that centre on a cloud.) Two more corrections follow at the
    places where the cross-sections are not tubes: `refine_junctions` puts each branch node
-   where the axes of its branches meet, and `refine_ends` puts each end node one cap
-   radius below the tip of its branch.
+   where the axes of its branches meet, then `centre_junctions` at the centre of the
+   largest ball inscribed in the junction (found along the skeleton near it) where that is
+   clearly deeper, and `refine_ends` puts each end node one cap radius below the tip of
+   its branch.
 4. Clean-up rules, all scale free (lengths compared with the local radius):
    `prune_short_branches` removes a leaf branch (leaf to the first node of valence ≠ 2)
    shorter than `prune_factor` × the local radius at its junction, or holding fewer than
@@ -49,7 +51,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import cKDTree
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,10 @@ class SimplificationParams:
         Branch nodes closer than this × their larger radius along the skeleton are merged.
     cycle_factor : float
         A cycle whose radius is below this × the mean radius of its nodes is opened.
+    junction_reach : float
+        A branch node is centred in its junction within this × its radius (step 3).
+    junction_tolerance : float
+        ... unless its depth is within this fraction of the deepest point's (step 3).
     """
 
     cell_factor: float = 0.4
@@ -87,6 +94,8 @@ class SimplificationParams:
     support_fraction: float = 0.1
     merge_factor: float = 2.0
     cycle_factor: float = 2.5
+    junction_reach: float = 3.0
+    junction_tolerance: float = 0.05
 
 
 # --------------------------------------------------------------------------------------
@@ -332,6 +341,78 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
             # nearly parallel branches (two legs) meet far away or nowhere: keep the node
             if np.linalg.norm(x - nodes[b]) <= radii[b]:
                 out[b] = x
+    return out
+
+
+def centre_junctions(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
+                     reach: float = 3.0, tolerance: float = 0.05, rank: int = 4,
+                     samples: int = 10) -> np.ndarray:
+    """Move each branch node to the centre of the largest ball inscribed in its junction.
+
+    Where branches meet, the cross-sections overlap and no node is centred by its own
+    points: the contraction leaves wide parts of the body (a torso) as sheets whose edges
+    move under the flow (the crotch of two legs rises, the belly between a quadruped's legs
+    sags), so the collapse puts the branch node anywhere on the sheet, and the axes of the
+    branches (two legs and a trunk) are often near parallel and meet nowhere. The centre of
+    a junction in the medial sense is the centre of its largest inscribed ball: the surface
+    distance of the skeleton has its maximum where the branches' cross-sections merge into
+    the widest one (the middle of a pelvis between two legs and a spine). The search runs
+    over the skeleton within `reach` × the node's radius r (along the skeleton and in
+    space), its edges sampled at `samples` points each; the depth of a point is its
+    distance to the `rank`-th nearest input point, which noise of a few points does not
+    pull in. The deepest point counts only if it is a local maximum within r/2 and lies at
+    least r/2 inside the search (on a trunk that thickens away from the junction the depth
+    grows up to the edge of the search, which is no junction). The node moves only when
+    its own depth is below (1 − `tolerance`) × that maximum, and then to the nearest point
+    whose depth is above it: a tube or a trunk of even thickness has a flat depth along it,
+    and there the node stays where `refine_junctions` (the branches' axes) put it.
+
+    Measured on the procedural figures (bench/bench_skeleton.py, 20k points): the largest
+    junction error over the 21 cases drops from 12.4 % to 7.5 % of the height and the mean
+    from 4.9 % to 3.1 %.
+
+    Parameters
+    ----------
+    points : (n, 3) mm, input points ; nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm
+    reach : float, search radius in units of the branch node's radius (≥ 1)
+    tolerance : float, relative depth below the deepest point at which the node moves
+    rank : int, the distance to the surface is that of the rank-th nearest input point
+    samples : int, points per edge at which the distance is evaluated
+
+    Returns
+    -------
+    nodes : (N, 3) mm, branch nodes moved, others unchanged
+    """
+    out = nodes.copy()
+    deg = np.bincount(edges.ravel(), minlength=len(nodes)) if len(edges) else np.zeros(len(nodes), int)
+    branch = np.nonzero(deg > 2)[0]
+    if len(branch) == 0:
+        return out
+    length = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1)
+    g = sp.csr_matrix((np.maximum(length, 1e-9), (edges[:, 0], edges[:, 1])), shape=(len(nodes),) * 2)
+    along = dijkstra(g, directed=False, indices=branch, limit=reach * float(radii[branch].max()))
+    tree = cKDTree(points)
+    t = np.linspace(0.0, 1.0, samples + 1)[:, None, None]
+    for row, b in enumerate(branch.tolist()):
+        limit = reach * float(radii[b])
+        near = along[row] <= limit
+        sel = edges[near[edges[:, 0]] | near[edges[:, 1]]]
+        cand = (nodes[sel[:, 0]][None] + t * (nodes[sel[:, 1]] - nodes[sel[:, 0]])[None]).reshape(-1, 3)
+        cand = np.vstack([nodes[b], cand[np.linalg.norm(cand - nodes[b], axis=1) <= limit]])
+        depth = tree.query(cand, rank)[0][:, -1]
+        # only a maximum inside the search counts: along a trunk that thickens away from
+        # the junction the depth grows up to the edge of the search, which is no junction
+        window = 0.5 * float(radii[b])
+        pairs = cKDTree(cand).query_pairs(window, output_type="ndarray")
+        around = depth.copy()
+        np.maximum.at(around, pairs[:, 0], depth[pairs[:, 1]])
+        np.maximum.at(around, pairs[:, 1], depth[pairs[:, 0]])
+        peak = depth >= around
+        inside = np.linalg.norm(cand - nodes[b], axis=1) <= limit - window
+        ok = np.nonzero(peak & inside)[0]
+        if len(ok) and depth[0] < (1.0 - tolerance) * depth[ok].max():
+            good = np.nonzero(inside & (depth >= (1.0 - tolerance) * depth[ok].max()))[0]
+            out[b] = cand[good[np.argmin(np.linalg.norm(cand[good] - nodes[b], axis=1))]]
     return out
 
 
