@@ -33,9 +33,9 @@ The default pose set is nod, walk, wave, crouch: every listed joint turns by mor
 20 degree threshold in at least one pose but the left elbow (14 degrees in walk, so it can
 only be placed by symmetry); nod is the only pose that turns the neck.
 
-Skeletons are cached in bench/out/joints-skeletons/ keyed by pose, points, seed and noise
-(delete the files after changing extraction).
-Run: .venv/bin/python bench/bench_joints.py [--points 20000] [--seeds 0,1] [--explain]
+Skeletons are cached in bench/out/joints-skeletons/ (or --cache DIR) keyed by pose, points,
+seed and noise (delete the files, or name a new directory, after changing extraction).
+Run: .venv/bin/python bench/bench_joints.py [--points 20000] [--seeds 0,1] [--explain] [--cache DIR]
      [--poses nod,walk,wave,crouch[;rest,tpose,walk,wave...]]
 """
 from __future__ import annotations
@@ -61,15 +61,16 @@ POSE_SETS = "nod,walk,wave,crouch"
 CACHE = ROOT / "bench" / "out" / "joints-skeletons"
 
 
-def skeleton_of(pose: str, points: int, seed: int, noise_mm: float) -> tuple[np.ndarray, np.ndarray]:
+def skeleton_of(pose: str, points: int, seed: int, noise_mm: float,
+                cache: Path = CACHE) -> tuple[np.ndarray, np.ndarray]:
     """Extracted skeleton (nodes, edges) of the humanoid in `pose`, cached on disk."""
-    path = CACHE / f"{pose}-{points}-{seed}-{noise_mm}.npz"
+    path = cache / f"{pose}-{points}-{seed}-{noise_mm}.npz"
     if not path.exists():
         from sim.figures import make_figure, sample_cloud
         from skeleton.extract import extract_skeleton
         pts, _ = sample_cloud(make_figure("humanoid", pose), points, noise_mm=noise_mm, seed=seed)
         s = extract_skeleton(pts)
-        CACHE.mkdir(parents=True, exist_ok=True)
+        cache.mkdir(parents=True, exist_ok=True)
         np.savez(path, nodes=s.nodes, edges=s.edges)
     with np.load(path) as z:
         return z["nodes"], z["edges"]
@@ -158,6 +159,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--poses", default=POSE_SETS, help="pose sets: comma-separated poses, sets separated by ';'")
     ap.add_argument("--explain", action="store_true", help="one line per detection and per missed joint")
+    ap.add_argument("--cache", type=Path, default=CACHE, help="directory of the cached skeletons")
     args = ap.parse_args()
     from sim.figures import make_figure
     from skeleton import joints as our_joints
@@ -170,7 +172,7 @@ def main() -> None:
     for poses in pose_sets:
         ours_all, peer_all = [], []
         for seed in seeds:
-            skels = [skeleton_of(p, args.points, seed, args.noise_mm) for p in poses]
+            skels = [skeleton_of(p, args.points, seed, args.noise_mm, args.cache) for p in poses]
             fs = [figs[p] for p in poses]
             ours = score(our_union, our_joints, skels, fs, tol)
             peer = score(peer_union, peer_joints, skels, fs, tol)

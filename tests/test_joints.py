@@ -113,13 +113,70 @@ def test_one_pose_is_not_enough():
         detect_joints(union_skeleton([(n, e)]))
 
 
+def test_a_node_off_a_straight_bone_does_not_turn_it():
+    # Bones are lines fitted over the bone scale, not chords to one point: a node of a
+    # straight forearm displaced 3 mm off the bone in one pose (an extraction's noise) turns
+    # the bend by less than 15 degrees (the chord to the point `scale` away turned it by 19).
+    from skeleton.joints import _paths_to_leaves, _through_trunk, bend_change
+    ps = [JOINTED, posed(JOINTED, "l_hand", 0.8), posed(JOINTED, "l_hand", -0.6, (0, 0, 1)), JOINTED]
+    data = []
+    for i, p in enumerate(ps):
+        nodes, edges, _ = stick(p, step=3.0)
+        if i == 3:
+            mid = (np.array(p["r_elbow"][0]) + np.array(p["r_hand"][0])) / 2
+            nodes = nodes.copy()
+            nodes[np.argmin(np.linalg.norm(nodes - mid, axis=1))] += [0.0, 0.0, 3.0]
+        data.append((nodes, edges))
+    u = union_skeleton(data)
+    ref, shared = u.positions[u.reference], u.shared()
+    paths = _through_trunk(_paths_to_leaves(len(ref), u.edges, u.root, shared), len(ref), u.edges, u.root, shared)
+    path = min(paths, key=lambda p: np.linalg.norm(ref[p[-1]] - JOINTED["r_hand"][0]))
+    forearm = [k for k, node in enumerate(path) if -120 < ref[node][0] < -90]
+    assert bend_change(u, path, 16.0)[forearm].max() < 15.0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_one_joint_per_rotation_peak(seed):
+    # A shin node 18 mm below the knee (about one bone scale): the leg bends at both in one
+    # pose. The change of bend is one peak along the leg: one joint, between the two, not a
+    # second one a node away.
+    leg = dict(JOINTED, l_shin=((18, 0, 57), "l_knee"), l_foot=((18, 0, 5), "l_shin"))
+    ps = [leg, posed(posed(leg, "l_shin", 0.45, (1, 0, 0)), "l_foot", 0.45, (1, 0, 0)),
+          posed(leg, "l_hand", 0.8), posed(leg, "r_hand", 0.8)]
+    rng = np.random.default_rng(seed)
+    u = union_skeleton([stick(p, step=rng.uniform(3, 5), rng=rng, noise=0.3)[:2] for p in ps])
+    j = detect_joints(u, symmetric=False)
+    ref = ps[u.reference]
+    on_leg = [x for x in j.xyz() if x[0] > 5 and x[2] < 110]
+    assert len(on_leg) == 1, np.round(on_leg, 1)
+    for name in ("l_knee", "l_shin"):
+        assert np.linalg.norm(on_leg[0] - np.array(ref[name][0])) < 14.0
+
+
+def test_joint_placed_on_the_reference_pose_axis_when_the_trunk_bends():
+    # In one pose the trunk bends at the spine and the neck (a crouch), so registered by the
+    # trunk onto the reference (or the reference onto it), the upper-arm axes come a little
+    # off: the reference's own axis weighs more, and the shoulders land within a millimetre
+    # (with all axes weighted alike, up to 1.6 mm).
+    body = dict(JOINTED, spine=((0, 0, 185), "pelvis"), chest=((0, 0, 215), "spine"))
+    crouch = posed(posed(body, "chest", 0.25, (1, 0, 0)), "neck", 0.2, (1, 0, 0))
+    ps = [crouch, posed(body, "l_elbow", 0.6),
+          posed(posed(body, "l_elbow", -0.5, (1, 0, 0)), "r_elbow", 0.7), posed(body, "r_elbow", -0.6, (1, 0, 0))]
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        u = union_skeleton([stick(p, step=rng.uniform(3, 5), rng=rng, noise=0.3)[:2] for p in ps])
+        j = detect_joints(u)
+        for name in ("l_shoulder", "r_shoulder"):
+            true = np.array(ps[u.reference][name][0])
+            assert np.linalg.norm(j.xyz() - true, axis=1).min() < 1.0, (seed, name)
+
+
 # --- extracted skeletons (issue 6) -------------------------------------------------------
-# Four poses of the procedural humanoid, each sampled into a noisy cloud and skeletonised.
-# Every listed joint but the neck turns in at least one of them: the shoulders in tpose and
-# wave, the elbows in walk and wave, hips and knees in walk and crouch. No pose of the
-# humanoid turns its "neck" joint: the head turns about its "head" joint 11 mm higher, by
-# 17 degrees at most (crouch), under the detection threshold.
-EXTRACTED_POSES = ("tpose", "walk", "wave", "crouch")
+# The whole chain: four poses of the procedural humanoid, each sampled into a noisy cloud,
+# skeletonised, the union built and the joints detected. Every listed joint turns by more
+# than the threshold in one of nod, walk, wave, crouch but the left elbow (14 degrees in
+# walk; placed by symmetry); nod is the only pose that turns the neck.
+EXTRACTED_POSES = ("nod", "walk", "wave", "crouch")
 LIMB_JOINTS = ["l_elbow", "r_elbow", "l_knee", "r_knee"]
 
 
@@ -130,7 +187,7 @@ def extracted():
     figures, skeletons = [], []
     for pose in EXTRACTED_POSES:
         fig = make_figure("humanoid", pose)
-        points, _ = sample_cloud(fig, 10000, noise_mm=0.5, seed=0)
+        points, _ = sample_cloud(fig, 10000, noise_mm=0.5, seed=1)
         s = extract_skeleton(points)
         figures.append(fig)
         skeletons.append((s.nodes, s.edges))
@@ -138,18 +195,14 @@ def extracted():
 
 
 def test_joints_on_skeletons_extracted_from_noisy_clouds(extracted):
-    """The issue's figure is ≥ 90 % of the nine joints within 3 % of the height and at most
-    one false joint; measured (bench/bench_joints.py, 16–20 pose-set × seed runs) the
-    detector finds 60–80 % of them on 10–20k-point clouds: elbows and knees in 80–95 % of
-    the runs, shoulders and hips in roughly 50–90 % (the curve skeleton runs 1–2 cm inside
-    them and the tolerance is 9 mm; each is placed at the centre its bone turns about), the
-    neck almost never (see above), with 4–5 false joints on average, 2.5–4.5 of them near
-    no articulation of the figure (mostly shoulders and hips placed 1–1.5 cm off). What is
-    asserted here is that honest variant, on one fixed scan set (here 7 of 9 found, 5 off
-    the rig; the lead's previous version found 5 with 7 off the rig): elbows and knees
-    found, at least 6 of the 9, and at most 6 detections farther than 3 % of the height
-    from every articulation of the figure's rig (wrists, ankles, spine and chest do turn in
-    these poses and are real joints)."""
+    """The issue's figure is all nine listed joints within 3 % of the height and at most one
+    false joint (a detection near no articulation of the figure). Measured on this scan set
+    (10k points, seed 1; bench/bench_joints.py on 20k points gives 8/9 with 0 and 3 false on
+    seeds 0 and 1): 8 of 9 found, the neck missed (in nod the curve skeleton runs straight
+    from the chest junction, 20 mm below the neck, to the head, so its turn shows only at
+    the junction), 2 false (the ankles of the crouch, whose feet the skeleton ends at the
+    ankles, placed 18 mm off). Asserted: elbows and knees found, at least 7 of 9, at most 2
+    false."""
     figures, skeletons, height = extracted
     u = union_skeleton(skeletons)
     j = detect_joints(u)
@@ -159,7 +212,7 @@ def test_joints_on_skeletons_extracted_from_noisy_clouds(extracted):
     d = np.linalg.norm(truth[:, None] - j.xyz()[None], axis=2).min(axis=1)
     report = dict(zip(TRUE_JOINTS, d.round(1)))
     assert all(d[TRUE_JOINTS.index(n)] < tol for n in LIMB_JOINTS), report
-    assert (d < tol).sum() >= 6, report
+    assert (d < tol).sum() >= 7, report
     rig = np.array([x for x, n in zip(ref.joints, ref.joint_names) if not n.endswith("_end")])
-    off_rig = np.linalg.norm(rig[:, None] - j.xyz()[None], axis=2).min(axis=0) >= tol
-    assert off_rig.sum() <= 6, j.xyz()[off_rig].round(1)
+    false = np.linalg.norm(rig[:, None] - j.xyz()[None], axis=2).min(axis=0) >= tol
+    assert false.sum() <= 2, j.xyz()[false].round(1)
