@@ -1,7 +1,9 @@
 """Skeletons of the simulator's articulated figures against their ground-truth bones.
 
-Small clouds (5–6k points) keep this fast; bench/bench_skeleton.py measures the same
-figures at 20k points and more, against pc-skeletor, with the issue's tighter targets.
+Small clouds (5–6k points) keep most of this fast; the humanoid at rest is also checked at
+15k points against the issue's targets themselves (node error mean < 0.5 %, p95 < 1.5 %,
+junctions and ends within 2 % of the height), and with noise at 20k points. bench/bench_skeleton.py
+measures all poses at 20k points and more, against pc-skeletor.
 """
 from __future__ import annotations
 
@@ -47,7 +49,7 @@ def test_humanoid_rest_has_five_ends_two_junctions_no_cycle(humanoid_rest):
     assert len(skel.ends()) == 5
     assert sorted(skel.degrees()[skel.branch_nodes()].tolist()) == [3, 4]   # pelvis, chest
     assert skel.cycle_count() == 0 and skel.component_count() == 1
-    _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.04, end=0.025)
+    _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.025, end=0.025)
 
 
 def test_humanoid_with_noise_of_0_3_percent(humanoid_rest):
@@ -55,7 +57,31 @@ def test_humanoid_with_noise_of_0_3_percent(humanoid_rest):
     pts, _ = sample_cloud(fig, 5000, noise_mm=0.003 * fig.height_mm, seed=1)
     skel = run_extraction(pts).skeleton
     assert len(skel.ends()) == 5 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
-    _check(fig, skel, node_mean=0.006, node_p95=0.015, junction=0.08, end=0.03)
+    _check(fig, skel, node_mean=0.006, node_p95=0.015, junction=0.03, end=0.03)
+
+
+def test_humanoid_at_15k_points_meets_the_issue_targets(humanoid_rest):
+    fig = humanoid_rest
+    pts, _ = sample_cloud(fig, 15000, seed=1)
+    skel = run_extraction(pts).skeleton
+    assert len(skel.ends()) == 5 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
+    _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.02, end=0.02)
+
+
+def test_noisy_humanoid_at_20k_points_has_its_pelvis_in_the_pelvis(humanoid_rest):
+    # The contraction leaves the torso a sheet whose crotch edge rises between the legs;
+    # the collapse put the pelvis node on that edge, 18 mm (6 % of the height) below the
+    # joint in this cloud. Centred on the largest inscribed ball it is within 2 %. The
+    # chest stays 4–8 mm above its joint, near the middle of the chest, where a curve
+    # skeleton sees the arms join (the joint is where the clavicle axes meet inside it).
+    fig = humanoid_rest
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=1)
+    skel = run_extraction(pts).skeleton
+    assert len(skel.ends()) == 5 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
+    _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.03, end=0.02)
+    pelvis = fig.joints[fig.joint_names.index("pelvis")]
+    gap = np.linalg.norm(skel.nodes[skel.branch_nodes()] - pelvis, axis=1).min()
+    assert gap < 0.02 * fig.height_mm, gap / fig.height_mm
 
 
 def test_hand_on_hip_keeps_its_loop():
