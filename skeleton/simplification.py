@@ -77,6 +77,9 @@ class SimplificationParams:
         removed (step 4).
     merge_factor : float
         Branch nodes closer than this × their larger radius along the skeleton are merged.
+        On the bench's figures the two halves of a split chest or hip junction lie 1.0–2.4
+        radii apart, distinct junctions (pelvis and chest of a crouching humanoid) 3.5 or
+        more.
     cycle_factor : float
         A cycle whose radius is below this × the mean radius of its nodes is opened.
     junction_reach : float
@@ -92,7 +95,7 @@ class SimplificationParams:
     anchor_weight: float = 0.05
     prune_factor: float = 2.0
     support_fraction: float = 0.1
-    merge_factor: float = 2.0
+    merge_factor: float = 2.5
     cycle_factor: float = 2.5
     junction_reach: float = 3.0
     junction_tolerance: float = 0.05
