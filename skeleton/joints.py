@@ -346,12 +346,14 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
     joint) is brought into the reference pose by the rigid motion of the parent bone (the
     path from the previous joint up to `scale`/2 before this one, at most 6 `scale`; for
     the first joint of a limb, the 6 `scale` of trunk before the branch node the limb
-    leaves; `branch_nodes` (N,) bool marks the union's branch nodes), and the joint is the
+    leaves; for a joint of the trunk, the trunk from the branch node the path starts at;
+    `branch_nodes` (N,) bool marks the union's branch nodes), and the joint is the
     point nearest all these lines, with a weak pull (`prior`) towards the reference node's
     projection on its own axis, which decides when the lines are parallel (a joint that
     never moved). The reference pose's own line weighs `reference_weight`: on the simulated
     humanoid it passes within a millimetre of the joint, where the others, registered by a
-    parent that bends itself (a crouching trunk), pass 5–15 mm off. The result is carried back to every pose by the same parent motions."""
+    parent that bends itself (a crouching trunk), pass 5–15 mm off. The result is carried
+    back to every pose by the same parent motions."""
     k = path.index(node)
     P = union.n_poses
     out = union.positions[:, node].copy()
@@ -363,9 +365,10 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
     child = (s_ref >= s_ref[k] + scale / 2.0) & (s_ref <= s_ref[k] + reach)
     # The parent bone: from the previous joint of the limb, or, for the first joint of a
     # limb, the trunk before the branch node the limb leaves (a limb's first stretch moves
-    # with the limb, the trunk does not).
+    # with the limb, the trunk does not). A joint of the trunk itself, with only the branch
+    # node the path starts from behind it, has the trunk from there as its parent.
     end = s_ref[k] - scale / 2.0
-    junctions = [s_ref[i] for i in range(k) if branch_nodes[path[i]]]
+    junctions = [s_ref[i] for i in range(1, k) if branch_nodes[path[i]]]
     earlier = [s_ref[i] for i in range(k) if path[i] in joints]
     start = end - 6.0 * scale
     if earlier and (not junctions or earlier[-1] > junctions[-1]):
