@@ -5,16 +5,18 @@ the root junction is led in through the trunk, so its first joint has a bone bef
 each union node the bone before it and the bone after it are taken at a fixed scale along the
 path: the axes of lines fitted to the path over `scale` mm back and ahead (so that a densely
 sampled, noisy skeleton gives the same answer as a sparse one, and one noisy node does not
-turn a bone). The change of rotation at the node
-between two poses is the angle between the outgoing bones once the incoming bones are brought
-onto each other by the smallest rotation; a node's score is the largest change over all pose
-pairs; the union registers the poses only up to a few millimetres, so each pose's bend is
-compared with the most similar bend of the other pose within a small slack along the path.
-Joints are the nodes whose score exceeds `threshold_deg` and is the largest within 1.5
-`scale` along the path (a bend spread over the spine and chest makes two peaks a bone apart
-on a noisy skeleton: one joint), away from branch nodes (where the curve skeleton turns by construction).
-Each joint is then placed at the centre its child bone turns about in its parent bone's
-frame (`_on_child_axis`), not on the skeleton node, which runs a centimetre inside
+turn a bone). The change of rotation at the node between two poses is the angle between the
+outgoing bones once the incoming bones are brought onto each other by the smallest rotation;
+a node's score is the largest change over all pose pairs; the union registers the poses only
+up to a few millimetres, so each pose's bend is compared with the most similar bend of the
+other pose within a small slack along the path. Joints are the nodes whose score exceeds
+`threshold_deg` and is the largest within 1.5 `scale` along the path (a bend spread over the
+spine and chest makes two peaks a bone apart on a noisy skeleton: one joint), away from
+branch nodes (where the curve skeleton turns by construction). A branch that turns at the
+junction it leaves, with no joint found near its root, gets one there (`_turning_branches`:
+the neck of a nodding figure, whose skeleton runs straight from the chest junction to the
+head). Each joint is then placed at the centre its child bone turns about in its parent
+bone's frame (`_on_child_axis`), not on the skeleton node, which runs a centimetre inside
 shoulders and hips; peaks that land on one joint are merged.
 
 A figure seldom moves every joint in the poses it was scanned in. Symmetric limbs (sibling
@@ -210,6 +212,57 @@ def bend_change(union: UnionSkeleton, path: list[int], scale: float,
     return change
 
 
+def junction_change(union: UnionSkeleton, path: list[int], k: int, scale: float) -> float:
+    """Largest change between any two poses of the turn at branch node `path[k]`, degrees.
+
+    Bones are lines fitted from `scale`/2 to 2 `scale` on each side, clear of the junction,
+    whose position drifts between poses. 0 when the path is too short on either side."""
+    t = np.linspace(scale / 2.0, 2.0 * scale, 9)
+    before, after = [], []
+    for p in range(union.n_poses):
+        poly = union.positions[p][path]
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
+        if s[k] - t[-1] < 0 or s[k] + t[-1] > s[-1]:
+            return 0.0
+        before.append(_axes(_points_at(poly, s, s[k] - t[::-1])))
+        after.append(_axes(_points_at(poly, s, s[k] + t)))
+    change = 0.0
+    for p in range(union.n_poses):
+        for q in range(p + 1, union.n_poses):
+            moved = _minimal_rotation(before[p], before[q]) @ after[p]
+            change = max(change, float(np.degrees(np.arccos(np.clip(moved @ after[q], -1.0, 1.0)))))
+    return change
+
+
+def _turning_branches(union: UnionSkeleton, paths: list[list[int]], valence: np.ndarray,
+                      joints: list[int], threshold_deg: float, scale: float,
+                      reach: float = 4.0, offset: float = 1.5) -> list[tuple[int, list[int], float]]:
+    """(node, path, change) of a joint for every branch that turns at the junction it leaves
+    by more than `threshold_deg` (`junction_change`) with no joint in `joints` within `reach`
+    `scale` of that junction along it.
+
+    In nod the curve skeleton runs straight from the chest junction to the head, 20 mm below
+    the neck that turns: the turn shows only at the junction, where `bend_change` does not
+    look. The joint goes on the branch's node `offset` `scale` past the junction, whose
+    child bone then starts clear of the junction; it is placed like any other
+    (`_on_child_axis`). Limbs whose first joint was found near their root (shoulders, hips)
+    are left alone."""
+    ref = union.positions[union.reference]
+    found: list[tuple[int, list[int], float]] = []
+    for path in paths:
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref[path], axis=0), axis=1))])
+        for k in range(1, len(path) - 1):
+            if valence[path[k]] <= 2:
+                continue
+            if any(u in joints for u, sk in zip(path[k + 1:], s[k + 1:]) if sk - s[k] <= reach * scale):
+                continue
+            change = junction_change(union, path, k, scale)
+            beyond = [i for i in range(k + 1, len(path)) if s[i] - s[k] >= offset * scale]
+            if change > threshold_deg and beyond and all(path[beyond[0]] != u for u, _, _ in found):
+                found.append((path[beyond[0]], path, change))
+    return found
+
+
 def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
                   scale: float | None = None, symmetric: bool = True,
                   symmetry_tolerance: float = 0.15, junction_margin: float | None = None,
@@ -303,6 +356,11 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         added = _mirror_joints(union, kept, symmetry_tolerance, scale)
         kept += added
         by_symmetry += [True] * len(added)
+    for node, path, change in _turning_branches(union, paths, valence, kept, threshold_deg, scale):
+        score[node] = max(score[node], change)
+        path_of[node] = path
+        kept.append(node)
+        by_symmetry.append(False)
     located = place(kept)
     keep = distinct(kept, located)
     kept_arr = np.array([kept[i] for i in keep], int)

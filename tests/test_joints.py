@@ -171,6 +171,29 @@ def test_joint_placed_on_the_reference_pose_axis_when_the_trunk_bends():
             assert np.linalg.norm(j.xyz() - true, axis=1).min() < 1.0, (seed, name)
 
 
+def test_a_branch_that_turns_only_at_its_junction_gets_a_joint():
+    # The head turns about the neck, 25 mm above the chest junction, but (as an extracted
+    # skeleton of a nodding figure does) every pose's skeleton runs straight from the
+    # junction to the head: the turn shows only at the junction. A joint is found on the
+    # head branch, placed 10-19 mm from the neck (the axes meet towards the junction); with
+    # no turn there is none within 35 mm.
+    def straight_head(p):
+        q = {k: v for k, v in p.items() if k != "neck"}
+        q["head"] = (p["head"][0], "chest")
+        return q
+
+    neck = np.array(JOINTED["neck"][0], float)
+    for angle, near in ((0.6, lambda d: d < 20.0), (0.0, lambda d: d > 35.0)):
+        for seed in range(3):
+            rng = np.random.default_rng(seed)
+            ps = [straight_head(JOINTED), straight_head(posed(JOINTED, "head", angle, (1, 0, 0))),
+                  straight_head(posed(JOINTED, "l_elbow", 0.7)),
+                  straight_head(posed(JOINTED, "r_elbow", -0.6, (1, 0, 0)))]
+            u = union_skeleton([stick(p, step=rng.uniform(3, 5), rng=rng, noise=0.3)[:2] for p in ps])
+            d = np.linalg.norm(detect_joints(u).xyz() - neck, axis=1).min()
+            assert near(d), (angle, seed, d)
+
+
 # --- extracted skeletons (issue 6) -------------------------------------------------------
 # The whole chain: four poses of the procedural humanoid, each sampled into a noisy cloud,
 # skeletonised, the union built and the joints detected. Every listed joint turns by more
