@@ -361,7 +361,10 @@ def centre_junctions(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, r
     distance of the skeleton has its maximum where the branches' cross-sections merge into
     the widest one (the middle of a pelvis between two legs and a spine). The search runs
     over the skeleton within `reach` × the node's radius r (along the skeleton and in
-    space), its edges sampled at `samples` points each; the depth of a point is its
+    space), its edges sampled at `samples` points each, over the part of the skeleton
+    nearer (along it) to this branch node than to any other, so that two junctions side by
+    side (a hip where a hand rests, next to the pelvis) do not both move into the larger
+    ball. The depth of a point is its
     distance to the `rank`-th nearest input point, which noise of a few points does not
     pull in. The deepest point counts only if it is a local maximum within r/2 and lies at
     least r/2 inside the search (on a trunk that thickens away from the junction the depth
@@ -370,9 +373,9 @@ def centre_junctions(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, r
     whose depth is above it: a tube or a trunk of even thickness has a flat depth along it,
     and there the node stays where `refine_junctions` (the branches' axes) put it.
 
-    Measured on the procedural figures (bench/bench_skeleton.py, 20k points): the largest
-    junction error over the 21 cases drops from 12.4 % to 7.5 % of the height and the mean
-    from 4.9 % to 3.1 %.
+    Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
+    the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
+    off; a chest stays 2–3 % above its joint (module docstring of the bench).
 
     Parameters
     ----------
@@ -399,9 +402,17 @@ def centre_junctions(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, r
     for row, b in enumerate(branch.tolist()):
         limit = reach * float(radii[b])
         near = along[row] <= limit
-        sel = edges[near[edges[:, 0]] | near[edges[:, 1]]]
+        pick = near[edges[:, 0]] | near[edges[:, 1]]
+        sel, span = edges[pick], length[pick]
         cand = (nodes[sel[:, 0]][None] + t * (nodes[sel[:, 1]] - nodes[sel[:, 0]])[None]).reshape(-1, 3)
-        cand = np.vstack([nodes[b], cand[np.linalg.norm(cand - nodes[b], axis=1) <= limit]])
+        # path distance of each sample from every branch node; a junction searches only
+        # its own part of the skeleton (a hip next to a pelvis does not move into it)
+        frac = t[:, :, 0]
+        path = np.minimum(along[:, sel[:, 0]][:, None] + frac[None] * span,
+                          along[:, sel[:, 1]][:, None] + (1.0 - frac[None]) * span).reshape(len(branch), -1)
+        own = (path[row] <= path.min(0)) & (path[row] <= limit)
+        cand = cand[own & (np.linalg.norm(cand - nodes[b], axis=1) <= limit)]
+        cand = np.vstack([nodes[b], cand])
         depth = tree.query(cand, rank)[0][:, -1]
         # only a maximum inside the search counts: along a trunk that thickens away from
         # the junction the depth grows up to the edge of the search, which is no junction
@@ -708,7 +719,10 @@ def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.nda
 
     A junction of four branches often comes out of the collapse as two valence-3 nodes a
     little apart; they are one junction if their distance along the skeleton is below the
-    shape's local radius. A merge that would close or open a cycle is not done.
+    shape's local radius. A merge that would close or open a cycle is not done, nor one
+    along a path that lies on a cycle: the cycles left at this stage are handles of the
+    shape (a hand on the hip), and a handle meets the body at a junction of its own, next
+    to the body's (the hip beside the pelvis, 1.3–1.7 radii apart).
 
     Returns
     -------
@@ -730,6 +744,8 @@ def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.nda
             length = float(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1).sum())
             if length >= merge_factor * max(radii[b], radii[cur]):
                 continue
+            if _on_cycle(n_nodes, edges, path):
+                continue
             ob, oc = owner[b], owner[cur]
             while owner[ob] != ob:
                 ob = owner[ob]
@@ -749,6 +765,16 @@ def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.nda
     e = owner[edges]
     e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
     return owner[labels], e
+
+
+def _on_cycle(count: int, edges: np.ndarray, path: list[int]) -> bool:
+    """Whether the ends of `path` stay connected without the path's edges."""
+    steps = {(min(a, b), max(a, b)) for a, b in zip(path[:-1], path[1:])}
+    keep = np.array([(min(a, b), max(a, b)) not in steps for a, b in edges.tolist()], bool)
+    e = edges[keep]
+    g = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(count, count))
+    comp = connected_components(g, directed=False)[1]
+    return bool(comp[path[0]] == comp[path[-1]])
 
 
 def _resolve(owner: np.ndarray) -> np.ndarray:

@@ -3,8 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from skeleton.simplification import (break_spurious_cycles, collapse_to_skeleton,
+from skeleton.simplification import (break_spurious_cycles, centre_junctions, collapse_to_skeleton,
                                      merge_close_branch_nodes, prune_short_branches)
+
+from skeleton_shapes import capsule_union
 
 
 def _chain(a, b, k):
@@ -75,6 +77,44 @@ def test_split_junction_is_merged_but_a_loop_is_not_closed():
     looped = np.vstack([edges, [[0, 16]]])
     lab2, e2 = merge_close_branch_nodes(nodes, looped, radii, labels, merge_factor=2.0)
     assert len(e2) - len(np.unique(lab2)) + 1 == 1
+
+
+def test_junctions_on_a_handle_are_not_merged():
+    # the same split junction, but the third arm's tip is joined back to the first arm: a
+    # handle (an arm resting on the hip) that meets the body next to the other junction
+    nodes, edges = _star()
+    nodes = np.vstack([nodes, [5.0, 0, 0]])
+    j2 = len(nodes) - 1
+    edges = [e for e in edges.tolist() if e not in ([0, 11], [0, 16])] + [[0, j2], [j2, 11], [j2, 16]]
+    edges = np.array(edges + [[15, 5]])
+    radii = np.full(len(nodes), 10.0)
+    labels = np.arange(len(nodes))
+    new_labels, new_edges = merge_close_branch_nodes(nodes, edges, radii, labels, merge_factor=2.0)
+    assert new_labels[j2] != new_labels[0] and len(new_edges) == len(edges)
+
+
+def test_branch_node_is_centred_in_a_pelvis_between_parallel_legs():
+    # a wide pelvis (capsule along x, radius 25) with a spine up and two legs down, all
+    # parallel: the branches' axes meet nowhere; the largest inscribed ball is at the
+    # pelvis centre (0, 0, 0). The branch node starts 22 mm low, at the crotch.
+    shape = [((-20, 0, 0), (20, 0, 0), 25.0), ((0, 0, 0), (0, 0, 150), 12.0),
+             ((20, 0, 0), (20, 0, -150), 10.0), ((-20, 0, 0), (-20, 0, -150), 10.0)]
+    pts = capsule_union(shape, 20000, seed=3)
+    spine = [[0, 0, z] for z in (10, 40, 70, 100, 130)]
+    legs = [[x, 0, z] for x in (20, -20) for z in (-30, -60, -90, -120)]
+    nodes = np.array([[0.0, 0.0, -22.0], *spine, *legs])
+    edges = [[0, 1], [1, 2], [2, 3], [3, 4], [4, 5], [0, 6], [6, 7], [7, 8], [8, 9],
+             [0, 10], [10, 11], [11, 12], [12, 13]]
+    radii = np.full(len(nodes), 15.0)
+    out = centre_junctions(pts, nodes, np.array(edges), radii)
+    assert np.linalg.norm(out[0]) < 3.0, out[0]
+    assert np.array_equal(out[1:], nodes[1:])
+    # on a tube of even thickness the depth is flat: the node stays where it is
+    tube = capsule_union([((0, 0, -200), (0, 0, 200), 20.0)], 8000, seed=4)
+    line = np.array([[0, 0, z] for z in np.linspace(-150, 150, 13)] + [[15, 0, 0.0], [0, 15, 0.0]])
+    star = np.array([[i, i + 1] for i in range(12)] + [[6, 13], [6, 14]])
+    moved = centre_junctions(tube, line, star, np.full(len(line), 20.0))
+    assert np.linalg.norm(moved[6] - line[6]) < 5.0
 
 
 def test_collapse_of_a_triangle_strip_leaves_a_path():
