@@ -220,12 +220,11 @@ def extracted():
 def test_joints_on_skeletons_extracted_from_noisy_clouds(extracted):
     """The issue's figure is all nine listed joints within 3 % of the height and at most one
     false joint (a detection near no articulation of the figure). Measured on this scan set
-    (10k points, seed 1; bench/bench_joints.py on 20k points gives 8/9 with 0 and 3 false on
-    seeds 0 and 1): 8 of 9 found, the neck missed (in nod the curve skeleton runs straight
-    from the chest junction, 20 mm below the neck, to the head, so its turn shows only at
-    the junction), 2 false (the ankles of the crouch, whose feet the skeleton ends at the
-    ankles, placed 18 mm off). Asserted: elbows and knees found, at least 7 of 9, at most 2
-    false."""
+    (10k points, seed 1) with the extraction of commit c0c9ecf: 9 of 9 found (the neck at
+    6 mm), 2 false (the crouch's ankles, placed 9-19 mm off: its skeleton cuts the corners
+    of the folded legs). With the extraction before b89c9ae it was 8 of 9 (the neck, which
+    in nod turns only where the skeleton leaves the chest junction, placed 11 mm low) and 3
+    false. Asserted: elbows and knees found, at least 8 of 9, at most 2 false."""
     figures, skeletons, height = extracted
     u = union_skeleton(skeletons)
     j = detect_joints(u)
@@ -235,7 +234,7 @@ def test_joints_on_skeletons_extracted_from_noisy_clouds(extracted):
     d = np.linalg.norm(truth[:, None] - j.xyz()[None], axis=2).min(axis=1)
     report = dict(zip(TRUE_JOINTS, d.round(1)))
     assert all(d[TRUE_JOINTS.index(n)] < tol for n in LIMB_JOINTS), report
-    assert (d < tol).sum() >= 7, report
+    assert (d < tol).sum() >= 8, report
     rig = np.array([x for x, n in zip(ref.joints, ref.joint_names) if not n.endswith("_end")])
     false = np.linalg.norm(rig[:, None] - j.xyz()[None], axis=2).min(axis=0) >= tol
     assert false.sum() <= 2, j.xyz()[false].round(1)
