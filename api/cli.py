@@ -289,6 +289,42 @@ def cmd_jobs(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sessions(args: argparse.Namespace) -> int:
+    """Scan sessions of a running service (the rig is the service's while it runs)."""
+    import httpx
+    from api.client import ScanrigClient
+    from api.progress import follow_session
+    if args.action not in ("list", "start") and not args.id:
+        raise ValueError(f"sessions {args.action} needs a session id")
+    client = ScanrigClient(args.url, token=args.token, client_name=args.client)
+    try:
+        if args.action == "list":
+            out = client.sessions(state=args.state, limit=args.limit, offset=args.offset)
+        elif args.action == "show":
+            out = client.session(args.id)
+        elif args.action == "cancel":
+            out = client.cancel_session(args.id)
+        elif args.action == "download":
+            if not args.out:
+                raise ValueError("sessions download needs --out FILE")
+            out = {"written": str(client.download_session(args.id, args.out, what=args.what))}
+        else:
+            if args.action == "start":
+                sim = None
+                if args.sim_figure:
+                    body, _, pose = args.sim_figure.partition(":")
+                    sim = {"body": body, **({"pose": pose} if pose else {})}
+                s = client.create_session(args.plan, hdr=args.hdr, figure=args.figure or args.sim_figure,
+                                          sim_figure=sim)
+            else:
+                s = client.resume_session(args.id)
+            out = follow_session(client, s["id"], f"session {s['id'][:8]}") if args.follow else s
+    except httpx.TransportError as e:
+        raise OSError(f"cannot reach the service at {args.url}: {e}") from None
+    print(json.dumps(out, default=str))
+    return 0 if args.action not in ("start", "resume") or not args.follow or out["state"] == "done" else EXIT_FAILURE
+
+
 # -- demo -------------------------------------------------------------------------------
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -430,6 +466,24 @@ def build_parser() -> argparse.ArgumentParser:
     jb.add_argument("--offset", type=int, default=0)
     jb.set_defaults(run=cmd_jobs)
 
+    ss = sub.add_parser("sessions", help="scan sessions of a running service")
+    ss.add_argument("action", choices=["list", "show", "start", "cancel", "resume", "download"])
+    ss.add_argument("id", nargs="?")
+    ss.add_argument("--url", default="http://127.0.0.1:8000")
+    ss.add_argument("--token", help="bearer token (default $SCANRIG_TOKEN)")
+    ss.add_argument("--client", help="who you are, shown to others while your session holds the rig")
+    ss.add_argument("--plan", default="12x2", help="start: viewpoint plan, as `scan --plan`")
+    ss.add_argument("--hdr", choices=["weights", "exposures"], help="start: HDR mode")
+    ss.add_argument("--figure", help="start: what is scanned, for the record")
+    ss.add_argument("--sim-figure", help="start, simulated rig only: put BODY[:POSE] on the turntable")
+    ss.add_argument("--follow", action="store_true", help="start/resume: show progress until it ends")
+    ss.add_argument("--what", choices=["cloud", "preview", "mesh"], default="cloud", help="download: which")
+    ss.add_argument("--out", help="download: file to write")
+    ss.add_argument("--state")
+    ss.add_argument("--limit", type=int, default=50)
+    ss.add_argument("--offset", type=int, default=0)
+    ss.set_defaults(run=cmd_sessions)
+
     e = sub.add_parser("demo", help="scan -> skeleton -> joints -> animation on the simulated rig")
     e.add_argument("--out", default="demo-out")
     e.add_argument("--quick", action="store_true", help="two poses, four views, quarter resolution, no HDR")
@@ -446,7 +500,9 @@ def _known_errors() -> tuple[type[BaseException], ...]:
     from skeleton.errors import SkeletonError
     from api.client import ApiClientError
     from api.demo import DemoError
-    return (RigError, ReconstructionError, SkeletonError, ApiClientError, DemoError, ValueError, OSError)
+    from api.progress import JobsFailed
+    return (RigError, ReconstructionError, SkeletonError, ApiClientError, DemoError, JobsFailed,
+            ValueError, OSError)
 
 
 def main(argv: list[str] | None = None) -> None:

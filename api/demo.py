@@ -31,7 +31,6 @@ the simulator's ground truth in ``report.md`` / ``report.json``::
 from __future__ import annotations
 
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,64 +74,6 @@ class DemoPlan:
     workers: int = 2
     seed: int = 0
     body: str = field(default="humanoid", init=False)
-
-
-# -- progress -----------------------------------------------------------------------------------
-
-def _bar(desc: str, position: int = 0):
-    from tqdm import tqdm
-    return tqdm(total=100.0, desc=desc, position=position, leave=True, file=sys.stderr,
-                bar_format="{desc:<22} {bar}| {n:3.0f}% [{elapsed}] {postfix}")
-
-
-def _follow_session(client, session_id: str, label: str) -> dict:
-    """Follow a session's events with a bar until it ends; its final record."""
-    with _bar(label) as bar:
-        for snap in client.session_events(session_id):
-            p = snap.get("progress") or {}
-            if p:
-                bar.n = round(100.0 * float(p.get("fraction", 0.0)), 1)
-                bar.set_postfix_str(f"view {int(p.get('view', 0)) + 1}/{p.get('n_views', '?')} "
-                                    f"{p.get('stage', '')}", refresh=False)
-            bar.set_description_str(f"{label} {snap.get('state', '')}", refresh=False)
-            bar.refresh()
-        final = client.session(session_id)
-        if final.get("state") == "done":
-            bar.n = 100.0
-            bar.refresh()
-    return final
-
-
-def _follow_jobs(client, jobs: dict[str, str], timeout_s: float = 3600.0) -> dict[str, dict]:
-    """Follow several jobs at once, a bar each, until all have ended; label -> final job.
-
-    Raises `DemoError` naming every job that did not succeed, with its error."""
-    from api.jobs import TERMINAL
-
-    bars = {label: _bar(label, i) for i, label in enumerate(jobs)}
-    done: dict[str, dict] = {}
-    deadline = time.monotonic() + timeout_s
-    try:
-        while len(done) < len(jobs):
-            for label, job_id in jobs.items():
-                if label in done:
-                    continue
-                j = client.job(job_id)
-                bars[label].n = round(100.0 * j["progress"], 1)
-                bars[label].set_postfix_str(j["message"][:40] or j["state"], refresh=False)
-                bars[label].refresh()
-                if j["state"] in TERMINAL:
-                    done[label] = j
-            if time.monotonic() > deadline:
-                raise DemoError(f"jobs {sorted(set(jobs) - set(done))} did not end within {timeout_s} s")
-            time.sleep(0.25)
-    finally:
-        for b in bars.values():
-            b.close()
-    failed = {label: j for label, j in done.items() if j["state"] != "succeeded"}
-    if failed:
-        raise DemoError("; ".join(f"{label} job {j['id']} {j['state']}: {j['error']}" for label, j in failed.items()))
-    return done
 
 
 # -- ground truth ---------------------------------------------------------------------------------
@@ -228,6 +169,7 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
 
     from api.client import ScanrigClient
     from api.embedded import EmbeddedService
+    from api.progress import follow_jobs, follow_session
     from api.rig_control import RigControl
     from api.settings import Settings
     from reconstruction.cloud_preview import save_preview
@@ -259,7 +201,7 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
             s = c.create_session(plan=plan.scan_plan, hdr=plan.hdr, figure=f"{plan.body}:{pose}",
                                  sim_figure={"body": plan.body, "pose": pose, "seed": plan.seed},
                                  patterns={"period_px": period_px})
-            final = _follow_session(c, s["id"], f"scan {pose}")
+            final = follow_session(c, s["id"], f"scan {pose}")
             if final["state"] != "done" or not final.get("cloud"):
                 raise DemoError(f"scan session {s['id']} ({pose}) ended {final['state']}: {final.get('reason')}")
             clouds[pose] = final["cloud"]
@@ -277,7 +219,7 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
         t0 = time.perf_counter()
         jobs = {f"skeleton {pose}": c.submit("skeleton", cloud=clouds[pose], max_points=plan.skeleton_points,
                                              seed=plan.seed)["id"] for pose in plan.poses}
-        done = _follow_jobs(c, jobs)
+        done = follow_jobs(c, jobs)
         skeleton_ids = {pose: done[f"skeleton {pose}"]["result"] for pose in plan.poses}
         for pose in plan.poses:
             path = c.download(skeleton_ids[pose], out / pose / "skeleton.json")
@@ -292,7 +234,7 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
         ids = [skeleton_ids[p] for p in plan.poses]
         jobs = {"match": c.submit("match", skeleton_a=ids[0], skeleton_b=ids[1])["id"],
                 "joints": c.submit("joints", skeletons=ids)["id"]}
-        done = _follow_jobs(c, jobs)
+        done = follow_jobs(c, jobs)
         match = json.loads(c.download(done["match"]["result"], out / "match.json").read_text())
         joints = json.loads(c.download(done["joints"]["result"], out / "joints.json").read_text())
         _joints_preview(joints, out / "joints.png")
@@ -312,7 +254,7 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
                       fps=30.0)
         jobs = {"transfer bvh": c.submit("transfer", format="bvh", **target)["id"],
                 "transfer glb": c.submit("transfer", format="glb", cloud=clouds[plan.poses[0]], **target)["id"]}
-        done = _follow_jobs(c, jobs)
+        done = follow_jobs(c, jobs)
         c.download(done["transfer bvh"]["result"], out / "animation.bvh")
         c.download(done["transfer glb"]["result"], out / "animated.glb")
         meta = c.artefact(done["transfer glb"]["result"])["meta"]
