@@ -9,7 +9,19 @@ the surface missing in patches. Both systems get the same points. Figures, per c
 - node error: distance of the skeleton nodes to the nearest true bone, mean and 95th
   percentile, % of the figure's height;
 - junction error: for each true branch joint, the distance to the nearest skeleton branch
-  node, the largest over the joints, % of height (100 when there is no branch node);
+  node, the largest over the joints, % of height (100 when there is no branch node); each
+  joint's own error is printed too (``junction/<joint>``). The true branch joints are the
+  joints of degree > 2 in the bones plus the loop-closing edges: the humanoid's pelvis
+  (spine, two legs) and chest (spine, neck, two clavicles), in hand_on_hip also the left
+  hip (where the hand closes the loop); the quadruped's hips (spine, tail, two legs) and
+  chest (spine, neck, two legs). Whether a curve skeleton can have them: the pelvis and
+  hips joints are at the centres of their ellipsoids, where the branches' cross-sections
+  merge, which is where a curve skeleton's junction is expected. The chest joint is where
+  the axes of the buried clavicle cones meet, 6 mm below the centre of the humanoid's chest
+  ellipsoid (8 mm behind it in the quadruped); a curve skeleton of the surface sees the
+  arms join somewhere in the chest volume between the two, so 1–3 % of the error at a
+  chest is geometric rather than the extraction's. The metric is kept as it is (stricter);
+  read the per-joint figures with that in mind;
 - end error: the same for the true end joints and the skeleton's ends;
 - junction / end Hausdorff error: the larger of that and the distance from each skeleton
   branch node (end) to the nearest true one, so that spurious branch nodes and ends count
@@ -135,7 +147,9 @@ def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
         return float(100 * max(gap.min(0).max(), gap.min(1).max()) / height)
 
     true_ends, true_branches = np.nonzero(gdeg == 1)[0], np.nonzero(gdeg > 2)[0]
+    by_joint = {fig.joint_names[j]: worst_gap(np.array([j]), branches) for j in true_branches}
     return {
+        "junction_by_joint": by_joint,
         "junction_hausdorff_pct": hausdorff(true_branches, branches),
         "end_hausdorff_pct": hausdorff(true_ends, ends),
         "ends": len(ends), "true_ends": len(true_ends),
@@ -212,6 +226,9 @@ def quality(args: argparse.Namespace) -> None:
                               ("end_hausdorff_pct", "% height"), ("seconds", "s")):
                 emit(f"skeleton/{case}/{key}", ours[key], unit, None if peer is None else peer[key])
                 totals.setdefault(key, []).append((ours[key], None if peer is None else peer[key]))
+            for name, value in ours["junction_by_joint"].items():
+                emit(f"skeleton/{case}/junction/{name}", value, "% height",
+                     None if peer is None else peer["junction_by_joint"][name])
             emit(f"skeleton/{case}/true_ends_branch_cycles",
                  100 * ours["true_ends"] + 10 * ours["true_branch_nodes"] + ours["true_cycles"], "code")
     for key, pairs in totals.items():
