@@ -392,7 +392,7 @@ def _rigid(src: np.ndarray, dst: np.ndarray, flat: float = 0.2) -> tuple[np.ndar
 
 def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set[int],
                    branch_nodes: np.ndarray, scale: float, prior: float = 0.05,
-                   reference_weight: float = 10.0) -> np.ndarray:
+                   reference_weight: float = 10.0, robust: float = 0.65) -> np.ndarray:
     """(P, 3) position of the joint at `node` in every pose, mm: the centre the bone leaving
     it turns about.
 
@@ -410,8 +410,10 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
     projection on its own axis, which decides when the lines are parallel (a joint that
     never moved). The reference pose's own line weighs `reference_weight`: on the simulated
     humanoid it passes within a millimetre of the joint, where the others, registered by a
-    parent that bends itself (a crouching trunk), pass 5–15 mm off. The result is carried
-    back to every pose by the same parent motions."""
+    parent that bends itself (a crouching trunk), pass 5–15 mm off; and a line weighs less
+    the farther it passes from the point (Cauchy weights `robust` `scale` wide, six
+    reweightings), so that one pose registered badly does not drag the joint along its
+    axis. The result is carried back to every pose by the same parent motions."""
     k = path.index(node)
     P = union.n_poses
     out = union.positions[:, node].copy()
@@ -437,8 +439,7 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
     parent = (s_ref <= end) & (s_ref >= start)
     if child.sum() < 2:
         return out
-    A = np.zeros((3, 3))
-    b = np.zeros(3)
+    lines: list[tuple[np.ndarray, np.ndarray, float]] = []
     motions: list[tuple[np.ndarray, np.ndarray] | None] = []
     for p in range(P):
         poly = union.positions[p][path]
@@ -456,16 +457,21 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
         pts = poly[child] @ R.T + t
         c = pts.mean(axis=0)
         d = np.linalg.svd(pts - c, full_matrices=False)[2][0]
-        M = np.eye(3) - np.outer(d, d)
-        wgt = reference_weight if p == ref_i else 1.0
-        A += wgt * M
-        b += wgt * M @ c
+        lines.append((np.eye(3) - np.outer(d, d), c, reference_weight if p == ref_i else 1.0))
         if p == ref_i:
             x0 = c + d * np.dot(ref[k] - c, d)
-    n_lines = sum(m is not None for m in motions)
-    A += prior * n_lines * np.eye(3)
-    b += prior * n_lines * x0
-    x = np.linalg.solve(A, b)
+    # Iteratively reweighted: a line that passes far from the estimate (a pose whose parent
+    # registration is off) weighs less (Cauchy weights, `robust` * `scale` wide).
+    n_lines = len(lines)
+    x = x0
+    for _ in range(6):
+        A = prior * n_lines * np.eye(3)
+        b = prior * n_lines * x0
+        for M, c, wgt in lines:
+            w = wgt / (1.0 + (float(np.linalg.norm(M @ (x - c))) / (robust * scale)) ** 2)
+            A += w * M
+            b += w * M @ c
+        x = np.linalg.solve(A, b)
     for p, m in enumerate(motions):
         if m is not None:
             R, t = m

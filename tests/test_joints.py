@@ -194,6 +194,30 @@ def test_a_branch_that_turns_only_at_its_junction_gets_a_joint():
             assert near(d), (angle, seed, d)
 
 
+def test_one_badly_registered_pose_drags_the_joint_less():
+    # A straight parent bone down to a joint at the origin and a child bone along +x, in four
+    # poses turning the child about the joint; in one of them the child bone runs 30 mm off
+    # the joint (as a pose whose parent registration is off brings it). The lines are
+    # reweighted by how far they pass from the estimate: the joint moves 6.5 mm along the
+    # reference's axis, against 17 mm with all lines weighted alike.
+    from scipy.spatial.transform import Rotation
+    from skeleton.joints import _on_child_axis
+    from skeleton.union import UnionSkeleton
+    parent = np.stack([np.zeros(30), np.zeros(30), np.linspace(100, 3, 30)], axis=1)
+    child = np.stack([np.linspace(3, 60, 20), np.zeros(20), np.zeros(20)], axis=1)
+    poses = []
+    for k, rotvec in enumerate([(0, 0, 0), (0, 0.5, 0), (0.6, 0, 0), (0, 0, 0.7)]):
+        c = child @ Rotation.from_rotvec(rotvec).as_matrix().T + ([0, 30.0, 0] if k == 3 else 0)
+        poses.append(np.vstack([parent, np.zeros((1, 3)), c]))
+    positions = np.stack(poses)
+    n = positions.shape[1]
+    u = UnionSkeleton(positions, np.array([(i, i + 1) for i in range(n - 1)]), root=0, reference=0,
+                      branch=np.zeros(n, int), arc=np.linspace(0, 1, n))
+    place = lambda robust: _on_child_axis(u, list(range(n)), 30, {30}, np.zeros(n, bool), 15.0,
+                                          robust=robust)[0]
+    assert np.linalg.norm(place(0.65)) < 8.0 < 15.0 < np.linalg.norm(place(1e9))
+
+
 # --- extracted skeletons (issue 6) -------------------------------------------------------
 # The whole chain: four poses of the procedural humanoid, each sampled into a noisy cloud,
 # skeletonised, the union built and the joints detected. Every listed joint turns by more
