@@ -174,7 +174,7 @@ def _bones(poly: np.ndarray, s: np.ndarray, at: np.ndarray, scale: float,
 
 def bend_change(union: UnionSkeleton, path: list[int], scale: float,
                 slack: float | None = None) -> np.ndarray:
-    """Per node of `path`: the largest change of its bend between any two poses, degrees.
+    """Per node of `path`: the largest change of its bend between any two used poses, degrees.
 
     Bones fitted over `scale` (`_bones`) average out the sampling noise of an extracted skeleton (smoothing
     the path as well would round a sparse skeleton's corners differently from a dense
@@ -186,8 +186,8 @@ def bend_change(union: UnionSkeleton, path: list[int], scale: float,
     path score 0 (no bone on one side)."""
     if slack is None:
         slack = scale / 2.0
-    P = union.n_poses
-    poly = union.positions[:, path]                                # (P, L, 3)
+    poly = union.positions[union.used][:, path]                    # (P, L, 3), used poses
+    P = len(poly)
     s = np.concatenate([np.zeros((P, 1)),
                         np.cumsum(np.linalg.norm(np.diff(poly, axis=1), axis=2), axis=1)], axis=1)
     shifts = np.linspace(-slack, slack, 2 * max(int(np.ceil(slack / (scale / 8.0))), 0) + 1)
@@ -213,22 +213,21 @@ def bend_change(union: UnionSkeleton, path: list[int], scale: float,
 
 
 def junction_change(union: UnionSkeleton, path: list[int], k: int, scale: float) -> float:
-    """Largest change between any two poses of the turn at branch node `path[k]`, degrees.
+    """Largest change between any two used poses of the turn at branch node `path[k]`, degrees.
 
     Bones are lines fitted from `scale`/2 to 2 `scale` on each side, clear of the junction,
     whose position drifts between poses. 0 when the path is too short on either side."""
     t = np.linspace(scale / 2.0, 2.0 * scale, 9)
     before, after = [], []
-    for p in range(union.n_poses):
-        poly = union.positions[p][path]
+    for poly in union.positions[union.used][:, path]:
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
         if s[k] - t[-1] < 0 or s[k] + t[-1] > s[-1]:
             return 0.0
         before.append(_axes(_points_at(poly, s, s[k] - t[::-1])))
         after.append(_axes(_points_at(poly, s, s[k] + t)))
     change = 0.0
-    for p in range(union.n_poses):
-        for q in range(p + 1, union.n_poses):
+    for p in range(len(before)):
+        for q in range(p + 1, len(before)):
             moved = _minimal_rotation(before[p], before[q]) @ after[p]
             change = max(change, float(np.degrees(np.arccos(np.clip(moved @ after[q], -1.0, 1.0)))))
     return change
@@ -294,13 +293,13 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
     -------
     Joints
     """
-    if union.n_poses < 2:
+    if int(union.used.sum()) < 2:
         raise ValueError("joint detection needs skeletons of at least two poses")
     shared = union.shared()
     ref = union.positions[union.reference]
     if scale is None:
         # The median pose's extent: a crouching reference would shrink the bones.
-        extent = np.median([np.ptp(p[shared], axis=0).max() for p in union.positions])
+        extent = np.median([np.ptp(p[shared], axis=0).max() for p in union.positions[union.used]])
         scale = 0.055 * float(extent)
     if junction_margin is None:
         junction_margin = scale

@@ -7,7 +7,10 @@ with the fewest nodes is the reference (among those of the most common topology,
 (`add_skeleton`), walking each matched pair of topological branches from the end nearer the
 root by distance along the branch and inserting a union node wherever an input has a node
 that no union node covers within a threshold. Branches of an input that match nothing in the
-reference (an extra limb) are added as new union branches.
+reference (an extra limb) are added as new union branches. An input that lacks part of the
+reference and matches it far worse than the others do (a scan whose skeleton lost a limb)
+is left out rather than allowed to cut that part out of the intersection
+(`UnionSkeleton.excluded`).
 
 Algorithm 5 walks the two trees node by node with absolute distances along the branches. Here
 each branch is parametrised by its normalised arc length (0 at the end nearer the root, 1 at
@@ -52,6 +55,9 @@ class UnionSkeleton:
         Normalised arc position of the node on its branch (key nodes: 0).
     matches : list of Match or None
         The reference's match with each input (None for the reference itself).
+    excluded : (P,) bool ndarray or None
+        Inputs left out of the union (see `union_skeleton`'s `outlier_factor`): all their
+        positions are NaN and `shared` does not look at them. None: none left out.
     """
 
     positions: np.ndarray
@@ -61,14 +67,20 @@ class UnionSkeleton:
     branch: np.ndarray
     arc: np.ndarray
     matches: list[Match | None] = field(default_factory=list)
+    excluded: np.ndarray | None = None
 
     @property
     def n_poses(self) -> int:
         return self.positions.shape[0]
 
+    @property
+    def used(self) -> np.ndarray:
+        """(P,) bool: the inputs the union was built from (all but the excluded ones)."""
+        return np.ones(self.n_poses, bool) if self.excluded is None else ~self.excluded
+
     def shared(self) -> np.ndarray:
-        """(N,) bool: nodes present in every pose (the intersection skeleton)."""
-        return np.isfinite(self.positions).all(axis=(0, 2))
+        """(N,) bool: nodes present in every used pose (the intersection skeleton)."""
+        return np.isfinite(self.positions[self.used]).all(axis=(0, 2))
 
     def to_json(self, pose: int | None = None) -> dict:
         """scanrig.skeleton/v1 of the union, embedded in `pose` (default the reference)."""
@@ -224,7 +236,7 @@ def _reference(skeletons: list[tuple[np.ndarray, np.ndarray]]) -> int:
 def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
                    merge_threshold: float = 0.02, junction_merge: float | None = 0.15,
                    registration: str = "arc", node_spacing: float | None = 0.01,
-                   **match_options) -> UnionSkeleton:
+                   outlier_factor: float | None = 3.0, **match_options) -> UnionSkeleton:
     """Bring several skeletons of one figure to one topology (section 5.3).
 
     Parameters
@@ -248,6 +260,13 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         simulated humanoid the hands end within a millimetre of the true hand ends and the
         elbows lie 69–70 mm from them in every pose, but a crouching figure's feet end near
         the ankles, 26 mm short, which "leaf" cannot absorb (see bench/bench_joints.py).
+    outlier_factor : float or None
+        With at least three inputs besides the reference, an input onto which some key node
+        of the reference does not map and whose match error is more than this many times
+        the median of theirs is left out of the union (`UnionSkeleton.excluded`): on the
+        simulated humanoid a crouch skeleton that lost a limb, or a nod skeleton with a
+        split chest junction, rated 5-6 times the others' median (the others within 1.4
+        times it). None keeps every input.
     match_options
         Passed to `match_skeletons`. Its `tolerance` defaults here to 5 (percent) rather
         than 1: the two arms of one extracted skeleton differ in length by up to 8 mm, enough
@@ -288,7 +307,19 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
                              _leaf_anchor(leaf, br.ends) if registration == "leaf" else None)
                 for br in ref_graph.branches]
     extras: list[tuple[int, int, np.ndarray]] = []
+    # A scan that lacks part of the reference (it lost a limb, or split a junction the
+    # others have whole) and matches it far worse than the others do would cut its limbs
+    # out of the intersection, or swap them: it is left out.
+    excluded = np.zeros(len(skeletons), bool)
+    errors = {i: float(m.best.error) for i, m in enumerate(matches) if m is not None}
+    if outlier_factor is not None and len(errors) >= 3:
+        typical = float(np.median(list(errors.values())))
+        for i, error in errors.items():
+            partial = UNMATCHED in matches[i].best.assignment
+            excluded[i] = partial and error > outlier_factor * typical
     for i, (n, _) in enumerate(skeletons):
+        if excluded[i]:
+            continue
         m = matches[i]
         images = {} if m is None else {u: v for u, v in enumerate(m.best.assignment) if v != UNMATCHED}
         found: list[tuple[int, np.ndarray]] = []
@@ -307,6 +338,8 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
     pos: list[np.ndarray] = [np.full((P, 3), np.nan) for _ in range(n_key)]
     branch_of, arc_of = [-1] * n_key, [0.0] * n_key
     for i in range(P):
+        if excluded[i]:
+            continue
         m = matches[i]
         for u in range(n_key):
             v = u if m is None else m.best.assignment[u]
@@ -339,4 +372,4 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
     positions = np.stack(pos, axis=1)
     return UnionSkeleton(positions, np.array(edges, int).reshape(-1, 2),
                          central_key_node(ref_graph), ref, np.array(branch_of), np.array(arc_of),
-                         matches)
+                         matches, excluded)

@@ -218,6 +218,30 @@ def test_one_badly_registered_pose_drags_the_joint_less():
     assert np.linalg.norm(place(0.65)) < 8.0 < 15.0 < np.linalg.norm(place(1e9))
 
 
+@pytest.mark.parametrize("seed", range(2))
+def test_a_scan_that_lost_a_limb_is_left_out_of_the_union(seed):
+    # A fifth scan whose skeleton lost the left arm matches the reference 30-70 times worse
+    # than the other four: it is left out, and the left arm's joints are still found (kept
+    # in, it cuts the arm out of the intersection and the nearest joints are 8-13 cm away).
+    # The four scans of one figure are never left out.
+    data = scans(seed)
+    u = union_skeleton([(n, e) for n, e, _, _ in data])
+    assert not u.excluded.any()
+    rng = np.random.default_rng(seed)
+    lost = {k: v for k, v in posed(JOINTED, "r_foot", 0.8, (1, 0, 0)).items()
+            if k not in ("l_shoulder", "l_elbow", "l_hand")}
+    nodes, edges, _ = stick(lost, step=4.0, rng=rng, noise=0.4)
+    inputs = [(n, e) for n, e, _, _ in data] + [(nodes, edges)]
+    u = union_skeleton(inputs)
+    assert u.excluded.tolist() == [False] * 4 + [True]
+    assert np.isnan(u.positions[4]).all()
+    ref = data[u.reference][3]
+    for kept, near in ((u, lambda d: d < 0.03 * 295), (union_skeleton(inputs, outlier_factor=None), lambda d: d > 50.0)):
+        found = detect_joints(kept).xyz()
+        for name in ("l_shoulder", "l_elbow"):
+            assert near(np.linalg.norm(found - np.array(ref[name][0]), axis=1).min()), name
+
+
 # --- extracted skeletons (issue 6) -------------------------------------------------------
 # The whole chain: four poses of the procedural humanoid, each sampled into a noisy cloud,
 # skeletonised, the union built and the joints detected. Every listed joint turns by more
