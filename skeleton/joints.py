@@ -12,7 +12,8 @@ up to a few millimetres, so each pose's bend is compared with the most similar b
 other pose within a small slack along the path. Joints are the nodes whose score exceeds
 `threshold_deg` and is the largest within 1.5 `scale` along the path (a bend spread over the
 spine and chest makes two peaks a bone apart on a noisy skeleton: one joint), away from
-branch nodes (where the curve skeleton turns by construction). A branch that turns at the
+branch nodes (where the curve skeleton turns by construction; on the trunk, between two
+branch nodes, twice as far). A branch that turns at the
 junction it leaves, with no joint found near its root, gets one there (`_turning_branches`:
 the neck of a nodding figure, whose skeleton runs straight from the chest junction to the
 head). Each joint is then placed at the centre its child bone turns about in its parent
@@ -265,7 +266,7 @@ def _turning_branches(union: UnionSkeleton, paths: list[list[int]], valence: np.
 def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
                   scale: float | None = None, symmetric: bool = True,
                   symmetry_tolerance: float = 0.15, junction_margin: float | None = None,
-                  localise: bool = True) -> Joints:
+                  trunk_margin: float | None = None, localise: bool = True) -> Joints:
     """Joints of a union skeleton from the change of its bones' rotations between poses.
 
     Parameters
@@ -285,6 +286,12 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         Nodes closer than this along a path to a branch node are not joints, mm; default
         `scale`. Where limbs leave the torso the curve skeleton turns by construction, and
         the turn moves between poses with the junction itself.
+    trunk_margin : float, optional
+        The same on a branch between two branch nodes (the trunk), mm; default 2 `scale`.
+        Where three or four branches meet, the skeleton's turn reaches farther along the
+        trunk: on the simulated humanoid's crouch the bend change right past one `scale`
+        from the pelvis junction peaks 13 mm off the spine, a false joint in five of eight
+        scan sets.
     localise : bool
         Place each joint on the axis of the bone that leaves it (see `_on_child_axis`)
         rather than on the skeleton node.
@@ -303,6 +310,8 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         scale = 0.055 * float(extent)
     if junction_margin is None:
         junction_margin = scale
+    if trunk_margin is None:
+        trunk_margin = 2.0 * scale
     n = ref.shape[0]
     adj = adjacency(n, union.edges)
     valence = np.array([sum(bool(shared[w]) for w in a) for a in adj])
@@ -316,7 +325,11 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref[path], axis=0), axis=1))])
         junctions = s[[k for k, u in enumerate(path) if valence[u] > 2]]
         if junctions.size:
-            change = np.where(np.abs(s[:, None] - junctions[None]).min(axis=1) < junction_margin, 0.0, change)
+            at = [k for k, u in enumerate(path) if valence[u] > 2]
+            margin = np.full(len(path), junction_margin)
+            for a, b in zip(at[:-1], at[1:]):
+                margin[a:b + 1] = trunk_margin
+            change = np.where(np.abs(s[:, None] - junctions[None]).min(axis=1) < margin, 0.0, change)
         for k, node in enumerate(path):
             score[node] = max(score[node], change[k])
             path_of.setdefault(node, path)

@@ -242,6 +242,23 @@ def test_a_scan_that_lost_a_limb_is_left_out_of_the_union(seed):
             assert near(np.linalg.norm(found - np.array(ref[name][0]), axis=1).min()), name
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_a_junction_that_moves_makes_no_trunk_joint(seed):
+    # In one scan the pelvis junction sits 6 mm forward, so the trunk and both legs turn into
+    # it. Along the trunk (between two junctions) the turn reaches past one bone scale: with
+    # a one-scale margin there it reads as a joint of the straight trunk; with the default
+    # two scales there is none.
+    data = scans(seed)
+    nodes, edges, ids, pose = data[2]
+    nodes = nodes.copy()
+    nodes[ids["pelvis"]] += [0.0, 6.0, 0.0]
+    data[2] = (nodes, edges, ids, pose)
+    u = union_skeleton([(n, e) for n, e, _, _ in data])
+    on_trunk = lambda j: [x for x in j.xyz() if abs(x[0]) < 8 and 150 < x[2] < 215]
+    assert on_trunk(detect_joints(u)) == []
+    assert len(on_trunk(detect_joints(u, trunk_margin=15.0))) == 1
+
+
 # --- extracted skeletons (issue 6) -------------------------------------------------------
 # The whole chain: four poses of the procedural humanoid, each sampled into a noisy cloud,
 # skeletonised, the union built and the joints detected. Every listed joint turns by more
