@@ -39,8 +39,8 @@ from skeleton.contraction import ContractionParams, ContractionResult, contract
 from skeleton.errors import ComponentsError, InputError
 from skeleton.model import Skeleton
 from skeleton.neighbourhood import default_k, local_delaunay_one_rings
-from skeleton.simplification import (SimplificationParams, break_spurious_cycles, centre_junctions, cluster_contracted,
-                                     collapse_to_skeleton, merge_close_branch_nodes, node_means,
+from skeleton.simplification import (SimplificationParams, centre_junctions, cluster_contracted,
+                                     collapse_to_skeleton, merge_close_branch_nodes, node_means, zip_spurious_cycles,
                                      point_to_skeleton_distances, prune_short_branches, refine_embedding,
                                      refine_ends, refine_junctions)
 
@@ -277,9 +277,13 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     anchors = node_means(C, labels, count)
     nodes = refine_embedding(P, normals, labels, anchors, sparams.anchor_weight)
     radii = _radii(P, labels, nodes, kedges, count)
-    opened = break_spurious_cycles(nodes, kedges, radii, sparams.cycle_factor)
-    if len(opened) != len(kedges):
-        labels, kedges = prune_short_branches(anchors, opened, radii, labels, sparams.prune_factor,
+    zipped, closed = zip_spurious_cycles(nodes, kedges, radii, labels, sparams.cycle_factor)
+    if len(closed) != len(kedges) or not np.array_equal(zipped, labels):
+        labels, kedges, count = _compact(zipped, closed)
+        anchors = node_means(C, labels, count)
+        radii = _radii(P, labels, refine_embedding(P, normals, labels, anchors, sparams.anchor_weight),
+                       kedges, count)
+        labels, kedges = prune_short_branches(anchors, kedges, radii, labels, sparams.prune_factor,
                                               sparams.support_fraction)
         labels, kedges, count = _compact(labels, kedges)
     anchors = node_means(C, labels, count)

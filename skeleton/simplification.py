@@ -34,9 +34,9 @@ are not connected on the surface stay apart. The steps:
    the junction. Lengths are measured between the nodes' contracted positions (a strip of
    surface that the collapse left hanging sits on the axis there, but on the surface once
    refined); the local radius is the largest radius among the junction and its other
-   neighbours. `break_spurious_cycles` opens a cycle whose own radius is below
+   neighbours. `zip_spurious_cycles` closes up a cycle whose own radius is below
    `cycle_factor` × the radius of the body around it (the ring that a hole in the sampling
-   contracts to). `merge_close_branch_nodes` merges branch nodes closer than
+   contracts to) by merging its two sides into the path down its middle. `merge_close_branch_nodes` merges branch nodes closer than
    `merge_factor` × their radius along the skeleton (one junction split in two).
 
 References
@@ -81,7 +81,7 @@ class SimplificationParams:
         radii apart, distinct junctions (pelvis and chest of a crouching humanoid) 3.5 or
         more.
     cycle_factor : float
-        A cycle whose radius is below this × the mean radius of its nodes is opened.
+        A cycle whose radius is below this × the mean radius of its nodes is zipped closed.
     junction_reach : float
         A branch node is centred in its junction within this × its radius (step 3).
     junction_tolerance : float
@@ -654,63 +654,84 @@ def _fundamental_cycles(count: int, adj: list[set[int]]) -> list[list[int]]:
     return cycles
 
 
-def break_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
-                          cycle_factor: float) -> np.ndarray:
-    """Open the cycles that encircle a hole in the sampling rather than a hole in the shape.
+def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, labels: np.ndarray,
+                        cycle_factor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Close up the cycles that encircle a hole in the sampling rather than a hole in the shape.
 
     A surface patch with a hole in its sampling contracts to a ring around the hole, on
-    the body's axis, as wide as the body is thick. A true handle (an arm resting on the
-    hip) encloses empty space that is much wider than the limbs around it. A cycle is
-    taken for spurious when its radius (mean distance of its nodes to their centroid) is
-    below `cycle_factor` × the mean local radius of its nodes. It is opened at its node
-    farthest (along the cycle) from the cycle's branch nodes, by removing the longer of
-    that node's two cycle edges: a ring around a hole is cut half-way along one side, and a
-    branch that the hole turned into a narrow loop (up the neck to the head and back) is
-    cut at its tip, which becomes an end again. What is left hanging is pruned by
-    `prune_short_branches` when short.
-    Repeated until no spurious cycle is left.
+    the body's axis, as wide as the body is thick; a branch that a hole turned into a
+    narrow loop (up the neck to the head and back) is such a ring too. A true handle (an arm
+    resting on the hip) encloses empty space much wider than the limbs around it. A cycle
+    is taken for spurious when its radius (mean distance of its nodes to their centroid) is
+    below `cycle_factor` × the mean local radius of its nodes. Its two sides are then
+    zipped together from its tip, the node farthest (along the cycle) from the cycle's
+    branch nodes: the nodes at equal distance from the tip along either side are merged,
+    up to the far point of the ring. The ring becomes the path down its middle, branches
+    that left it on opposite sides (two arms around a hole in the chest) meet at one node,
+    and the tip (the top of the head) is an end again. Repeated until no spurious cycle
+    is left; positions of merged nodes are the means of their members.
 
     Returns
     -------
-    edges : (E', 2) int64
+    labels, edges : as in `prune_short_branches`
     """
-    adj = _adjacency_lists(len(nodes), edges)
+    count = len(nodes)
+    owner = np.arange(count)
+    pos = nodes.copy()
+    rad = radii.astype(np.float64).copy()
+    e = edges
     while True:
+        adj = _adjacency_lists(count, e)
         worst = None
-        for cyc in _fundamental_cycles(len(nodes), adj):
-            p = nodes[cyc]
+        for cyc in _fundamental_cycles(count, adj):
+            p = pos[cyc]
             loop_radius = float(np.linalg.norm(p - p.mean(0), axis=1).mean())
-            score = loop_radius / max(float(radii[cyc].mean()), 1e-12)
+            score = loop_radius / max(float(rad[cyc].mean()), 1e-12)
             if score < cycle_factor and (worst is None or score < worst[0]):
                 worst = (score, cyc)
         if worst is None:
             break
         cyc = worst[1]
         ring = len(cyc)
-        step = [float(np.linalg.norm(nodes[cyc[i]] - nodes[cyc[(i + 1) % ring]])) for i in range(ring)]
+        step = np.array([np.linalg.norm(pos[cyc[i]] - pos[cyc[(i + 1) % ring]]) for i in range(ring)])
         branch = [i for i in range(ring) if len(adj[cyc[i]]) > 2]
-        # distance along the cycle from each of its nodes to the nearest branch node
-        far = np.zeros(ring) if not branch else np.full(ring, np.inf)
+        far = np.full(ring, np.inf) if branch else np.zeros(ring)
         for b in branch:
-            d = 0.0
-            for t in range(ring):                       # forwards
-                i = (b + t) % ring
-                far[i] = min(far[i], d)
-                d += step[i]
-            d = 0.0
-            for t in range(ring):                       # backwards
-                i = (b - t) % ring
-                far[i] = min(far[i], d)
-                d += step[(i - 1) % ring]
+            fwd = np.concatenate([[0.0], np.cumsum(step[[(b + t) % ring for t in range(ring - 1)]])])
+            bwd = np.concatenate([[0.0], np.cumsum(step[[(b - t - 1) % ring for t in range(ring - 1)]])])
+            idx_f = [(b + t) % ring for t in range(ring)]
+            idx_b = [(b - t) % ring for t in range(ring)]
+            far[idx_f] = np.minimum(far[idx_f], fwd)
+            far[idx_b] = np.minimum(far[idx_b], bwd)
         tip = int(np.argmax(far)) if branch else int(np.argmax(step))
-        before, after = (tip - 1) % ring, tip
-        k = before if step[before] >= step[after] else after
-        a, b = cyc[k], cyc[(k + 1) % ring]
-        adj[a].discard(b)
-        adj[b].discard(a)
-    kept = np.array(sorted({(min(a, b), max(a, b)) for a in range(len(nodes)) for b in adj[a]}),
-                    np.int64).reshape(-1, 2)
-    return kept
+        total = float(step.sum())
+        side_a = [(tip + t) % ring for t in range(1, ring)]
+        side_b = [(tip - t) % ring for t in range(1, ring)]
+        arc_a = np.cumsum(step[[(tip + t - 1) % ring for t in range(1, ring)]])
+        arc_b = np.cumsum(step[[(tip - t) % ring for t in range(1, ring)]])
+        keep_a, keep_b = arc_a <= 0.5 * total, arc_b < 0.5 * total
+        a_nodes = [cyc[i] for i, k in zip(side_a, keep_a) if k]
+        b_nodes = [cyc[i] for i, k in zip(side_b, keep_b) if k]
+        if not a_nodes or not b_nodes:
+            a_nodes, b_nodes = [cyc[side_a[0]]], [cyc[side_b[0]]]
+        aa, bb = arc_a[keep_a] if keep_a.any() else arc_a[:1], arc_b[keep_b] if keep_b.any() else arc_b[:1]
+        pairs = [(a, b_nodes[int(np.argmin(np.abs(bb - s)))]) for a, s in zip(a_nodes, aa)]
+        pairs += [(a_nodes[int(np.argmin(np.abs(aa - s)))], b) for b, s in zip(b_nodes, bb)]
+        for a, b in pairs:
+            ra, rb = a, b
+            while owner[ra] != ra:
+                ra = owner[ra]
+            while owner[rb] != rb:
+                rb = owner[rb]
+            if ra != rb:
+                owner[rb] = ra
+        owner = _resolve(owner)
+        members = np.bincount(owner, minlength=count).astype(np.float64)
+        pos = np.stack([np.bincount(owner, nodes[:, c], count) for c in range(3)], 1) / np.maximum(members, 1)[:, None]
+        rad = np.bincount(owner, radii, count) / np.maximum(members, 1)
+        e = owner[edges]
+        e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
+    return owner[labels], e
 
 
 def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,

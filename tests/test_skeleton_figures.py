@@ -95,7 +95,7 @@ def test_hand_on_hip_keeps_its_loop():
 
 def test_missing_patches_do_not_make_cycles(humanoid_rest):
     # With 10 % of the surface gone in patches, the chest ring around a hole contracts to a
-    # loop; the cycle rule opens it (and without the rule the loop is there).
+    # loop; the cycle rule zips it closed (and without the rule the loop is there).
     fig = humanoid_rest
     pts, _ = sample_cloud(fig, 6000, missing_fraction=0.1, seed=1)
     skel = run_extraction(pts).skeleton

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from skeleton.simplification import (break_spurious_cycles, centre_junctions, collapse_to_skeleton,
-                                     merge_close_branch_nodes, prune_short_branches)
+from skeleton.simplification import (centre_junctions, collapse_to_skeleton, merge_close_branch_nodes,
+                                     prune_short_branches, zip_spurious_cycles)
 
 from skeleton_shapes import capsule_union
 
@@ -42,9 +42,9 @@ def test_short_spur_is_pruned_and_its_points_go_to_the_junction():
     assert not np.isin(e2, [11, 12, 13, 14, 15]).any()
 
 
-def test_narrow_loop_is_cut_at_its_tip_and_a_wide_one_kept():
+def test_narrow_loop_is_zipped_from_its_tip_and_a_wide_one_kept():
     # a "head" loop: two paths from a junction up to a tip 60 mm above, 6 mm apart, on a
-    # body of radius 10; the tip must become an end
+    # body of radius 10; it must become one path up the middle with the tip an end
     left = _chain([0, -3, 0], [0, -3, 60], 4)
     right = _chain([0, 3, 60], [0, 3, 0], 4)
     nodes = np.array([np.zeros(3), *left, np.array([0, 0, 66.0]), *right, np.array([0, 0, -80.0]),
@@ -52,13 +52,34 @@ def test_narrow_loop_is_cut_at_its_tip_and_a_wide_one_kept():
     ring = list(range(0, 10))
     edges = [[ring[i], ring[i + 1]] for i in range(9)] + [[9, 0], [0, 10], [0, 11]]
     radii = np.full(len(nodes), 10.0)
-    out = break_spurious_cycles(nodes, np.array(edges), radii, cycle_factor=2.5)
+    labels = np.arange(len(nodes))
+    new_labels, out = zip_spurious_cycles(nodes, np.array(edges), radii, labels, cycle_factor=2.5)
+    used = np.unique(new_labels)
     deg = np.bincount(out.ravel(), minlength=len(nodes))
-    assert len(out) == len(edges) - 1
-    assert deg[5] == 1                                # the tip (0, 0, 66) is an end again
+    assert len(out) == len(used) - 1                  # a tree
+    assert deg[new_labels[5]] == 1                    # the tip (0, 0, 66) is an end again
+    # the two sides are merged pairwise at equal heights: 1 with 9, ..., 4 with 6
+    assert all(new_labels[a] == new_labels[b] for a, b in ((1, 9), (2, 8), (3, 7), (4, 6)))
+    assert deg[new_labels[0]] == 3 and new_labels[10] == 10 and new_labels[11] == 11
     # the same loop around a body of radius 1 mm encloses empty space: kept
-    kept = break_spurious_cycles(nodes, np.array(edges), np.full(len(nodes), 1.0), cycle_factor=2.5)
-    assert len(kept) == len(edges)
+    kept_labels, kept = zip_spurious_cycles(nodes, np.array(edges), np.full(len(nodes), 1.0), labels,
+                                            cycle_factor=2.5)
+    assert len(kept) == len(edges) and np.array_equal(kept_labels, labels)
+
+
+def test_ring_around_a_hole_in_a_chest_becomes_one_junction():
+    # a hole in the chest's sampling: the spine (node 0) ends in a ring that goes up either
+    # side, past one arm each (nodes 2 and 8), up the neck to the top of the head (node 5);
+    # zipped from the head down, the arms leave one node and the head is an end again
+    ring = [[0, 0, 0], [-12, 0, 10], [-14, 0, 25], [-6, 0, 45], [-3, 0, 70], [0, 0, 90],
+            [3, 0, 70], [6, 0, 45], [14, 0, 25], [12, 0, 10]]
+    nodes = np.array(ring + [[0, 0, -40], [-60, 0, 20], [60, 0, 20]], float)
+    edges = [[i, (i + 1) % 10] for i in range(10)] + [[0, 10], [2, 11], [8, 12]]
+    radii = np.full(len(nodes), 15.0)
+    new_labels, out = zip_spurious_cycles(nodes, np.array(edges), radii, np.arange(len(nodes)), 2.5)
+    deg = np.bincount(out.ravel(), minlength=len(nodes))
+    assert new_labels[2] == new_labels[8] and deg[new_labels[2]] == 4
+    assert deg[new_labels[5]] == 1 and len(out) == len(np.unique(new_labels)) - 1
 
 
 def test_split_junction_is_merged_but_a_loop_is_not_closed():
