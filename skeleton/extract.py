@@ -295,7 +295,7 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     radii = _radii(P, labels, nodes, kedges, count)
     nodes = refine_junctions(nodes, kedges, radii)
     nodes = centre_junctions(P, nodes, kedges, radii, sparams.junction_reach, sparams.junction_tolerance)
-    nodes = refine_ends(P, labels, nodes, kedges, radii)
+    nodes = refine_ends(P, labels, nodes, kedges, radii, edges)
     radii = _radii(P, labels, nodes, kedges, count)
     timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t
     counts["final"] += count

@@ -431,7 +431,7 @@ def centre_junctions(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, r
 
 
 def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
-                radii: np.ndarray) -> np.ndarray:
+                radii: np.ndarray, surface_edges: np.ndarray | None = None) -> np.ndarray:
     """Put each end node one local radius below the tip of its branch.
 
     An end node centred on its own points sits at their mean position along the branch,
@@ -441,14 +441,18 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     the branch axis (r the node's radius; the 90th percentile of their distance along the
     axis, robust to noise), ρ is fitted to the points of the cap (lateral² = 2ρδ − δ² at
     depth δ < r below the tip, least squares, clamped to [r/4, r]), and the node is moved
-    along the axis to tip − ρ. The axis points from the end node to the point farthest from
-    the node ≈ 2 r back along the branch (so a foot bent at the ankle is followed along
-    the foot). Moves of more than 2 r are not made.
+    along the axis to tip − ρ. The axis points from the end node to the tip: the point of
+    the end node and its neighbour farthest along the surface graph D (`surface_edges`)
+    from the neighbour's points, or without D the point farthest in space from the node
+    ≈ 2 r back along the branch. Along the surface a foot bent at the ankle is followed to
+    the toe even when the shin slopes back towards the heel (a crouch), where the heel is
+    the farther in space. Moves of more than 2 r are not made.
 
     Parameters
     ----------
     points : (n, 3) mm ; labels : (n,) node of each point ; nodes : (N, 3) mm ;
     edges : (E, 2) ; radii : (N,) mm
+    surface_edges : (F, 2) int64, optional, edges of D over `points`
 
     Returns
     -------
@@ -473,7 +477,10 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
             continue
         # the tip is the point farthest from the branch behind the end (a foot bent at
         # the ankle points along the foot, not along the shin)
-        far = points[ids[np.argmax(np.linalg.norm(points[ids] - nodes[cur], axis=1))]]
+        if surface_edges is not None:
+            far = points[_geodesic_tip(points, surface_edges, ids, order[bounds[first]:bounds[first + 1]])]
+        else:
+            far = points[ids[np.argmax(np.linalg.norm(points[ids] - nodes[cur], axis=1))]]
         axis = far - nodes[e]
         if np.linalg.norm(axis) == 0:
             continue
@@ -498,6 +505,20 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         if abs(shift) <= 2 * r:
             out[e] = nodes[e] + shift * axis
     return out
+
+
+def _geodesic_tip(points: np.ndarray, surface_edges: np.ndarray, region: np.ndarray,
+                  sources: np.ndarray) -> int:
+    """Point of `region` farthest along D (within the region) from any of `sources`."""
+    local = np.full(len(points), -1, np.int64)
+    local[region] = np.arange(len(region))
+    e = local[surface_edges]
+    e = e[(e >= 0).all(1)]
+    w = np.linalg.norm(points[region[e[:, 0]]] - points[region[e[:, 1]]], axis=1)
+    g = sp.csr_matrix((np.maximum(w, 1e-9), (e[:, 0], e[:, 1])), shape=(len(region),) * 2)
+    d = dijkstra(g, directed=False, indices=local[sources], min_only=True)
+    d[~np.isfinite(d)] = -1.0
+    return int(region[int(np.argmax(d))])
 
 
 def node_means(values: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:

@@ -84,6 +84,17 @@ def test_noisy_humanoid_at_20k_points_has_its_pelvis_in_the_pelvis(humanoid_rest
     assert gap < 0.02 * fig.height_mm, gap / fig.height_mm
 
 
+def test_crouching_humanoid_ends_at_its_toes():
+    # Crouched, the shins slope back towards the heels; each foot collapses into one end
+    # node, and the tip of the branch is followed along the surface to the toe (in space
+    # the heel is the farther from the shin; the end was 10 % of the height off there).
+    fig = make_figure("humanoid", "crouch")
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=1)
+    skel = run_extraction(pts).skeleton
+    assert len(skel.ends()) == 5 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
+    _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.03, end=0.02)
+
+
 def test_hand_on_hip_keeps_its_loop():
     fig = make_figure("humanoid", "hand_on_hip")
     pts, _ = sample_cloud(fig, 5000, seed=1)
