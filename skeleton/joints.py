@@ -13,12 +13,13 @@ other pose within a small slack along the path. Joints are the nodes whose score
 `threshold_deg` and is the largest within 1.5 `scale` along the path (a bend spread over the
 spine and chest makes two peaks a bone apart on a noisy skeleton: one joint), away from
 branch nodes (where the curve skeleton turns by construction; on the trunk, between two
-branch nodes, twice as far). A branch that turns at the
-junction it leaves, with no joint found near its root, gets one there (`_turning_branches`:
-the neck of a nodding figure, whose skeleton runs straight from the chest junction to the
-head). Each joint is then placed at the centre its child bone turns about in its parent
-bone's frame (`_on_child_axis`), not on the skeleton node, which runs a centimetre inside
-shoulders and hips; peaks that land on one joint are merged.
+branch nodes, twice as far). A branch that turns at the junction it leaves, with no joint
+found near its root, gets one there (`_turning_branches`: the neck of a nodding figure,
+whose skeleton runs straight from the chest junction to the head). Each joint is then placed
+at the centre its child bone turns about in its parent bone's frame (`_on_child_axis`), not
+on the skeleton node, which runs a centimetre inside shoulders and hips, and, for an elbow
+or a knee, at the distance along the limb where its bends put it (`_anchored`); peaks that
+land on one joint are merged.
 
 A figure seldom moves every joint in the poses it was scanned in. Symmetric limbs (sibling
 leaf branches of one branch node whose lengths agree within `symmetry_tolerance`) share their
@@ -402,9 +403,89 @@ def _rigid(src: np.ndarray, dst: np.ndarray, flat: float = 0.2) -> tuple[np.ndar
     return R, cd - R @ cs
 
 
+def _anchored(union: UnionSkeleton, path: list[int], k: int, child: np.ndarray,
+              junctions: list[float], earlier: list[float], scale: float, spread: float,
+              min_deg: float) -> np.ndarray | None:
+    """(3,) reference-pose position of the joint at `path[k]` from where the limb bends,
+    mm, or None.
+
+    For a joint that follows another on its limb (an elbow, a knee), in every used pose
+    whose bones (lines fitted to the path from the previous joint, at most 2 `scale`, up to
+    `scale`/2 before the node, and to `child`) turn by more than `min_deg` the two axes
+    meet at the bend; its arc distance along the path from the limb's leaf end, or from
+    the junction the limb leaves, is a property of the body when the skeleton holds that
+    end in place. When at least two poses bend and one of the two distances agrees within
+    `spread` `scale` between them (on the simulated humanoid the elbow's distance from the
+    hand end within 2 mm, where the junction end drifts by 20 mm), the joint is the point
+    of the reference's child axis at that distance (the median) in the reference pose:
+    no parent registration involved. The leaf end is no anchor when the reference's limb
+    is more than 10 % shorter than the bending poses' (it lost its end: a crouch's feet)."""
+    if not earlier or (junctions and earlier[-1] < junctions[-1]):
+        return None
+    ref = union.positions[union.reference][path]
+    s_ref = _arc(ref)
+    lo = max([s_ref[k] - 2.0 * scale, earlier[-1] + scale / 2.0] + junctions[-1:])
+    proximal = (s_ref >= lo) & (s_ref <= s_ref[k] - scale / 2.0)
+    if proximal.sum() < 2:
+        return None
+    j = max([i for i in range(k) if s_ref[i] in junctions], default=0)
+    from_leaf, from_junction, lengths = [], [], []
+    for p in np.flatnonzero(union.used):
+        poly = union.positions[p][path]
+        if not np.isfinite(poly).all():
+            continue
+        c1, d1 = _line(poly[proximal])
+        c2, d2 = _line(poly[child])
+        if 1.0 - np.dot(d1, d2) ** 2 < np.sin(np.radians(min_deg)) ** 2:
+            continue
+        s = _arc(poly)
+        at = _arc_position(poly, s, _closest_point(c1, d1, c2, d2))
+        from_leaf.append(s[-1] - at)
+        from_junction.append(at - s[j])
+        lengths.append(s[-1] - s[j])
+    if len(from_leaf) < 2:
+        return None
+    spreads = [np.ptp(from_leaf), np.ptp(from_junction)]
+    if s_ref[-1] - s_ref[j] < 0.9 * np.median(lengths):
+        spreads[0] = np.inf
+    if min(spreads) > spread * scale:
+        return None
+    at = s_ref[-1] - np.median(from_leaf) if spreads[0] <= spreads[1] else s_ref[j] + np.median(from_junction)
+    c, d = _line(ref[child])
+    return c + d * np.dot(_points_at(ref, s_ref, np.array([at]))[0] - c, d)
+
+
+def _arc(poly: np.ndarray) -> np.ndarray:
+    """(L,) cumulative arc length of a polyline's vertices, mm."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
+
+
+def _line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid and unit principal axis of (K, 3) points."""
+    c = points.mean(axis=0)
+    return c, np.linalg.svd(points - c, full_matrices=False)[2][0]
+
+
+def _arc_position(poly: np.ndarray, s: np.ndarray, x: np.ndarray) -> float:
+    """Arc length along polyline `poly` (vertex arcs `s`) of its point nearest `x`, mm."""
+    seg = np.diff(poly, axis=0)
+    t = np.clip(np.einsum("ij,ij->i", x - poly[:-1], seg) / np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-12), 0, 1)
+    i = int(np.argmin(np.linalg.norm(poly[:-1] + t[:, None] * seg - x, axis=1)))
+    return float(s[i] + t[i] * np.linalg.norm(seg[i]))
+
+
+def _closest_point(c1: np.ndarray, d1: np.ndarray, c2: np.ndarray, d2: np.ndarray) -> np.ndarray:
+    """Midpoint of the closest points of two non-parallel lines (point c, unit direction d)."""
+    A = np.array([[1.0, -np.dot(d1, d2)], [np.dot(d1, d2), -1.0]])
+    u, v = np.linalg.solve(A, [np.dot(c2 - c1, d1), np.dot(c2 - c1, d2)])
+    return (c1 + u * d1 + c2 + v * d2) / 2.0
+
+
 def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set[int],
                    branch_nodes: np.ndarray, scale: float, prior: float = 0.05,
-                   reference_weight: float = 10.0, robust: float = 0.65) -> np.ndarray:
+                   reference_weight: float = 10.0, robust: float = 0.65,
+                   anchor_spread: float = 0.4, anchor_min_deg: float = 12.0,
+                   anchor_weight: float = 10.0) -> np.ndarray:
     """(P, 3) position of the joint at `node` in every pose, mm: the centre the bone leaving
     it turns about.
 
@@ -425,7 +506,9 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
     parent that bends itself (a crouching trunk), pass 5–15 mm off; and a line weighs less
     the farther it passes from the point (Cauchy weights `robust` `scale` wide, six
     reweightings), so that one pose registered badly does not drag the joint along its
-    axis. The result is carried back to every pose by the same parent motions."""
+    axis. Where the limb's bends put the joint at a consistent distance along it
+    (`_anchored`), that point pulls with weight `anchor_weight`. The result is carried
+    back to every pose by the same parent motions."""
     k = path.index(node)
     P = union.n_poses
     out = union.positions[:, node].copy()
@@ -472,6 +555,7 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
         lines.append((np.eye(3) - np.outer(d, d), c, reference_weight if p == ref_i else 1.0))
         if p == ref_i:
             x0 = c + d * np.dot(ref[k] - c, d)
+    anchor = _anchored(union, path, k, child, junctions, earlier, scale, anchor_spread, anchor_min_deg)
     # Iteratively reweighted: a line that passes far from the estimate (a pose whose parent
     # registration is off) weighs less (Cauchy weights, `robust` * `scale` wide).
     n_lines = len(lines)
@@ -479,6 +563,9 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
     for _ in range(6):
         A = prior * n_lines * np.eye(3)
         b = prior * n_lines * x0
+        if anchor is not None:
+            A += anchor_weight * np.eye(3)
+            b += anchor_weight * anchor
         for M, c, wgt in lines:
             w = wgt / (1.0 + (float(np.linalg.norm(M @ (x - c))) / (robust * scale)) ** 2)
             A += w * M

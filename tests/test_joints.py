@@ -259,6 +259,34 @@ def test_a_junction_that_moves_makes_no_trunk_joint(seed):
     assert len(on_trunk(detect_joints(u, trunk_margin=15.0))) == 1
 
 
+def test_an_elbow_is_placed_by_its_distance_from_the_hand():
+    # In one scan the chest junction sits 18 mm towards the left arm, so the union's nodes
+    # slide along that arm and the upper arm registers 1-3 mm off along its axis. The elbow
+    # bends in two poses, 70 mm of skeleton from the hand end in both: placed at that
+    # distance on the reference's forearm axis it lands within a millimetre (1.5-3.5 mm
+    # through the registration alone).
+    import functools
+    from skeleton import joints
+    ps = [JOINTED, posed(posed(JOINTED, "l_hand", 0.9), "l_elbow", 0.4, (1, 0, 0)),
+          posed(JOINTED, "l_hand", -0.7, (0, 0, 1)), posed(JOINTED, "l_elbow", -0.5)]
+    worst = {0.0: 0.0, 10.0: 0.0}
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        data = [stick(dict(p, chest=((18.0, 0.0, 215.0), "pelvis")) if k == 2 else p,
+                      step=rng.uniform(3, 5), rng=rng, noise=0.3)[:2] for k, p in enumerate(ps)]
+        u = union_skeleton(data)
+        true = np.array(ps[u.reference]["l_elbow"][0], float)
+        for weight in worst:
+            place = joints._on_child_axis
+            joints._on_child_axis = functools.partial(place, anchor_weight=weight)
+            try:
+                found = detect_joints(u).xyz()
+            finally:
+                joints._on_child_axis = place
+            worst[weight] = max(worst[weight], np.linalg.norm(found - true, axis=1).min())
+    assert worst[10.0] < 1.2 < 2.0 < worst[0.0], worst
+
+
 # --- extracted skeletons (issue 6) -------------------------------------------------------
 # The whole chain: four poses of the procedural humanoid, each sampled into a noisy cloud,
 # skeletonised, the union built and the joints detected. Every listed joint turns by more
