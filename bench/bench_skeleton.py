@@ -7,7 +7,10 @@ the surface missing in patches. Both systems get the same points. Figures, per c
 - topology: ends, branch nodes and independent cycles equal to the ground truth's
   (the bones plus the loop-closing edges of the pose) — 1 or 0;
 - node error: distance of the skeleton nodes to the nearest true bone, mean and 95th
-  percentile, % of the figure's height;
+  percentile, % of the figure's height. The bones are not everywhere on the shape's
+  medial axis: the quadruped's spine bone runs 2–4 mm (1.2–2.3 % of its height) above the
+  middle of its trunk between y = −10 and 20 mm (top and bottom of the trunk measured on
+  a 200k-point sample), so a centred curve skeleton has a p95 near 2 % there;
 - junction error: for each true branch joint, the distance to the nearest skeleton branch
   node, the largest over the joints, % of height (100 when there is no branch node); each
   joint's own error is printed too (``junction/<joint>``). The true branch joints are the
