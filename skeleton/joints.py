@@ -134,11 +134,6 @@ def _points_at(poly: np.ndarray, s: np.ndarray, targets: np.ndarray) -> np.ndarr
     return np.stack([np.interp(targets, s, poly[:, c]) for c in range(3)], axis=-1)
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.where(n > 0, n, 1.0)
-
-
 def _minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(…, 3, 3) smallest rotations taking unit vectors `a` onto `b` (Rodrigues)."""
     v = np.cross(a, b)
