@@ -313,11 +313,12 @@ def extracted():
 def test_joints_on_skeletons_extracted_from_noisy_clouds(extracted):
     """The issue's figure is all nine listed joints within 3 % of the height and at most one
     false joint (a detection near no articulation of the figure). Measured on this scan set
-    (10k points, seed 1) with the extraction of commit c0c9ecf: 9 of 9 found (the neck at
-    6 mm), 2 false (the crouch's ankles, placed 9-19 mm off: its skeleton cuts the corners
-    of the folded legs). With the extraction before b89c9ae it was 8 of 9 (the neck, which
-    in nod turns only where the skeleton leaves the chest junction, placed 11 mm low) and 3
-    false. Asserted: elbows and knees found, at least 8 of 9, at most 2 false."""
+    (10k points, seed 1) with the extraction of commit 5446a21: 9 of 9 found (the neck at
+    6 mm), 2 false (the crouch's left ankle 13 mm off and a joint near its right toes: its
+    skeleton cuts the corners of the folded legs). With the extraction before b89c9ae it was
+    8 of 9 (the neck, which in nod turns only where the skeleton leaves the chest junction,
+    placed 11 mm low) and 3 false. Asserted: elbows and knees found, at least 8 of 9, at
+    most 2 false."""
     figures, skeletons, height = extracted
     u = union_skeleton(skeletons)
     j = detect_joints(u)
