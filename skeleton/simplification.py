@@ -438,8 +438,9 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     short of the end by about half its extent. The end of a limb (the centre of its end cap,
     where a rig puts the end joint) lies one cap radius ρ below the tip of the surface: the
     tip is found among the points of the end node and its neighbour that lie within r/2 of
-    the branch axis (r the node's radius; the 90th percentile of their distance along the
-    axis, robust to noise), ρ is fitted to the points of the cap (lateral² = 2ρδ − δ² at
+    the branch axis (r the larger radius of the two, as a small node at the very tip holds
+    few points; the 90th percentile of their distance along the axis, robust to noise), ρ
+    is fitted to the points of the cap (lateral² = 2ρδ − δ² at
     depth δ < r below the tip, least squares, clamped to [r/4, r]), and the node is moved
     along the axis to tip − ρ. The axis points from the end node to the tip: the point of
     the end node and its neighbour farthest along the surface graph D (`surface_edges`)
@@ -463,9 +464,11 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     bounds = np.searchsorted(labels[order], np.arange(len(nodes) + 1))
     out = nodes.copy()
     for e in [v for v in range(len(nodes)) if len(adj[v]) == 1]:
-        r = float(radii[e])
         prev, cur, dist = e, next(iter(adj[e])), 0.0
         first = cur
+        # a small node at the very tip holds few points and has a small radius; its
+        # neighbour sees the same cross-section
+        r = float(max(radii[e], radii[first]))
         while True:
             dist += float(np.linalg.norm(nodes[cur] - nodes[prev]))
             if dist >= 2 * r or len(adj[cur]) != 2:

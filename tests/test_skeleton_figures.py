@@ -104,6 +104,19 @@ def test_hand_on_hip_keeps_its_loop():
     _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.07, end=0.03)
 
 
+def test_noisy_hand_on_hip_ends_within_2_percent():
+    # With noise the top of the head comes out as a small node of a few dozen points and a
+    # radius of 6 mm; the end is placed with its neighbour's radius (16 mm), which the
+    # head's cap needs (it was 2.7 % of the height off, 8 mm too high).
+    fig = make_figure("humanoid", "hand_on_hip")
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=1)
+    skel = run_extraction(pts).skeleton
+    assert skel.cycle_count() == 1 and len(skel.ends()) == 4
+    _, ends, _ = _truth(fig)
+    gap = np.linalg.norm(fig.joints[ends][:, None] - skel.nodes[skel.ends()][None], axis=2).min(1)
+    assert (gap < 0.02 * fig.height_mm).all(), gap / fig.height_mm
+
+
 def test_missing_patches_do_not_make_cycles(humanoid_rest):
     # With 10 % of the surface gone in patches, the chest ring around a hole contracts to a
     # loop; the cycle rule zips it closed (and without the rule the loop is there).
