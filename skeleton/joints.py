@@ -209,6 +209,15 @@ def bend_change(union: UnionSkeleton, path: list[int], scale: float,
     return change
 
 
+def measured(union: UnionSkeleton, path: list[int], scale: float) -> np.ndarray:
+    """(L,) bool: the nodes of `path` whose bend `bend_change` measures, those with at least
+    `scale` of path on both sides in every used pose."""
+    poly = union.positions[union.used][:, path]
+    s = np.concatenate([np.zeros((len(poly), 1)),
+                        np.cumsum(np.linalg.norm(np.diff(poly, axis=1), axis=2), axis=1)], axis=1)
+    return ((s >= scale - 1e-9) & (s <= s[:, -1:] - scale + 1e-9)).all(axis=0)
+
+
 def junction_change(union: UnionSkeleton, path: list[int], k: int, scale: float) -> float:
     """Largest change between any two used poses of the turn at branch node `path[k]`, degrees.
 
@@ -326,11 +335,17 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
             for a, b in zip(at[:-1], at[1:]):
                 margin[a:b + 1] = trunk_margin
             change = np.where(np.abs(s[:, None] - junctions[None]).min(axis=1) < margin, 0.0, change)
+        # A peak must be seen to fall on its leaf side: where the bend change still rises
+        # at the last measured node, the rise comes from the end's own shape (on the
+        # simulated humanoid a 21 degree ramp towards the head's tip in half the scan
+        # sets, which blocked the neck found at the junction, `_turning_branches`).
+        seen = measured(union, path, scale)
+        falls = np.append(seen[1:], False)
         for k, node in enumerate(path):
             score[node] = max(score[node], change[k])
             path_of.setdefault(node, path)
             near = np.abs(s - s[k]) <= 1.5 * scale
-            if change[k] > threshold_deg and change[k] >= change[near].max():
+            if change[k] > threshold_deg and change[k] >= change[near].max() and falls[k]:
                 peak[node] = True
                 path_of[node] = path
     nodes = list(np.flatnonzero(peak))

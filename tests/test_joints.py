@@ -332,3 +332,18 @@ def test_joints_on_skeletons_extracted_from_noisy_clouds(extracted):
     rig = np.array([x for x, n in zip(ref.joints, ref.joint_names) if not n.endswith("_end")])
     false = np.linalg.norm(rig[:, None] - j.xyz()[None], axis=2).min(axis=0) >= tol
     assert false.sum() <= 2, j.xyz()[false].round(1)
+
+
+def test_a_bend_within_a_bone_of_the_tip_makes_no_joint():
+    # The last 10 mm of the head (less than the 16 mm bone scale) turns in one pose: the
+    # bend change rises towards the tip up to the last node it is measured at and is never
+    # seen to fall, so it is the end's shape, not a joint (without the rule: one at z 282-284
+    # in all four seeds).
+    crowned = dict(JOINTED, head=((0, 0, 285), "neck"), crown=((0, 0, 295), "head"))
+    ps = [crowned, posed(crowned, "crown", 1.0, (1, 0, 0)), posed(crowned, "l_elbow", 0.7),
+          posed(crowned, "r_elbow", -0.6, (1, 0, 0))]
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        u = union_skeleton([stick(p, step=rng.uniform(3, 5), rng=rng, noise=0.3)[:2] for p in ps])
+        x = detect_joints(u).xyz()
+        assert not (x[:, 2] > 260).any(), (seed, np.round(x[x[:, 2] > 260], 1))
