@@ -243,15 +243,18 @@ def _turning_branches(union: UnionSkeleton, paths: list[list[int]], valence: np.
                       joints: list[int], threshold_deg: float, scale: float,
                       reach: float = 4.0, offset: float = 1.5) -> list[tuple[int, list[int], float]]:
     """(node, path, change) of a joint for every branch that turns at the junction it leaves
-    by more than `threshold_deg` (`junction_change`) with no joint in `joints` within `reach`
-    `scale` of that junction along it.
+    by more than `threshold_deg` (`junction_change`, scaled up from the chord to the joint:
+    see below) with no joint in `joints` within `reach` `scale` of that junction along it.
 
     In nod the curve skeleton runs straight from the chest junction to the head, 20 mm below
     the neck that turns: the turn shows only at the junction, where `bend_change` does not
     look. The joint goes on the branch's node `offset` `scale` past the junction, whose
     child bone then starts clear of the junction; it is placed like any other
     (`_on_child_axis`). Limbs whose first joint was found near their root (shoulders, hips)
-    are left alone."""
+    are left alone. The chord from the junction to the branch's end turns by about b / (a + b)
+    of the joint's turn (a the joint's distance past the junction, b the length beyond it):
+    a nod of 32 degrees turns the extracted head branch by 16-41 degrees at the junction,
+    under the 20 degree threshold in three of twelve scan sets."""
     ref = union.positions[union.reference]
     found: list[tuple[int, list[int], float]] = []
     for path in paths:
@@ -261,9 +264,15 @@ def _turning_branches(union: UnionSkeleton, paths: list[list[int]], valence: np.
                 continue
             if any(u in joints for u, sk in zip(path[k + 1:], s[k + 1:]) if sk - s[k] <= reach * scale):
                 continue
-            change = junction_change(union, path, k, scale)
             beyond = [i for i in range(k + 1, len(path)) if s[i] - s[k] >= offset * scale]
-            if change > threshold_deg and beyond and all(path[beyond[0]] != u for u, _, _ in found):
+            if not beyond or s[-1] <= s[beyond[0]]:
+                continue
+            # The skeleton runs as a chord from the junction to the branch's end, which
+            # turns by less than the joint `a` past the junction: by about b / (a + b)
+            # of it, b the length beyond the joint.
+            a, b = s[beyond[0]] - s[k], s[-1] - s[beyond[0]]
+            change = junction_change(union, path, k, scale) * (a + b) / b
+            if change > threshold_deg and all(path[beyond[0]] != u for u, _, _ in found):
                 found.append((path[beyond[0]], path, change))
     return found
 

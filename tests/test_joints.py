@@ -176,14 +176,16 @@ def test_a_branch_that_turns_only_at_its_junction_gets_a_joint():
     # skeleton of a nodding figure does) every pose's skeleton runs straight from the
     # junction to the head: the turn shows only at the junction. A joint is found on the
     # head branch, placed 10-19 mm from the neck (the axes meet towards the junction); with
-    # no turn there is none within 35 mm.
+    # no turn there is none within 35 mm. A 26 degree nod turns the chord from the
+    # junction by only 18 degrees, under the threshold: the chord's turn is scaled up by the
+    # branch's length over its length beyond the joint.
     def straight_head(p):
         q = {k: v for k, v in p.items() if k != "neck"}
         q["head"] = (p["head"][0], "chest")
         return q
 
     neck = np.array(JOINTED["neck"][0], float)
-    for angle, near in ((0.6, lambda d: d < 20.0), (0.0, lambda d: d > 35.0)):
+    for angle, near in ((0.6, lambda d: d < 20.0), (0.45, lambda d: d < 20.0), (0.0, lambda d: d > 35.0)):
         for seed in range(3):
             rng = np.random.default_rng(seed)
             ps = [straight_head(JOINTED), straight_head(posed(JOINTED, "head", angle, (1, 0, 0))),
