@@ -319,7 +319,9 @@ def test_transfer_with_a_cloud_gives_a_skinned_glb_that_passes_the_khronos_valid
 
 def test_a_glb_clip_chosen_by_name_onto_the_target(service, humanoid):
     c, store = service
-    fox = next(a for a in c.get("/api/v1/animations").json()["items"] if a["meta"]["format"] == "glb")
+    r = _upload(c, FOX.read_bytes())  # its own upload: tests of a module may run in other workers
+    assert r.status_code in (200, 201), r.text
+    fox = r.json()
     job = _run(c, animation=fox["id"], target=humanoid["skeleton"], clip="Walk")
     assert job["state"] == "succeeded", job["error"]
     m = c.get(f"/api/v1/artefacts/{job['result']}").json()["meta"]
