@@ -14,8 +14,9 @@ other pose within a small slack along the path. Joints are the nodes whose score
 spine and chest makes two peaks a bone apart on a noisy skeleton: one joint), away from
 branch nodes (where the curve skeleton turns by construction; on the trunk, between two
 branch nodes, twice as far). A branch that turns at the junction it leaves, with no joint
-found near its root, gets one there (`_turning_branches`: the neck of a nodding figure,
-whose skeleton runs straight from the chest junction to the head). Each joint is then placed
+found near its root, gets one there, on the skeleton (`_turning_branches`: the neck of a
+nodding figure, whose skeleton runs straight from the chest junction to the head). Each
+other joint is then placed
 at the centre its child bone turns about in its parent bone's frame (`_on_child_axis`), not
 on the skeleton node, which runs a centimetre inside shoulders and hips, and, for an elbow
 or a knee, at the distance along the limb where its bends put it (`_anchored`); peaks that
@@ -248,9 +249,12 @@ def _turning_branches(union: UnionSkeleton, paths: list[list[int]], valence: np.
 
     In nod the curve skeleton runs straight from the chest junction to the head, 20 mm below
     the neck that turns: the turn shows only at the junction, where `bend_change` does not
-    look. The joint goes on the branch's node `offset` `scale` past the junction, whose
-    child bone then starts clear of the junction; it is placed like any other
-    (`_on_child_axis`). Limbs whose first joint was found near their root (shoulders, hips)
+    look. The joint goes on the branch's node `offset` `scale` past the junction and stays
+    there: the poses' child axes are the chord, which pivots about the junction, so they
+    meet there rather than at the joint (`_on_child_axis` put the simulated humanoid's neck
+    5-20 mm low; on the node it is 1.3-6.9 mm off over twelve scan sets). In a reference
+    pose whose own branch turned the node is off by the chord's deviation (10 mm on the
+    stick figure of the tests). Limbs whose first joint was found near their root (shoulders, hips)
     are left alone. The chord from the junction to the branch's end turns by about b / (a + b)
     of the joint's turn (a the joint's distance past the junction, b the length beyond it):
     a nod of 32 degrees turns the extracted head branch by 16-41 degrees at the junction,
@@ -365,11 +369,14 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         if all(np.linalg.norm(ref[u] - ref[v]) > scale for v in kept):
             kept.append(u)
 
+    at_junction: set[int] = set()
+
     def place(joints: list[int]) -> np.ndarray:
         located = union.positions[:, joints].copy()
         if localise:
             for j, u in enumerate(joints):
-                located[:, j] = _on_child_axis(union, path_of[u], u, set(joints), valence > 2, scale)
+                if u not in at_junction:
+                    located[:, j] = _on_child_axis(union, path_of[u], u, set(joints), valence > 2, scale)
         return located
 
     def distinct(joints: list[int], located: np.ndarray) -> list[int]:
@@ -393,6 +400,7 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         path_of[node] = path
         kept.append(node)
         by_symmetry.append(False)
+        at_junction.add(node)
     located = place(kept)
     keep = distinct(kept, located)
     kept_arr = np.array([kept[i] for i in keep], int)

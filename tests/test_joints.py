@@ -175,17 +175,21 @@ def test_a_branch_that_turns_only_at_its_junction_gets_a_joint():
     # The head turns about the neck, 25 mm above the chest junction, but (as an extracted
     # skeleton of a nodding figure does) every pose's skeleton runs straight from the
     # junction to the head: the turn shows only at the junction. A joint is found on the
-    # head branch, placed 10-19 mm from the neck (the axes meet towards the junction); with
-    # no turn there is none within 35 mm. A 26 degree nod turns the chord from the
-    # junction by only 18 degrees, under the threshold: the chord's turn is scaled up by the
-    # branch's length over its length beyond the joint.
+    # head branch, on the skeleton node 1.5 bone scales past the junction: within 3 mm of the
+    # neck when the reference pose's head did not turn, 8-10 mm when it did (its chord runs
+    # off the neck); placed on the child axes it was 5-17 mm off (they meet towards the
+    # junction). With no turn there is none within 35 mm. A 26 degree nod turns the chord
+    # from the junction by only 18 degrees, under the threshold: the chord's turn is scaled
+    # up by the branch's length over its length beyond the joint.
     def straight_head(p):
         q = {k: v for k, v in p.items() if k != "neck"}
         q["head"] = (p["head"][0], "chest")
         return q
 
     neck = np.array(JOINTED["neck"][0], float)
-    for angle, near in ((0.6, lambda d: d < 20.0), (0.45, lambda d: d < 20.0), (0.0, lambda d: d > 35.0)):
+    for angle, near in ((0.6, lambda d, turned: d < (12.0 if turned else 3.0)),
+                        (0.45, lambda d, turned: d < (12.0 if turned else 3.0)),
+                        (0.0, lambda d, turned: d > 35.0)):
         for seed in range(3):
             rng = np.random.default_rng(seed)
             ps = [straight_head(JOINTED), straight_head(posed(JOINTED, "head", angle, (1, 0, 0))),
@@ -193,7 +197,7 @@ def test_a_branch_that_turns_only_at_its_junction_gets_a_joint():
                   straight_head(posed(JOINTED, "r_elbow", -0.6, (1, 0, 0)))]
             u = union_skeleton([stick(p, step=rng.uniform(3, 5), rng=rng, noise=0.3)[:2] for p in ps])
             d = np.linalg.norm(detect_joints(u).xyz() - neck, axis=1).min()
-            assert near(d), (angle, seed, d)
+            assert near(d, u.reference == 1), (angle, seed, u.reference, d)
 
 
 def test_one_badly_registered_pose_drags_the_joint_less():
