@@ -17,7 +17,9 @@ Input rules
   copy, so each input id appears in exactly one node.
 - A cloud whose graph D falls apart into several connected components is handled by
   `components`: ``"largest"`` (default) skeletonises the largest and reports the others
-  (their ids belong to no node), ``"all"`` skeletonises each component of at least
+  (their ids belong to no node), except the small pieces that continue one of its ends
+  across a hole (a foot's toes cut off by a gap in the scan), whose skeletons are joined
+  to that end (`attach_piece`), ``"all"`` skeletonises each component of at least
   `MIN_POINTS` points into one skeleton with several connected parts, ``"error"`` raises
   `ComponentsError`. Components of fewer than `MIN_POINTS` points (outliers) are always
   left out and reported.
@@ -46,6 +48,10 @@ from skeleton.simplification import (SimplificationParams, centre_junctions, clu
 
 #: Smallest cloud (or component) that is skeletonised.
 MIN_POINTS = 50
+
+#: A component of at most this fraction of the largest one's points may be the tip of a
+#: limb cut off by a hole (`attach_piece`); larger ones are parts of their own.
+PIECE_FRACTION = 0.1
 
 _COMPONENT_MODES = ("largest", "all", "error")
 
@@ -211,6 +217,22 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
     nodes = np.vstack(all_nodes)
     edges = np.vstack(all_edges)
     radii = np.concatenate(all_radii)
+    if components == "largest":
+        pieces = [c for c in big[1:] if sizes[c] <= PIECE_FRACTION * sizes[big[0]]]
+        for c in pieces:
+            ids = np.nonzero(comp == c)[0]
+            sub = _component(upts, rings, ids, contraction, simplification, timings, counts)
+            pn, pe, pr, pl, cres = sub
+            link = attach_piece(upts, node_of, nodes, edges, radii, upts[ids], pl, pn, pe,
+                                simplification.attach_factor)
+            if link is None:
+                continue
+            results.append(cres)
+            contracted[ids] = cres.positions
+            node_of[ids] = pl + len(nodes)
+            edges = np.vstack([edges, pe + len(nodes), [[link[0], link[1] + len(nodes)]]])
+            nodes = np.vstack([nodes, pn])
+            radii = np.concatenate([radii, pr])
     # back to input ids: every copy of a duplicate goes with its kept copy
     input_node = node_of[inverse]
     skipped = np.nonzero(input_node < 0)[0]
@@ -300,6 +322,58 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t
     counts["final"] += count
     return nodes, kedges, radii, labels, cres
+
+
+def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
+                 radii: np.ndarray, piece_points: np.ndarray, piece_labels: np.ndarray,
+                 piece_nodes: np.ndarray, piece_edges: np.ndarray,
+                 attach_factor: float) -> tuple[int, int] | None:
+    """Where a small piece of the cloud continues an end of the main skeleton across a hole.
+
+    A hole in the scan can cut the tip off a limb (the toes of a foot, a shin and its foot):
+    D then falls apart, the tip is a small component of its own and the main skeleton ends
+    at the edge of the hole. The piece is taken for the limb's continuation when its own
+    skeleton is a path (so joining it adds no limb, end or cycle), and its points come
+    within `attach_factor` × r of the points of an end node of the main skeleton and of its
+    neighbour (r the larger radius of the two), on the far side of the end (beyond it along
+    the branch). The nearest such end is joined to the nearer end of the piece's path.
+
+    Parameters
+    ----------
+    points : (n, 3) mm, all points ; node_of : (n,) main skeleton node of each point (−1 none)
+    nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm, the main skeleton
+    piece_points : (m, 3) mm ; piece_labels : (m,) node of each point in the piece's skeleton
+    piece_nodes : (M, 3) mm ; piece_edges : (F, 2), the piece's skeleton
+    attach_factor : float, largest gap in units of the end's radius
+
+    Returns
+    -------
+    (main end node, piece node) to join, or None when the piece continues no end.
+    """
+    m = len(piece_nodes)
+    pdeg = np.bincount(piece_edges.ravel(), minlength=m) if len(piece_edges) else np.zeros(m, int)
+    g = sp.csr_matrix((np.ones(len(piece_edges)), (piece_edges[:, 0], piece_edges[:, 1])), shape=(m, m))
+    if connected_components(g, directed=False)[0] != 1 or pdeg.max() > 2 or len(piece_edges) != m - 1:
+        return None
+    piece_ends = np.nonzero(pdeg <= 1)[0]
+    deg = np.bincount(edges.ravel(), minlength=len(nodes))
+    tree = cKDTree(piece_points)
+    best = None
+    for e in np.nonzero(deg == 1)[0].tolist():
+        nb = int(edges[(edges == e).any(1)][0].sum() - e)
+        r = float(max(radii[e], radii[nb]))
+        own = np.nonzero((node_of == e) | (node_of == nb))[0]
+        if len(own) == 0 or not r > 0:
+            continue
+        gap, near = tree.query(points[own])
+        gap = float(gap.min())
+        outward = nodes[e] - nodes[nb]
+        if gap >= attach_factor * r or (piece_points[near].mean(0) - nodes[e]) @ outward <= 0:
+            continue
+        if best is None or gap / r < best[0]:
+            tip = piece_ends[np.argmin(np.linalg.norm(piece_nodes[piece_ends] - nodes[e], axis=1))]
+            best = (gap / r, e, int(tip))
+    return None if best is None else (best[1], best[2])
 
 
 def _compact(labels: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:

@@ -86,6 +86,12 @@ class SimplificationParams:
         A branch node is centred in its junction within this × its radius (step 3).
     junction_tolerance : float
         ... unless its depth is within this fraction of the deepest point's (step 3).
+    attach_factor : float
+        A small piece of the cloud cut off by a hole is joined to an end of the main
+        skeleton whose points come within this × the end's radius of it
+        (`skeleton.extract.attach_piece`). On the bench's figures with 10 % missing, the
+        toes and the shin cut off lie 2.2–2.9 radii from their foot's end, a toe 3.9 radii
+        from the other foot's (where only the nearest end is chosen anyway).
     """
 
     cell_factor: float = 0.4
@@ -99,6 +105,7 @@ class SimplificationParams:
     cycle_factor: float = 2.5
     junction_reach: float = 3.0
     junction_tolerance: float = 0.05
+    attach_factor: float = 3.5
 
 
 # --------------------------------------------------------------------------------------

@@ -164,3 +164,23 @@ def test_preview_png_has_three_panels(tmp_path, y_result):
     # skeleton edges are drawn in red over a white background with grey points
     red = (img[:, :, 2] > 180) & (img[:, :, 1] < 80) & (img[:, :, 0] < 80)
     assert red[:, :300].sum() > 100 and red[:, 300:600].sum() > 50 and red[:, 600:].sum() > 100
+
+
+def test_a_limb_tip_cut_off_by_a_hole_is_joined_to_its_end():
+    # A 25 mm slab missing across one arm of the Y, 60–35 mm short of the arm's end, cuts
+    # its tip off: D has a second, small component. Its skeleton continues the arm's end,
+    # so the arm ends at its cap's centre (200, 0, 600) instead of at the edge of the hole.
+    pts = capsule_union(Y_SHAPE, 4000, seed=5)
+    a, b = np.array([0.0, 0.0, 400.0]), np.array([200.0, 0.0, 600.0])
+    u = (b - a) / np.linalg.norm(b - a)
+    along = (pts - a) @ u
+    cut = (along > np.linalg.norm(b - a) - 60) & (along < np.linalg.norm(b - a) - 35) & (pts[:, 0] > 0)
+    pts = pts[~cut] + OFFSET
+    res = run_extraction(pts)
+    s = res.skeleton
+    assert len(res.component_sizes) == 2 and res.component_sizes[1] < 0.1 * len(pts)
+    assert len(res.skipped_points) == 0
+    assert len(s.ends()) == 3 and len(s.branch_nodes()) == 1
+    assert s.cycle_count() == 0 and s.component_count() == 1
+    tip = b + OFFSET
+    assert np.linalg.norm(s.nodes[s.ends()] - tip, axis=1).min() < 0.02 * np.ptp(pts[:, 2])
