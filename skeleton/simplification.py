@@ -454,7 +454,11 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     from the neighbour's points, or without D the point farthest in space from the node
     ≈ 2 r back along the branch. Along the surface a foot bent at the ankle is followed to
     the toe even when the shin slopes back towards the heel (a crouch), where the heel is
-    the farther in space. Moves of more than 2 r are not made.
+    the farther in space. Moves of more than 4 r are not made: a foot whose instep a hole
+    took collapses, ankle to toes, into one end node near the ankle, 3 r short of its tip
+    (the T-posed humanoid with 10 % missing: a 23 mm move at r = 8.5 mm, 2.7 r; the end was
+    9 % of the height off with a limit of 2 r). Elsewhere on the bench's figures ends move
+    up to 1.5 r.
 
     Parameters
     ----------
@@ -512,7 +516,7 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         else:
             rho = r
         shift = apex - rho
-        if abs(shift) <= 2 * r:
+        if abs(shift) <= 4 * r:
             out[e] = nodes[e] + shift * axis
     return out
 

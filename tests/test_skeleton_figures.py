@@ -136,3 +136,16 @@ def test_quadruped_has_six_ends():
     skel = run_extraction(pts).skeleton
     assert len(skel.ends()) == 6 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
     _check(fig, skel, node_mean=0.01, node_p95=0.025, junction=0.1, end=0.04)
+
+
+def test_foot_collapsed_into_one_end_node_ends_at_its_toes():
+    # A hole on the instep of the T-posed humanoid's right foot: the foot, ankle to toes,
+    # is one end node by the ankle, and its end has to move 2.7 radii to the toes (it was
+    # 9 % of the height off when moves were limited to 2 radii).
+    fig = make_figure("humanoid", "tpose")
+    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=1)
+    skel = run_extraction(pts).skeleton
+    assert len(skel.ends()) == 5 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
+    _, ends, _ = _truth(fig)
+    gap = np.linalg.norm(fig.joints[ends][:, None] - skel.nodes[skel.ends()][None], axis=2).min(1)
+    assert (gap < 0.02 * fig.height_mm).all(), gap / fig.height_mm
