@@ -36,7 +36,7 @@ only be placed by symmetry); nod is the only pose that turns the neck.
 Skeletons are cached in bench/out/joints-skeletons/ (or --cache DIR) keyed by pose, points,
 seed and noise (delete the files, or name a new directory, after changing extraction).
 Run: .venv/bin/python bench/bench_joints.py [--points 20000] [--seeds 0,1] [--explain] [--cache DIR]
-     [--poses nod,walk,wave,crouch[;rest,tpose,walk,wave...]]
+     [--poses nod,walk,wave,crouch[;rest,tpose,walk,wave...]] [--reference walk]
 """
 from __future__ import annotations
 
@@ -94,10 +94,11 @@ def peer_modules() -> tuple[types.ModuleType, types.ModuleType]:
     return mods[0], mods[1]
 
 
-def score(union_mod, joints_mod, skels, figs, tol: float) -> dict:
+def score(union_mod, joints_mod, skels, figs, tol: float, reference: int | None = None) -> dict:
     """Found fraction, false joints (see the module docstring), mean distance and the
-    explanation lines of one detection."""
-    u = union_mod.union_skeleton(skels)
+    explanation lines of one detection (`reference`: the union's reference input, default
+    the union's own choice)."""
+    u = union_mod.union_skeleton(skels, **({} if reference is None else {"reference": reference}))
     j = joints_mod.detect_joints(u)
     ref = figs[u.reference]
     names = ref.joint_names
@@ -160,6 +161,8 @@ def main() -> None:
     ap.add_argument("--poses", default=POSE_SETS, help="pose sets: comma-separated poses, sets separated by ';'")
     ap.add_argument("--explain", action="store_true", help="one line per detection and per missed joint")
     ap.add_argument("--cache", type=Path, default=CACHE, help="directory of the cached skeletons")
+    ap.add_argument("--reference", help="pose to take as the union's reference (ours only; the peer's "
+                    "union has no such option), default the union's own choice")
     args = ap.parse_args()
     from sim.figures import make_figure
     from skeleton import joints as our_joints
@@ -174,7 +177,10 @@ def main() -> None:
         for seed in seeds:
             skels = [skeleton_of(p, args.points, seed, args.noise_mm, args.cache) for p in poses]
             fs = [figs[p] for p in poses]
-            ours = score(our_union, our_joints, skels, fs, tol)
+            if args.reference is not None and args.reference not in poses:
+                raise SystemExit(f"--reference {args.reference}: not one of the poses {','.join(poses)}")
+            ref = None if args.reference is None else poses.index(args.reference)
+            ours = score(our_union, our_joints, skels, fs, tol, ref)
             peer = score(peer_union, peer_joints, skels, fs, tol)
             ours_all.append(ours)
             peer_all.append(peer)

@@ -236,7 +236,8 @@ def _reference(skeletons: list[tuple[np.ndarray, np.ndarray]]) -> int:
 def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
                    merge_threshold: float = 0.02, junction_merge: float | None = 0.15,
                    registration: str = "arc", node_spacing: float | None = 0.01,
-                   outlier_factor: float | None = 3.0, **match_options) -> UnionSkeleton:
+                   outlier_factor: float | None = 3.0, reference: int | None = None,
+                   **match_options) -> UnionSkeleton:
     """Bring several skeletons of one figure to one topology (section 5.3).
 
     Parameters
@@ -267,6 +268,16 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         simulated humanoid a crouch skeleton that lost a limb, or a nod skeleton with a
         split chest junction, rated 5-6 times the others' median (the others within 1.4
         times it). None keeps every input.
+    reference : int or None
+        Index of the input to take as the reference instead of the paper's rule (`_reference`:
+        the fewest nodes, among the inputs of the most common topology). On the simulated
+        humanoid (nod, walk, wave, crouch) the rule picks the crouch, whose skeleton cuts the
+        folded corners most; walk instead measures found 0.972 / false 0.75 over seeds 0-7 at
+        20k points (crouch: 0.958 / 1.125) and 0.944 / 1.0 over seeds 0-3 at 10k (crouch:
+        0.972 / 1.75), but no rule that picks it from the skeletons alone was found (the
+        inputs that match the others best, or the longest skeletons, are nod and wave,
+        which do worse), so the default stays the paper's (bench/bench_joints.py
+        --reference).
     match_options
         Passed to `match_skeletons`. Its `tolerance` defaults here to 5 (percent) rather
         than 1: the two arms of one extracted skeleton differ in length by up to 8 mm, enough
@@ -286,7 +297,9 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
     if junction_merge is not None:
         skeletons = [merge_junctions(n, e, junction_merge * extent) for n, e in skeletons]
     match_options.setdefault("tolerance", 5.0)
-    ref = _reference(skeletons)
+    if reference is not None and not 0 <= reference < len(skeletons):
+        raise ValueError(f"reference={reference}: expected an input index in 0..{len(skeletons) - 1}")
+    ref = _reference(skeletons) if reference is None else reference
     ref_nodes, ref_edges = (np.asarray(x) for x in skeletons[ref])
     ref_graph = collapse(ref_nodes, ref_edges)
     matches: list[Match | None] = []

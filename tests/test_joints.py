@@ -353,3 +353,18 @@ def test_a_bend_within_a_bone_of_the_tip_makes_no_joint():
         u = union_skeleton([stick(p, step=rng.uniform(3, 5), rng=rng, noise=0.3)[:2] for p in ps])
         x = detect_joints(u).xyz()
         assert not (x[:, 2] > 260).any(), (seed, np.round(x[x[:, 2] > 260], 1))
+
+
+def test_the_union_reference_can_be_chosen():
+    data = scans(0)
+    skels = [(n, e) for n, e, _, _ in data]
+    default = union_skeleton(skels).reference
+    other = (default + 1) % len(skels)
+    u = union_skeleton(skels, reference=other)
+    assert u.reference == other and u.matches[other] is None
+    # Its key nodes are that input's own: the reference pose's hands are where they are.
+    nodes, _, ids, _ = data[other]
+    for limb in ("l_hand", "r_foot", "head"):
+        assert np.linalg.norm(u.positions[other] - nodes[ids[limb]], axis=1).min() < 1e-9
+    with pytest.raises(ValueError, match="reference=4"):
+        union_skeleton(skels, reference=4)
