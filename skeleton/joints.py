@@ -249,16 +249,21 @@ def _turning_branches(union: UnionSkeleton, paths: list[list[int]], valence: np.
 
     In nod the curve skeleton runs straight from the chest junction to the head, 20 mm below
     the neck that turns: the turn shows only at the junction, where `bend_change` does not
-    look. The joint goes on the branch's node `offset` `scale` past the junction and stays
-    there: the poses' child axes are the chord, which pivots about the junction, so they
-    meet there rather than at the joint (`_on_child_axis` put the simulated humanoid's neck
-    5-20 mm low; on the node it is 1.3-6.9 mm off over twelve scan sets). In a reference
-    pose whose own branch turned the node is off by the chord's deviation (10 mm on the
-    stick figure of the tests). Limbs whose first joint was found near their root (shoulders, hips)
-    are left alone. The chord from the junction to the branch's end turns by about b / (a + b)
-    of the joint's turn (a the joint's distance past the junction, b the length beyond it):
-    a nod of 32 degrees turns the extracted head branch by 16-41 degrees at the junction,
-    under the 20 degree threshold in three of twelve scan sets."""
+    look. Limbs whose first joint was found near their root (shoulders, hips) are left
+    alone.
+
+    The chord from the junction to the branch's end turns by about b / (a + b) of the
+    joint's turn (a the joint's distance past the junction, b the length beyond it), so the
+    junction's turn is scaled up by (a + b) / b before it is compared with the threshold: a
+    nod of 32 degrees turns the extracted head branch by 16-41 degrees at the junction,
+    under the 20 degree threshold in three of twelve scan sets.
+
+    The joint goes on the branch's node `offset` `scale` past the junction and stays there:
+    the poses' child axes are the chord, which pivots about the junction, so they meet
+    there rather than at the joint (`_on_child_axis` put the simulated humanoid's neck 5-20
+    mm low; on the node it is 1.3-6.9 mm off over twelve scan sets). In a reference pose
+    whose own branch turned, the node is off by the chord's deviation (8-10 mm on the stick
+    figure of the tests)."""
     ref = union.positions[union.reference]
     found: list[tuple[int, list[int], float]] = []
     for path in paths:
