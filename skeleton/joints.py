@@ -20,7 +20,8 @@ other joint is then placed
 at the centre its child bone turns about in its parent bone's frame (`_on_child_axis`), not
 on the skeleton node, which runs a centimetre inside shoulders and hips, and, for an elbow
 or a knee, at the distance along the limb where its bends put it (`_anchored`); peaks that
-land on one joint are merged.
+land on one joint are merged. Where the reference's limb stops well short of the other
+poses' (it lost its end), no joint is reported near that end (`_lost_ends`).
 
 A figure seldom moves every joint in the poses it was scanned in. Symmetric limbs (sibling
 leaf branches of one branch node whose lengths agree within `symmetry_tolerance`) share their
@@ -289,7 +290,8 @@ def _turning_branches(union: UnionSkeleton, paths: list[list[int]], valence: np.
 def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
                   scale: float | None = None, symmetric: bool = True,
                   symmetry_tolerance: float = 0.15, junction_margin: float | None = None,
-                  trunk_margin: float | None = None, localise: bool = True) -> Joints:
+                  trunk_margin: float | None = None, localise: bool = True,
+                  lost_end: float | None = 0.1, lost_end_reach: float = 2.0) -> Joints:
     """Joints of a union skeleton from the change of its bones' rotations between poses.
 
     Parameters
@@ -318,6 +320,12 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
     localise : bool
         Place each joint on the axis of the bone that leaves it (see `_on_child_axis`)
         rather than on the skeleton node.
+    lost_end : float or None
+        A limb of the reference more than this fraction shorter than the median of the
+        other poses' has lost its end, and no joint is kept within `lost_end_reach`
+        `scale` of it (`_lost_ends`). None turns it off.
+    lost_end_reach : float
+        See `lost_end`.
 
     Returns
     -------
@@ -395,9 +403,13 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         return keep
 
     kept = [kept[i] for i in distinct(kept, place(kept))]
+    # Where the reference's limb lost its end no joint is reported, detected or mirrored;
+    # one detected there still bounds the child bone of the joint before it.
+    lost = _lost_ends(union, scale, lost_end, lost_end_reach)
     by_symmetry = [False] * len(kept)
     if symmetric:
-        added = _mirror_joints(union, kept, symmetry_tolerance, scale)
+        added = [v for v in _mirror_joints(union, [u for u in kept if u not in lost],
+                                           symmetry_tolerance, scale) if v not in lost]
         kept += added
         by_symmetry += [True] * len(added)
     for node, path, change in _turning_branches(union, paths, valence, kept, threshold_deg, scale):
@@ -407,7 +419,7 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         by_symmetry.append(False)
         at_junction.add(node)
     located = place(kept)
-    keep = distinct(kept, located)
+    keep = [i for i in distinct(kept, located) if kept[i] not in lost]
     kept_arr = np.array([kept[i] for i in keep], int)
     located = located[:, keep]
     by_symmetry = [by_symmetry[i] for i in keep]
@@ -608,6 +620,47 @@ def _on_child_axis(union: UnionSkeleton, path: list[int], node: int, joints: set
             R, t = m
             out[p] = R.T @ (x - t)
     return out
+
+
+def _leaf_limbs(union: UnionSkeleton) -> list[list[int]]:
+    """The union's limbs: the shared paths from the last branch node before each leaf to
+    that leaf (the reference's root junction first)."""
+    ref = union.positions[union.reference]
+    shared = union.shared()
+    adj = adjacency(len(ref), union.edges)
+    valence = np.array([sum(shared[w] for w in a) for a in adj])
+    limbs = []
+    for path in _paths_to_leaves(len(ref), union.edges, union.root, shared):
+        starts = [k for k, u in enumerate(path[:-1]) if valence[u] > 2]
+        if starts:
+            limbs.append(path[starts[-1]:])
+    return limbs
+
+
+def _lost_ends(union: UnionSkeleton, scale: float, fraction: float | None,
+               reach: float) -> set[int]:
+    """Union nodes within `reach` `scale` of the leaf end of every limb (`_leaf_limbs`)
+    whose reference is more than `fraction` shorter than the median of the other used
+    poses' (None: no node).
+
+    Such a reference skeleton stops short of the limb's end (a crouching figure's foot
+    skeleton ends near the ankle, 20-60 mm short of the other poses'), so the union lays
+    the other poses' last bend (the ankle) onto a stretch of the reference that is not
+    the same part of the body: a joint measured there is 11-17 mm from any articulation
+    on the simulated humanoid at 10k points (seeds 2, 3) and at 20k (seed 5), and is
+    mirrored onto the twin foot. `_anchored` reads the same 10 % as a lost end."""
+    if fraction is None:
+        return set()
+    others = np.flatnonzero(union.used & (np.arange(union.n_poses) != union.reference))
+    if not others.size:
+        return set()
+    lost: set[int] = set()
+    for limb in _leaf_limbs(union):
+        s_ref = _arc(union.positions[union.reference][limb])
+        typical = np.median([_arc(union.positions[p][limb])[-1] for p in others])
+        if s_ref[-1] < (1.0 - fraction) * typical:
+            lost.update(u for u, sk in zip(limb, s_ref) if s_ref[-1] - sk <= reach * scale)
+    return lost
 
 
 def _mirror_joints(union: UnionSkeleton, joints: list[int], tolerance: float,

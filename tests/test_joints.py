@@ -368,3 +368,32 @@ def test_the_union_reference_can_be_chosen():
         assert np.linalg.norm(u.positions[other] - nodes[ids[limb]], axis=1).min() < 1e-9
     with pytest.raises(ValueError, match="reference=4"):
         union_skeleton(skels, reference=4)
+
+
+# JOINTED with feet: an ankle 15 mm above the sole and a foot 35 mm long, forward (-y).
+FOOTED = dict(JOINTED, l_ankle=((18, 0, 15), "l_knee"), l_foot=((18, -35, 5), "l_ankle"),
+              r_ankle=((-18, 0, 15), "r_knee"), r_foot=((-18, -35, 5), "r_ankle"))
+FOOTED["l_knee"] = ((18, 0, 75), "l_hip")
+FOOTED["r_knee"] = ((-18, 0, 75), "r_hip")
+
+
+def test_no_joint_where_the_reference_limb_lost_its_end():
+    # The reference's legs stop 10 mm above the ankles (a crouch's foot skeleton ends near
+    # them), 45 mm short of the others': the union lays the others' ankle bend onto the
+    # reference's shin, which is no joint (without the rule: one 12 mm above each ankle,
+    # z 26-27, in every seed).
+    cut = {k: v for k, v in FOOTED.items() if k not in ("l_foot", "r_foot")}
+    cut["l_ankle"], cut["r_ankle"] = ((18, 0, 25), "l_knee"), ((-18, 0, 25), "r_knee")
+    ps = [cut, posed(FOOTED, "l_foot", 0.8, (1, 0, 0)), posed(FOOTED, "l_ankle", -0.9, (1, 0, 0)),
+          posed(posed(FOOTED, "r_elbow", 0.8), "l_elbow", -0.7)]
+    ankles = np.array([FOOTED["l_ankle"][0], FOOTED["r_ankle"][0]], float)
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        u = union_skeleton([stick(p, step=rng.uniform(3, 5), rng=rng, noise=0.3)[:2] for p in ps],
+                           reference=0)
+        x = detect_joints(u).xyz()
+        shin = x[x[:, 2] < 60]
+        off = np.linalg.norm(shin[:, None] - ankles[None], axis=2).min(axis=1)
+        assert (off < 9.0).all(), (seed, np.round(shin[off >= 9.0], 1))
+        # The knee that bends stays.
+        assert np.linalg.norm(x - np.array(FOOTED["l_knee"][0]), axis=1).min() < 9.0, seed
