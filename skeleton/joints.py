@@ -21,7 +21,9 @@ at the centre its child bone turns about in its parent bone's frame (`_on_child_
 on the skeleton node, which runs a centimetre inside shoulders and hips, and, for an elbow
 or a knee, at the distance along the limb where its bends put it (`_anchored`); peaks that
 land on one joint are merged. Where the reference's limb stops well short of the other
-poses' (it lost its end), no joint is reported near that end (`_lost_ends`).
+poses' (it lost its end), no joint is reported near that end (`_lost_ends`); a pose
+whose skeleton folds back on a path is left out of that path's bends, and no joint is
+reported near the fold of the reference's (`folded`).
 
 A figure seldom moves every joint in the poses it was scanned in. Symmetric limbs (sibling
 leaf branches of one branch node whose lengths agree within `symmetry_tolerance`) share their
@@ -171,8 +173,31 @@ def _bones(poly: np.ndarray, s: np.ndarray, at: np.ndarray, scale: float,
     return _axes(back).reshape(shape), _axes(ahead).reshape(shape)
 
 
+def folded(union: UnionSkeleton, path: list[int], scale: float, fold_deg: float = 150.0) -> np.ndarray:
+    """(P, L) bool: the nodes of `path` where a pose's own skeleton turns by more than
+    `fold_deg` (bones fitted over `scale`, `_bones`; nodes within `scale` of the ends of
+    the path, and poses not used, are False).
+
+    A figure's limb does not fold back onto itself in a scan pose (the crouch's knees
+    turn the skeleton by about 110 degrees), but an extracted skeleton can: on the
+    simulated humanoid a crouch's skeleton doubles back by 180 degrees just past a pelvis
+    junction that sits 25 mm below the pelvis (20k points, seed 4), a bend change of 171
+    degrees against every other pose and a false joint, mirrored onto the other leg."""
+    out = np.zeros((union.n_poses, len(path)), bool)
+    for p in np.flatnonzero(union.used):
+        poly = union.positions[p][path]
+        s = _arc(poly)
+        inside = (s >= scale) & (s <= s[-1] - scale)
+        if not inside.any():
+            continue
+        before, after = _bones(poly, s, s[inside], scale)
+        turn = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", before, after), -1.0, 1.0)))
+        out[p, inside] = turn > fold_deg
+    return out
+
+
 def bend_change(union: UnionSkeleton, path: list[int], scale: float,
-                slack: float | None = None) -> np.ndarray:
+                slack: float | None = None, poses: np.ndarray | None = None) -> np.ndarray:
     """Per node of `path`: the largest change of its bend between any two used poses, degrees.
 
     Bones fitted over `scale` (`_bones`) average out the sampling noise of an extracted skeleton (smoothing
@@ -185,7 +210,8 @@ def bend_change(union: UnionSkeleton, path: list[int], scale: float,
     path score 0 (no bone on one side)."""
     if slack is None:
         slack = scale / 2.0
-    poly = union.positions[union.used][:, path]                    # (P, L, 3), used poses
+    use = union.used if poses is None else union.used & poses
+    poly = union.positions[use][:, path]                           # (P, L, 3), used poses
     P = len(poly)
     s = np.concatenate([np.zeros((P, 1)),
                         np.cumsum(np.linalg.norm(np.diff(poly, axis=1), axis=2), axis=1)], axis=1)
@@ -291,7 +317,8 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
                   scale: float | None = None, symmetric: bool = True,
                   symmetry_tolerance: float = 0.15, junction_margin: float | None = None,
                   trunk_margin: float | None = None, localise: bool = True,
-                  lost_end: float | None = 0.1, lost_end_reach: float = 2.0) -> Joints:
+                  lost_end: float | None = 0.1, lost_end_reach: float = 2.0,
+                  fold_deg: float | None = 150.0) -> Joints:
     """Joints of a union skeleton from the change of its bones' rotations between poses.
 
     Parameters
@@ -325,7 +352,13 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
         other poses' has lost its end, and no joint is kept within `lost_end_reach`
         `scale` of it (`_lost_ends`). None turns it off.
     lost_end_reach : float
-        See `lost_end`.
+        See `lost_end`; also how far, in `scale`, from where the reference's skeleton folds
+        back no joint is reported (see `fold_deg`).
+    fold_deg : float or None
+        On each path, a pose whose own skeleton turns by more than this at some node
+        (`folded`: it doubles back, which no limb does in a scan pose) is left out of the
+        bend changes, and where it is the reference no joint is reported within
+        `lost_end_reach` `scale` of the fold, detected or mirrored. None turns it off.
 
     Returns
     -------
@@ -349,11 +382,19 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
     score = np.zeros(n)
     peak = np.zeros(n, bool)
     path_of: dict[int, list[int]] = {}
+    lost_fold: set[int] = set()
     paths = _through_trunk(_paths_to_leaves(n, union.edges, union.root, shared), n, union.edges,
                            union.root, shared)
     for path in paths:
-        change = bend_change(union, path, scale)
+        # A pose whose skeleton folds back on this path is left out of its bends, and no
+        # joint is reported near where the reference's does.
+        folds = folded(union, path, scale, fold_deg) if fold_deg is not None else np.zeros((union.n_poses, len(path)), bool)
+        fold = folds.any(axis=1)
+        change = bend_change(union, path, scale, poses=~fold if (union.used & ~fold).sum() >= 2 else None)
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref[path], axis=0), axis=1))])
+        if fold[union.reference]:
+            at_fold = s[folds[union.reference]]
+            lost_fold.update(u for u, sk in zip(path, s) if np.abs(at_fold - sk).min() <= lost_end_reach * scale)
         junctions = s[[k for k, u in enumerate(path) if valence[u] > 2]]
         if junctions.size:
             at = [k for k, u in enumerate(path) if valence[u] > 2]
@@ -405,7 +446,7 @@ def detect_joints(union: UnionSkeleton, *, threshold_deg: float = 20.0,
     kept = [kept[i] for i in distinct(kept, place(kept))]
     # Where the reference's limb lost its end no joint is reported, detected or mirrored;
     # one detected there still bounds the child bone of the joint before it.
-    lost = _lost_ends(union, scale, lost_end, lost_end_reach)
+    lost = _lost_ends(union, scale, lost_end, lost_end_reach) | lost_fold
     by_symmetry = [False] * len(kept)
     if symmetric:
         added = [v for v in _mirror_joints(union, [u for u in kept if u not in lost],

@@ -397,3 +397,27 @@ def test_no_joint_where_the_reference_limb_lost_its_end():
         assert (off < 9.0).all(), (seed, np.round(shin[off >= 9.0], 1))
         # The knee that bends stays.
         assert np.linalg.norm(x - np.array(FOOTED["l_knee"][0]), axis=1).min() < 9.0, seed
+
+
+def test_no_joint_where_the_reference_skeleton_folds_back():
+    # The reference's right thigh skeleton runs down to z 100, back up to 122 and down to
+    # the knee (a crouch's leg skeleton doubled back at its pelvis junction): the 180
+    # degree fold is left out of the bends and no joint is reported near it (without the
+    # rule: one at z 113-117, 18-22 mm from any joint, in every seed). The left leg, which
+    # bends, keeps its hip and knee.
+    hairpin = dict(JOINTED, r_dip=((-18, 0, 100), "r_hip"), r_up=((-18, 4, 122), "r_dip"))
+    hairpin["r_knee"] = ((-18, 0, 75), "r_up")
+    ps = [hairpin, posed(JOINTED, "l_knee", 0.7, (1, 0, 0)),
+          posed(posed(JOINTED, "l_foot", -0.9, (1, 0, 0)), "l_elbow", 0.8),
+          posed(posed(JOINTED, "l_knee", 0.8, (1, 0, 0)), "r_elbow", -0.7)]
+    true = np.array([xyz for name, (xyz, _) in JOINTED.items()
+                     if not name.endswith(("hand", "foot", "head"))], float)
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        u = union_skeleton([stick(p, step=rng.uniform(3, 5), rng=rng, noise=0.3)[:2] for p in ps],
+                           reference=0)
+        x = detect_joints(u).xyz()
+        off = np.linalg.norm(x[:, None] - true[None], axis=2).min(axis=1)
+        assert (off < 9.0).all(), (seed, np.round(x[off >= 9.0], 1))
+        for name in ("l_hip", "l_knee"):
+            assert np.linalg.norm(x - np.array(JOINTED[name][0]), axis=1).min() < 9.0, (seed, name)
