@@ -233,10 +233,37 @@ def _reference(skeletons: list[tuple[np.ndarray, np.ndarray]]) -> int:
     return min((i for i, t in enumerate(shapes) if t == common), key=lambda i: len(skeletons[i][0]))
 
 
+def folds_back(nodes: np.ndarray, edges: np.ndarray, bone: float, fold_deg: float) -> bool:
+    """Whether a skeleton doubles back somewhere along a topological branch: at some
+    vertex with at least `bone` mm of the branch on both sides, the chords `bone` back and
+    ahead turn by more than `fold_deg`.
+
+    No limb folds back onto itself in a scan pose (a crouch turns the skeleton's knees by
+    about 110 degrees); an extraction can, where it misplaces a junction: on the simulated
+    humanoid (20k points, seed 4) a crouch whose pelvis junction sits 25 mm below the
+    pelvis turns its leg by 180 degrees just past it."""
+    graph = collapse(np.asarray(nodes, float), edges)
+    for br in graph.branches:
+        xyz = np.asarray(nodes, float)[list(br.path)]
+        s = _arc_lengths(xyz)
+        at = s[(s >= bone) & (s <= s[-1] - bone)]
+        if not at.size:
+            continue
+        here = np.stack([np.interp(at, s, xyz[:, c]) for c in range(3)], axis=-1)
+        back = np.stack([np.interp(at - bone, s, xyz[:, c]) for c in range(3)], axis=-1)
+        ahead = np.stack([np.interp(at + bone, s, xyz[:, c]) for c in range(3)], axis=-1)
+        u, v = here - back, ahead - here
+        cos = np.einsum("ij,ij->i", u, v) / np.maximum(np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1), 1e-12)
+        if (cos < np.cos(np.radians(fold_deg))).any():
+            return True
+    return False
+
+
 def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
                    merge_threshold: float = 0.02, junction_merge: float | None = 0.15,
                    registration: str = "arc", node_spacing: float | None = 0.01,
                    outlier_factor: float | None = 3.0, reference: int | None = None,
+                   fold_deg: float | None = 150.0, fold_bone: float = 0.055,
                    **match_options) -> UnionSkeleton:
     """Bring several skeletons of one figure to one topology (section 5.3).
 
@@ -278,6 +305,14 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         inputs that match the others best, or the longest skeletons, are nod and wave,
         which do worse), so the default stays the paper's (bench/bench_joints.py
         --reference).
+    fold_deg, fold_bone : float or None, float
+        An input whose skeleton doubles back on a branch (`folds_back`: chords of
+        `fold_bone` times the largest extent turn by more than `fold_deg` degrees) is left
+        out of the union (`UnionSkeleton.excluded`) and not taken as the reference, when at
+        least three inputs that do not fold remain (and it is not the given `reference`). On the
+        simulated humanoid this is a crouch with a pelvis junction 25 mm low, which made
+        both hips miss and five false joints (20k points, seed 4); without it the other
+        three poses find all nine joints. None keeps every input.
     match_options
         Passed to `match_skeletons`. Its `tolerance` defaults here to 5 (percent) rather
         than 1: the two arms of one extracted skeleton differ in length by up to 8 mm, enough
@@ -299,7 +334,18 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
     match_options.setdefault("tolerance", 5.0)
     if reference is not None and not 0 <= reference < len(skeletons):
         raise ValueError(f"reference={reference}: expected an input index in 0..{len(skeletons) - 1}")
-    ref = _reference(skeletons) if reference is None else reference
+    folded = np.zeros(len(skeletons), bool)
+    if fold_deg is not None:
+        folded = np.array([folds_back(n, e, fold_bone * extent, fold_deg) for n, e in skeletons])
+        if (~folded).sum() < 3:
+            folded[:] = False
+        if reference is not None:
+            folded[reference] = False
+    if reference is None:
+        kept = np.flatnonzero(~folded)
+        ref = int(kept[_reference([skeletons[i] for i in kept])])
+    else:
+        ref = reference
     ref_nodes, ref_edges = (np.asarray(x) for x in skeletons[ref])
     ref_graph = collapse(ref_nodes, ref_edges)
     matches: list[Match | None] = []
@@ -330,6 +376,7 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         for i, error in errors.items():
             partial = UNMATCHED in matches[i].best.assignment
             excluded[i] = partial and error > outlier_factor * typical
+    excluded |= folded
     for i, (n, _) in enumerate(skeletons):
         if excluded[i]:
             continue

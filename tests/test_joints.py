@@ -421,3 +421,22 @@ def test_no_joint_where_the_reference_skeleton_folds_back():
         assert (off < 9.0).all(), (seed, np.round(x[off >= 9.0], 1))
         for name in ("l_hip", "l_knee"):
             assert np.linalg.norm(x - np.array(JOINTED[name][0]), axis=1).min() < 9.0, (seed, name)
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_a_scan_whose_skeleton_folds_back_is_left_out_of_the_union(seed):
+    # A fifth scan, sparser than the others (the paper's rule would make it the reference),
+    # whose right thigh skeleton doubles back (down to z 100, up to 122, down to the knee):
+    # it is left out and the other four give the union its reference (without the rule it
+    # is the reference).
+    data = scans(seed)
+    hairpin = dict(JOINTED, r_dip=((-18, 0, 100), "r_hip"), r_up=((-18, 4, 122), "r_dip"))
+    hairpin["r_knee"] = ((-18, 0, 75), "r_up")
+    rng = np.random.default_rng(seed)
+    nodes, edges, _ = stick(hairpin, step=7.0, rng=rng, noise=0.3)
+    inputs = [(n, e) for n, e, _, _ in data] + [(nodes, edges)]
+    u = union_skeleton(inputs)
+    assert u.excluded.tolist() == [False] * 4 + [True] and u.reference != 4
+    assert union_skeleton(inputs, fold_deg=None).reference == 4
+    # Fewer than three scans that do not fold: none is left out.
+    assert not union_skeleton(inputs[2:]).excluded.any()
