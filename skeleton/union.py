@@ -299,12 +299,12 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         Index of the input to take as the reference instead of the paper's rule (`_reference`:
         the fewest nodes, among the inputs of the most common topology). On the simulated
         humanoid (nod, walk, wave, crouch) the rule picks the crouch, whose skeleton cuts the
-        folded corners most; walk instead measures found 0.972 / false 0.875 over seeds 0-7
-        at 20k points (crouch: 0.958 / 1.125) and 0.944 / 1.0 over seeds 0-3 at 10k (crouch:
-        0.972 / 1.75; extraction of 4fc4d7d), but no rule that picks it from the skeletons alone was found (the
-        inputs that match the others best, or the longest skeletons, are nod and wave,
-        which do worse), so the default stays the paper's (bench/bench_joints.py
-        --reference).
+        folded corners most. With the joints of 9a2bdf1 walk measured better (found 0.972 /
+        false 0.875 over seeds 0-7 at 20k points against 0.958 / 1.125; extraction of
+        4fc4d7d); since the rules for folded skeletons and lost limb ends (`fold_deg`
+        here, `skeleton.joints.detect_joints`) the crouch does better: 0.986 / 0.125 (walk
+        0.986 / 0.375) at 20k, 0.972 / 0.75 over seeds 0-3 at 10k (walk 0.944 / 1.0), so
+        the default stays the paper's (bench/bench_joints.py --reference).
     fold_deg, fold_bone : float or None, float
         An input whose skeleton doubles back on a branch (`folds_back`: chords of
         `fold_bone` times the largest extent turn by more than `fold_deg` degrees) is left
