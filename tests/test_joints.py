@@ -317,14 +317,12 @@ def extracted():
 
 
 def test_joints_on_skeletons_extracted_from_noisy_clouds(extracted):
-    """The issue's figure is all nine listed joints within 3 % of the height and at most one
-    false joint (a detection near no articulation of the figure). Measured on this scan set
-    (10k points, seed 1) with the extraction of commit 5446a21: 9 of 9 found (the neck at
-    6 mm), 2 false (the crouch's left ankle 13 mm off and a joint near its right toes: its
-    skeleton cuts the corners of the folded legs). With the extraction before b89c9ae it was
-    8 of 9 (the neck, which in nod turns only where the skeleton leaves the chest junction,
-    placed 11 mm low) and 3 false. Asserted: elbows and knees found, at least 8 of 9, at
-    most 2 false."""
+    """The issue's figure: at least 90 % of the listed joints within 3 % of the height (with
+    nine joints, all nine) and at most one false joint (a detection near no articulation of
+    the figure). This scan set (10k points, noise 0.5 mm, seed 1) measured 9 of 9 and 0 false
+    at e4fccb9 (seeds 2 and 3 too); with the extraction of 5446a21 and the joints before
+    faf4179 it was 9 of 9 and 2 false (the crouch's left ankle 13 mm off and a joint near its
+    right toes), before b89c9ae 8 of 9 and 3 false."""
     figures, skeletons, height = extracted
     u = union_skeleton(skeletons)
     j = detect_joints(u)
@@ -334,10 +332,10 @@ def test_joints_on_skeletons_extracted_from_noisy_clouds(extracted):
     d = np.linalg.norm(truth[:, None] - j.xyz()[None], axis=2).min(axis=1)
     report = dict(zip(TRUE_JOINTS, d.round(1)))
     assert all(d[TRUE_JOINTS.index(n)] < tol for n in LIMB_JOINTS), report
-    assert (d < tol).sum() >= 8, report
+    assert (d < tol).mean() >= 0.9, report
     rig = np.array([x for x, n in zip(ref.joints, ref.joint_names) if not n.endswith("_end")])
     false = np.linalg.norm(rig[:, None] - j.xyz()[None], axis=2).min(axis=0) >= tol
-    assert false.sum() <= 2, j.xyz()[false].round(1)
+    assert false.sum() <= 1, j.xyz()[false].round(1)
 
 
 def test_a_bend_within_a_bone_of_the_tip_makes_no_joint():
