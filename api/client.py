@@ -102,13 +102,17 @@ class ScanrigClient:
 
     def wait(self, job_id: str, timeout_s: float = 600.0, poll_s: float = 0.2) -> dict:
         """Poll until the job ends; the final job (whatever its state)."""
+        return self._poll(lambda: self.job(job_id), TERMINAL, f"job {job_id}", timeout_s, poll_s)
+
+    @staticmethod
+    def _poll(fetch, terminal: tuple[str, ...], what: str, timeout_s: float, poll_s: float) -> dict:
         deadline = time.monotonic() + timeout_s
         while True:
-            job = self.job(job_id)
-            if job["state"] in TERMINAL:
-                return job
+            record = fetch()
+            if record["state"] in terminal:
+                return record
             if time.monotonic() > deadline:
-                raise TimeoutError(f"job {job_id} still {job['state']} after {timeout_s} s")
+                raise TimeoutError(f"{what} still {record['state']} after {timeout_s} s")
             time.sleep(poll_s)
 
     def kinds(self) -> list[dict]:
@@ -231,14 +235,8 @@ class ScanrigClient:
 
     def wait_session(self, session_id: str, timeout_s: float = 3600.0, poll_s: float = 0.2) -> dict:
         """Poll until the session ends (done, cancelled, interrupted or failed); the session."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            s = self.session(session_id)
-            if s["state"] in SESSION_TERMINAL:
-                return s
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"session {session_id} still {s['state']} after {timeout_s} s")
-            time.sleep(poll_s)
+        return self._poll(lambda: self.session(session_id), SESSION_TERMINAL, f"session {session_id}",
+                          timeout_s, poll_s)
 
     def download_session(self, session_id: str, dest: str | Path, what: str = "cloud") -> Path:
         """A done session's merge into `dest`: ``"cloud"`` (PLY, world frame, mm; the same
