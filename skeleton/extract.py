@@ -44,7 +44,7 @@ from skeleton.neighbourhood import default_k, local_delaunay_one_rings
 from skeleton.simplification import (SimplificationParams, centre_junctions, cluster_contracted,
                                      collapse_to_skeleton, merge_close_branch_nodes, node_means, zip_spurious_cycles,
                                      point_to_skeleton_distances, prune_short_branches, refine_embedding,
-                                     refine_ends, refine_junctions)
+                                     refine_ends, refine_junctions, split_junctions)
 
 #: Smallest cloud (or component) that is skeletonised.
 MIN_POINTS = 50
@@ -314,6 +314,9 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     labels, kedges = merge_close_branch_nodes(nodes, kedges, radii, labels, sparams.merge_factor)
     labels, kedges, count = _compact(labels, kedges)
     nodes = refine_embedding(P, normals, labels, node_means(C, labels, count), sparams.anchor_weight)
+    radii = _radii(P, labels, nodes, kedges, count)
+    labels, nodes, kedges = split_junctions(P, labels, nodes, kedges, radii)
+    count = len(nodes)
     radii = _radii(P, labels, nodes, kedges, count)
     nodes = refine_junctions(nodes, kedges, radii)
     nodes = centre_junctions(P, nodes, kedges, radii, sparams.junction_reach, sparams.junction_tolerance)

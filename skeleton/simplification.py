@@ -37,7 +37,12 @@ are not connected on the surface stay apart. The steps:
    neighbours. `zip_spurious_cycles` closes up a cycle whose own radius is below
    `cycle_factor` × the radius of the body around it (the ring that a hole in the sampling
    contracts to) by merging its two sides into the path down its middle. `merge_close_branch_nodes` merges branch nodes closer than
-   `merge_factor` × their radius along the skeleton (one junction split in two).
+   `merge_factor` × their radius along the skeleton (one junction split in two), and
+   `split_junctions` does the converse where the collapse fused two junctions: a node of
+   valence ≥ 4 two of whose branches' axes meet each other beside it, in a part of the
+   shape thinner than the node and away from its other branches' axes (a hand resting on
+   the hip, run into the pelvis), gives those two branches to a new node there. It runs
+   before `refine_junctions`.
 
 References
 ----------
@@ -321,27 +326,10 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     adj = _adjacency_lists(len(nodes), edges)
     out = nodes.copy()
     for b in [v for v in range(len(nodes)) if len(adj[v]) > 2]:
-        lo, hi = near * radii[b], far * radii[b]
         A = np.zeros((3, 3))
         rhs = np.zeros(3)
         lines = 0
-        for first in adj[b]:
-            path, prev, cur, dist = [], b, first, 0.0
-            while True:
-                dist += float(np.linalg.norm(nodes[cur] - nodes[prev]))
-                if dist > hi and len(path) >= 3:
-                    break
-                if dist >= lo:
-                    path.append(cur)
-                nxt = [x for x in adj[cur] if x != prev]
-                if len(adj[cur]) != 2:
-                    break
-                prev, cur = cur, nxt[0]
-            if len(path) < 2:
-                continue
-            pts = nodes[path]
-            c = pts.mean(0)
-            d = np.linalg.svd(pts - c)[2][0]
+        for _, c, d in _branch_axes(nodes, adj, b, near * radii[b], far * radii[b]):
             proj = np.eye(3) - np.outer(d, d)
             A += proj
             rhs += proj @ c
@@ -352,6 +340,139 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
             if np.linalg.norm(x - nodes[b]) <= radii[b]:
                 out[b] = x
     return out
+
+
+def _branch_axes(nodes: np.ndarray, adj: list[set[int]], b: int, lo: float,
+                 hi: float) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Axis of each branch at branch node `b`: a PCA line through the branch's nodes between
+    `lo` and `hi` mm from `b` along the skeleton (at least three past `lo` when it has them).
+
+    Returns (first node of the branch, centre (3,) mm, unit direction (3,) pointing towards
+    `b`) for each branch with at least two such nodes.
+    """
+    axes = []
+    for first in adj[b]:
+        path, prev, cur, dist = [], b, first, 0.0
+        while True:
+            dist += float(np.linalg.norm(nodes[cur] - nodes[prev]))
+            if dist > hi and len(path) >= 3:
+                break
+            if dist >= lo:
+                path.append(cur)
+            nxt = [x for x in adj[cur] if x != prev]
+            if len(adj[cur]) != 2:
+                break
+            prev, cur = cur, nxt[0]
+        if len(path) < 2:
+            continue
+        pts = nodes[path]
+        c = pts.mean(0)
+        d = np.linalg.svd(pts - c)[2][0]
+        axes.append((first, c, d if (nodes[b] - c) @ d >= 0 else -d))
+    return axes
+
+
+def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
+                    radii: np.ndarray, near: float = 1.0, far: float = 4.0, apart: float = 0.75,
+                    reach: float = 2.0, before: float = 0.5, rank: int = 4,
+                    depth_range: tuple[float, float] = (0.5, 0.95)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split off a junction that the collapse fused into a neighbouring one.
+
+    Where a handle of the shape rests on a limb next to a junction (a hand on the hip, an
+    arm's breadth from the pelvis), the collapse can run the handle's branch into the body's
+    junction, which then has one branch too many (the pelvis with a spine, two legs and the
+    hand). The handle and the limb it touches still show where their own junction is: their
+    axes (`refine_junctions`' lines, fitted between `near` and `far` × the node radius r)
+    meet there, beside the node. For each node of valence ≥ 4 and each pair of its
+    branches whose axes cross at more than 30° and come within 0.5 r of each other, the
+    meeting point m qualifies when
+
+    - it lies between `apart` × r and `reach` × r from the node (not the node itself);
+    - it is past the node's projection by at most `before` × r on either axis, and level
+      with it (within `before` × r) on at least one: beside the node, not beyond it (the
+      arms of a chest meet above the head) nor ahead of it on both (that is only a
+      misplaced node, which `refine_junctions` moves);
+    - no other branch's axis passes within `apart` × r of m (where a third axis passes
+      too, as the trunk's does where both arms of a T-pose cross it, the whole junction
+      is at m);
+    - its depth (distance to the `rank`-th nearest input point) is within `depth_range`
+      × r: inside the shape, and in a part thinner than the node's cross-section (a
+      limb's); two halves of one junction (a split chest) share its widest ball.
+
+    Of the qualifying pairs, the one whose meeting point is deepest is peeled off: a new
+    node at m takes the pair's two branches and those of the node's points nearer to m
+    than to the node, and is joined to the node. Repeated while some node qualifies.
+    Measured on the bench's 21 cases (20k points), before the rule: on the hand-on-hip
+    humanoid with noise and with holes, the hand and the left leg meet 1.0 r from the fused
+    pelvis node, at the hip, at a depth of 0.61 and 0.86 r; at the chests of valence 4 the
+    closest pairs meet 1.0–1.2 r from the node, but with a third axis through m (T-pose),
+    at a depth of 1.06–1.2 r (hand-on-hip clean, wave with holes), or ahead of the node on
+    both axes; no other node is split.
+
+    Parameters
+    ----------
+    points : (n, 3) mm ; labels : (n,) node of each point ; nodes : (N, 3) mm ;
+    edges : (E, 2) ; radii : (N,) mm
+
+    Returns
+    -------
+    labels : (n,) int64 ; nodes : (N', 3) mm ; edges : (E', 2) int64, with the new nodes
+    appended after the N old ones
+    """
+    labels = labels.copy()
+    nodes = nodes.copy()
+    edges = edges.copy()
+    tree = cKDTree(points)
+    while True:
+        adj = _adjacency_lists(len(nodes), edges)
+        best = None
+        for b in [v for v in range(len(nodes)) if len(adj[v]) > 3]:
+            r = float(radii[b])
+            axes = _branch_axes(nodes, adj, b, near * r, far * r)
+            for i in range(len(axes)):
+                for j in range(i + 1, len(axes)):
+                    (fi, ci, di), (fj, cj, dj) = axes[i], axes[j]
+                    cos = float(di @ dj)
+                    if cos * cos > 0.75:
+                        continue
+                    w = ci - cj
+                    ti = (cos * (dj @ w) - di @ w) / (1.0 - cos * cos)
+                    tj = ((dj @ w) - cos * (di @ w)) / (1.0 - cos * cos)
+                    pi, pj = ci + ti * di, cj + tj * dj
+                    m = 0.5 * (pi + pj)
+                    dist = float(np.linalg.norm(m - nodes[b]))
+                    if np.linalg.norm(pi - pj) > 0.5 * r or not apart * r <= dist <= reach * r:
+                        continue
+                    # past the node on neither axis, level with it on one: beside the node
+                    ahead_i, ahead_j = (nodes[b] - ci) @ di - ti, (nodes[b] - cj) @ dj - tj
+                    if min(ahead_i, ahead_j) < -before * r or min(abs(ahead_i), abs(ahead_j)) > before * r:
+                        continue
+                    # where a third branch's axis passes too, the whole junction is at m and
+                    # the node is only misplaced (`refine_junctions` moves it)
+                    if any(np.linalg.norm((m - ck) - ((m - ck) @ dk) * dk) < apart * r
+                           for k, (_, ck, dk) in enumerate(axes) if k not in (i, j)):
+                        continue
+                    depth = float(tree.query(m, rank)[0][-1])
+                    # the inscribed ball at m is a limb's, smaller than the node's cross-section;
+                    # two halves of one junction (a split chest) share its widest ball
+                    if not depth_range[0] * r <= depth <= depth_range[1] * r:
+                        continue
+                    if best is None or depth > best[0]:
+                        best = (depth, b, fi, fj, m)
+        if best is None:
+            return labels, nodes, edges
+        _, b, fi, fj, m = best
+        new = len(nodes)
+        mine = np.nonzero(labels == b)[0]
+        moved = mine[np.linalg.norm(points[mine] - m, axis=1) < np.linalg.norm(points[mine] - nodes[b], axis=1)]
+        if len(moved) == 0 or len(moved) == len(mine):
+            return labels, nodes, edges
+        labels[moved] = new
+        nodes = np.vstack([nodes, m])
+        radii = np.append(radii, radii[b])
+        rewired = [[new if (a == b and c in (fi, fj)) else a, new if (c == b and a in (fi, fj)) else c]
+                   for a, c in edges.tolist()]
+        edges = np.array(rewired + [[b, new]], np.int64)
 
 
 def centre_junctions(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,

@@ -112,9 +112,14 @@ def test_noisy_hand_on_hip_ends_within_2_percent():
     pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=1)
     skel = run_extraction(pts).skeleton
     assert skel.cycle_count() == 1 and len(skel.ends()) == 4
-    _, ends, _ = _truth(fig)
+    _, ends, branches = _truth(fig)
     gap = np.linalg.norm(fig.joints[ends][:, None] - skel.nodes[skel.ends()][None], axis=2).min(1)
     assert (gap < 0.02 * fig.height_mm).all(), gap / fig.height_mm
+    # the hand's branch was fused into the pelvis (one node of valence 4, the hip 6 % off);
+    # split_junctions gives the hip its own node on the left leg
+    assert len(skel.branch_nodes()) == len(branches) == 3
+    hip = fig.joints[fig.joint_names.index("l_hip")]
+    assert np.linalg.norm(skel.nodes[skel.branch_nodes()] - hip, axis=1).min() < 0.04 * fig.height_mm
 
 
 def test_missing_patches_do_not_make_cycles(humanoid_rest):

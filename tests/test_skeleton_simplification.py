@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from skeleton.simplification import (centre_junctions, collapse_to_skeleton, merge_close_branch_nodes,
-                                     prune_short_branches, zip_spurious_cycles)
+                                     prune_short_branches, split_junctions, zip_spurious_cycles)
 
 from skeleton_shapes import capsule_union
 
@@ -155,3 +155,58 @@ def test_collapse_of_a_triangle_strip_leaves_a_path():
     assert len(kept_edges) == len(kept) - 1           # a tree: a path along the strip
     assert np.ptp(pos[kept, 0]) > 60.0
     assert set(owner.tolist()) == set(kept.tolist())
+
+
+def _fused_junction(arms_above: bool):
+    """A valence-4 node at the origin (radius 14 mm) with a spine up and two legs down
+    (x = ±17 mm); the fourth branch is either a hand's, coming down at 45° onto the left
+    leg's axis at (17, 0, -10), or a T of two arms along z = 14 whose axis crosses the
+    trunk's one radius above the node (a T-pose chest, one junction). Returns the skeleton,
+    the surface points of the capsules and each point's nearest node."""
+    nodes = [np.zeros(3)]
+    edges = []
+    # the trunk is thinner than the node's radius in the T, so that only the third branch
+    # through the meeting point tells the T from a hip (depth at the meeting point 0.8 r)
+    capsules = [((0, 0, -10), (0, 0, 200), 11.0 if arms_above else 14.0), ((17, 0, -10), (17, 0, -200), 10.0),
+                ((-17, 0, -10), (-17, 0, -200), 10.0)]
+    chains = [((0, 0, 20), (0, 0, 200)), ((17, 0, -25), (17, 0, -200)), ((-17, 0, -25), (-17, 0, -200))]
+    if arms_above:
+        capsules += [((0, 0, 14), (150, 0, 14), 8.0), ((0, 0, 14), (-150, 0, 14), 8.0)]
+        chains += [((20, 0, 14), (150, 0, 14)), ((-20, 0, 14), (-150, 0, 14))]
+    else:
+        hip, up = np.array([17.0, 0, -10]), np.array([1.0, 0, 1]) / np.sqrt(2)
+        capsules.append((tuple(hip), tuple(hip + 140 * up), 6.0))
+        chains.append((tuple(hip + 25 * up), tuple(hip + 140 * up)))
+    for a, b in chains:
+        start = len(nodes)
+        nodes += _chain(a, b, 8)
+        edges += [[0, start]] + [[start + i, start + i + 1] for i in range(7)]
+    nodes = np.array(nodes)
+    pts = capsule_union(capsules, 12000, seed=5)
+    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
+    radii = np.full(len(nodes), 10.0)
+    radii[0] = 14.0
+    return nodes, np.array(edges), radii, pts, labels
+
+
+def test_hand_fused_into_the_pelvis_is_split_off_at_the_hip():
+    nodes, edges, radii, pts, labels = _fused_junction(arms_above=False)
+    new_labels, new_nodes, new_edges = split_junctions(pts, labels, nodes, edges, radii)
+    assert len(new_nodes) == len(nodes) + 1
+    deg = np.bincount(new_edges.ravel(), minlength=len(new_nodes))
+    hip = len(nodes)
+    assert deg[0] == 3 and deg[hip] == 3
+    assert np.linalg.norm(new_nodes[hip] - [17, 0, -10]) < 0.3 * radii[0]
+    # the hip takes the hand's and the left leg's branches, the pelvis keeps spine and right leg
+    hand_first, left_leg_first = 1 + 3 * 8, 1 + 8
+    assert {hand_first, left_leg_first, 0} == set(new_edges[(new_edges == hip).any(1)].ravel()) - {hip}
+    assert (new_labels == hip).any() and (new_labels == 0).any()
+
+
+def test_four_way_junction_whose_branches_meet_at_one_point_is_not_split():
+    # the arms' axis crosses the trunk's at (0, 0, 14): all four branches meet there, so the
+    # node is misplaced (refine_junctions' business), not two junctions
+    nodes, edges, radii, pts, labels = _fused_junction(arms_above=True)
+    new_labels, new_nodes, new_edges = split_junctions(pts, labels, nodes, edges, radii)
+    assert len(new_nodes) == len(nodes)
+    assert np.array_equal(new_edges, edges) and np.array_equal(new_labels, labels)
