@@ -289,27 +289,14 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     t = time.perf_counter()
     C = cres.positions
     count = len(kept)
-    # Pruning and merging see the nodes where the contraction put them; refinement comes last.
-    anchors = node_means(C, labels, count)
-    radii = _radii(P, labels, refine_embedding(P, normals, labels, anchors, sparams.anchor_weight),
-                   kedges, count)
-    labels, kedges = prune_short_branches(anchors, kedges, radii, labels, sparams.prune_factor,
-                                          sparams.support_fraction)
-    labels, kedges, count = _compact(labels, kedges)
-    anchors = node_means(C, labels, count)
-    nodes = refine_embedding(P, normals, labels, anchors, sparams.anchor_weight)
+    labels, kedges, count = _prune(P, normals, C, labels, kedges, count, sparams)
+    nodes = refine_embedding(P, normals, labels, node_means(C, labels, count), sparams.anchor_weight)
     radii = _radii(P, labels, nodes, kedges, count)
     zipped, closed = zip_spurious_cycles(nodes, kedges, radii, labels, sparams.cycle_factor)
     if len(closed) != len(kedges) or not np.array_equal(zipped, labels):
         labels, kedges, count = _compact(zipped, closed)
-        anchors = node_means(C, labels, count)
-        radii = _radii(P, labels, refine_embedding(P, normals, labels, anchors, sparams.anchor_weight),
-                       kedges, count)
-        labels, kedges = prune_short_branches(anchors, kedges, radii, labels, sparams.prune_factor,
-                                              sparams.support_fraction)
-        labels, kedges, count = _compact(labels, kedges)
-    anchors = node_means(C, labels, count)
-    nodes = refine_embedding(P, normals, labels, anchors, sparams.anchor_weight)
+        labels, kedges, count = _prune(P, normals, C, labels, kedges, count, sparams)
+    nodes = refine_embedding(P, normals, labels, node_means(C, labels, count), sparams.anchor_weight)
     radii = _radii(P, labels, nodes, kedges, count)
     labels, kedges = merge_close_branch_nodes(nodes, kedges, radii, labels, sparams.merge_factor)
     labels, kedges, count = _compact(labels, kedges)
@@ -377,6 +364,19 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
             tip = piece_ends[np.argmin(np.linalg.norm(piece_nodes[piece_ends] - nodes[e], axis=1))]
             best = (gap / r, e, int(tip))
     return None if best is None else (best[1], best[2])
+
+
+def _prune(P: np.ndarray, normals: np.ndarray, C: np.ndarray, labels: np.ndarray, edges: np.ndarray,
+           count: int, sparams: SimplificationParams) -> tuple[np.ndarray, np.ndarray, int]:
+    """Remove spurious short branches (`prune_short_branches`) and renumber. Pruning sees the
+    nodes where the contraction put them (means of the contracted positions `C`); the
+    radii come from the refined embedding, which is computed again after pruning."""
+    anchors = node_means(C, labels, count)
+    radii = _radii(P, labels, refine_embedding(P, normals, labels, anchors, sparams.anchor_weight),
+                   edges, count)
+    labels, edges = prune_short_branches(anchors, edges, radii, labels, sparams.prune_factor,
+                                         sparams.support_fraction)
+    return _compact(labels, edges)
 
 
 def _compact(labels: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
