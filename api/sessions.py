@@ -43,7 +43,7 @@ import uuid
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 from api.errors import ApiError, Conflict, InvalidInput, NotFound
 from api.rig_control import RigControl
@@ -141,21 +141,14 @@ class SessionManager:
         (resumable). Call at start, before any session runs. Returns their ids."""
         stale = []
         with self._lock:
-            for d in sorted(self.root.iterdir()):
-                if not (_ID.match(d.name) and (d / SESSION_FILE).is_file()) or d.name in self._live:
-                    continue
-                try:
-                    s = ScanSession.load(d)
-                except SessionError as e:
-                    log.error("session %s: unreadable, left as it is: %s", d.name, e)
-                    continue
-                if s.state in _IN_PROGRESS:
+            for s in self._stored("left as it is"):
+                if s.directory.name not in self._live and s.state in _IN_PROGRESS:
                     was = _API_STATE.get(s.state, s.state)
                     s.doc["state"] = "interrupted"
                     s.doc["reason"] = f"the service stopped while the session was {was}"
                     s.doc.setdefault("api", {})["finished_utc"] = _now()
                     s.save()
-                    stale.append(d.name)
+                    stale.append(s.directory.name)
         if stale:
             log.warning("sessions interrupted by the last shutdown: %s", ", ".join(stale))
         return stale
@@ -267,6 +260,17 @@ class SessionManager:
                 s = self._load(sid)
         return self._out(s, sid)
 
+    def _stored(self, unreadable: str) -> Iterator[ScanSession]:
+        """Every readable session on disk, by id; an unreadable one is logged (saying what
+        happens to it: `unreadable`) and skipped."""
+        for d in sorted(self.root.iterdir()):
+            if not (_ID.match(d.name) and (d / SESSION_FILE).is_file()):
+                continue
+            try:
+                yield ScanSession.load(d)
+            except SessionError as e:
+                log.error("session %s: unreadable, %s: %s", d.name, unreadable, e)
+
     def running(self, sid: str) -> bool:
         """Whether the session's thread still runs (it may have saved its end already)."""
         with self._lock:
@@ -275,17 +279,8 @@ class SessionManager:
     def list(self, state: str | None = None, limit: int = 50, offset: int = 0
              ) -> tuple[list[dict[str, Any]], int]:
         """Sessions oldest first, optionally of one `state`; and how many there are."""
-        out = []
-        for d in self.root.iterdir():
-            if not (_ID.match(d.name) and (d / SESSION_FILE).is_file()):
-                continue
-            try:
-                s = ScanSession.load(d)
-            except SessionError as e:
-                log.error("session %s: unreadable, not listed: %s", d.name, e)
-                continue
-            if state is None or s.state == state:
-                out.append((s.doc["created_utc"], d.name, s))
+        out = [(s.doc["created_utc"], s.directory.name, s) for s in self._stored("not listed")
+               if state is None or s.state == state]
         out.sort(key=lambda t: (t[0], t[1]))
         return [self._out(s, sid) for _, sid, s in out[offset:offset + limit]], len(out)
 
