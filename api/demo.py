@@ -192,7 +192,8 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
         say(f"scanrig service at {url} (data in {settings.data_dir})")
 
         # 1. One scan session per pose; the rig serves one session at a time.
-        clouds: dict[str, str] = {}
+        cloud_ids: dict[str, str] = {}
+        points: dict[str, np.ndarray] = {}  # the merged clouds, world frame, mm
         # The phase period scales with the projector (16 px at full resolution), even, >= 4.
         period_px = max(4, int(round(8 * plan.resolution_scale)) * 2)
         for pose in plan.poses:
@@ -204,10 +205,10 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
             final = follow_session(c, s["id"], f"scan {pose}")
             if final["state"] != "done" or not final.get("cloud"):
                 raise DemoError(f"scan session {s['id']} ({pose}) ended {final['state']}: {final.get('reason')}")
-            clouds[pose] = final["cloud"]
+            cloud_ids[pose] = final["cloud"]
             c.download(final["cloud"], out / pose / "cloud.ply")
             pcd = o3d.io.read_point_cloud(str(out / pose / "cloud.ply"))
-            cloud = np.asarray(pcd.points)
+            cloud = points[pose] = np.asarray(pcd.points)
             save_preview(out / pose / "cloud.png", cloud, np.asarray(pcd.normals))
             sources = [v.get("pose_source") for v in final["views"]]
             report["poses"][pose] = {"session": s["id"], "scan_seconds": round(time.perf_counter() - t0, 1),
@@ -217,15 +218,14 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
 
         # 2. Skeleton jobs, side by side on the workers.
         t0 = time.perf_counter()
-        jobs = {f"skeleton {pose}": c.submit("skeleton", cloud=clouds[pose], max_points=plan.skeleton_points,
+        jobs = {f"skeleton {pose}": c.submit("skeleton", cloud=cloud_ids[pose], max_points=plan.skeleton_points,
                                              seed=plan.seed)["id"] for pose in plan.poses}
         done = follow_jobs(c, jobs)
         skeleton_ids = {pose: done[f"skeleton {pose}"]["result"] for pose in plan.poses}
         for pose in plan.poses:
             path = c.download(skeleton_ids[pose], out / pose / "skeleton.json")
             skel = Skeleton.from_json(json.loads(path.read_text()), source=str(path))
-            cloud = np.asarray(o3d.io.read_point_cloud(str(out / pose / "cloud.ply")).points)
-            render_preview(cloud, skel, out / pose / "skeleton.png")
+            render_preview(points[pose], skel, out / pose / "skeleton.png")
             report["poses"][pose].update(_skeleton_figures(skel, figures[pose]))
         report["skeleton_jobs_seconds"] = round(time.perf_counter() - t0, 1)
 
@@ -253,7 +253,7 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
         target = dict(animation=anim["id"], target=skeleton_ids[plan.poses[0]], max_seconds=plan.seconds,
                       fps=30.0)
         jobs = {"transfer bvh": c.submit("transfer", format="bvh", **target)["id"],
-                "transfer glb": c.submit("transfer", format="glb", cloud=clouds[plan.poses[0]], **target)["id"]}
+                "transfer glb": c.submit("transfer", format="glb", cloud=cloud_ids[plan.poses[0]], **target)["id"]}
         done = follow_jobs(c, jobs)
         c.download(done["transfer bvh"]["result"], out / "animation.bvh")
         c.download(done["transfer glb"]["result"], out / "animated.glb")
