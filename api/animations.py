@@ -85,14 +85,18 @@ def check_animation(path: Path, name: str, settings: Settings) -> dict:
 # -- BVH --------------------------------------------------------------------------------------
 
 def _channel_count(lines: list[str]) -> tuple[int, int]:
-    """Channels declared before ``MOTION`` and the index of the ``MOTION`` line."""
+    """Channels declared before ``MOTION`` (-1 when a CHANNELS line has no count in ASCII
+    digits) and the index of the ``MOTION`` line."""
     n = 0
     for i, ln in enumerate(lines):
         tok = ln.split()
         if tok[:1] == ["MOTION"]:
             return n, i
-        if tok[:1] == ["CHANNELS"] and tok[1:2] and tok[1].isdigit():
-            n += int(tok[1])
+        if tok[:1] == ["CHANNELS"]:
+            if not (tok[1:2] and re.fullmatch(r"[0-9]+", tok[1])):
+                n = -1
+            elif n >= 0:
+                n += int(tok[1])
     return n, len(lines)
 
 
@@ -101,8 +105,8 @@ def _frame_problem(lines: list[str], name: str) -> str | None:
     frame count that disagrees with the lines present. None when the frames are sound."""
     n_ch, motion = _channel_count(lines)
     header = re.match(r"Frames:\s*(\d+)\s*$", lines[motion + 1].strip()) if motion + 1 < len(lines) else None
-    if header is None:
-        return None  # read_bvh names the MOTION header problem itself
+    if header is None or n_ch < 0:
+        return None  # read_bvh names the MOTION header or the CHANNELS problem itself
     announced = int(header.group(1))
     rows = [(k, ln) for k, ln in enumerate(lines[motion + 3:], start=motion + 4) if ln.strip()]
     for count, (line_no, ln) in enumerate(rows):

@@ -141,9 +141,9 @@ def read_bvh(path: str | Path) -> BvhMotion:
                 raise fail("ROOT inside a joint")
             if head != "ROOT" and not stack:
                 raise fail(f"{head} outside any joint")
-            name = tok[1] if head != "End" else f"{names[stack[-1]]}_end"
             if head != "End" and len(tok) < 2:
                 raise fail(f"{head} without a name")
+            name = tok[1] if head != "End" else f"{names[stack[-1]]}_end"
             names.append(name)
             parents.append(stack[-1] if stack else -1)
             offsets.append([0.0, 0.0, 0.0])
@@ -168,7 +168,7 @@ def read_bvh(path: str | Path) -> BvhMotion:
         elif head == "CHANNELS":
             if not stack:
                 raise fail("CHANNELS outside a joint")
-            n = int(tok[1]) if tok[1:2] and tok[1].isdigit() else -1
+            n = int(tok[1]) if tok[1:2] and re.fullmatch(r"[0-9]+", tok[1]) else -1
             ch = tok[2:]
             if n != len(ch) or any(c not in _AXES and c not in _POS for c in ch):
                 raise fail(f"bad CHANNELS line: {' '.join(tok)}")

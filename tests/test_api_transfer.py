@@ -168,6 +168,13 @@ def _bad_uploads() -> list[tuple[str, bytes, int, str]]:
                                       "CHANNELS 3 Zrotation Yrotation", 1).encode(), 422,
          "declared.bvh:9: bad CHANNELS line"),
         ("frames.bvh", many.encode(), 422, "frames.bvh: 6000 frames exceed the limit of 5000"),
+        # CI's fuzzer found these two: a JOINT line without its name, a CHANNELS count in
+        # digits that str.isdigit accepts and int() does not.
+        ("noname.bvh", text.replace("JOINT LHipJoint", "JOINT", 1).encode(), 422,
+         "noname.bvh:6: JOINT without a name"),
+        ("digits.bvh", text.replace("CHANNELS 3 Zrotation Yrotation Xrotation",
+                                    "CHANNELS \u00b3 Zrotation Yrotation Xrotation", 1).encode(), 422,
+         "digits.bvh:9: bad CHANNELS line"),
         ("wide.bvh", wide.encode(), 422, "wide.bvh: 101 joints (end sites included) × 1000 frames exceed"),
         ("texture.glb", (DATA / "gltf" / "Fox" / "glTF" / "Texture.png").read_bytes(), 422,
          "texture.glb: neither a BVH file"),
