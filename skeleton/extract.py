@@ -41,10 +41,11 @@ from skeleton.contraction import ContractionParams, ContractionResult, contract
 from skeleton.errors import ComponentsError, InputError
 from skeleton.model import Skeleton
 from skeleton.neighbourhood import default_k, local_delaunay_one_rings
-from skeleton.simplification import (SimplificationParams, centre_junctions, cluster_contracted,
-                                     collapse_to_skeleton, merge_close_branch_nodes, node_means, zip_spurious_cycles,
+from skeleton.ends import refine_ends
+from skeleton.junctions import centre_junctions, merge_close_branch_nodes, refine_junctions, split_junctions
+from skeleton.simplification import (SimplificationParams, cluster_contracted, collapse_to_skeleton, node_means,
                                      point_to_skeleton_distances, prune_short_branches, refine_embedding,
-                                     refine_ends, refine_junctions, split_junctions)
+                                     zip_spurious_cycles)
 
 #: Smallest cloud (or component) that is skeletonised.
 MIN_POINTS = 50

@@ -22,7 +22,8 @@ are not connected on the surface stay apart. The steps:
    when part of the cross-section is missing, where a plain centroid is pulled towards the
    sampled side. (Au et al. shift nodes towards the centre of their local cross-section;
    this is our way of finding that centre on a cloud.) Two more corrections follow at the
-   places where the cross-sections are not tubes: `refine_junctions` puts each branch node
+   places where the cross-sections are not tubes (`skeleton.junctions`, `skeleton.ends`):
+   `refine_junctions` puts each branch node
    where the axes of its branches meet, then `centre_junctions` at the centre of the
    largest ball inscribed in the junction (found along the skeleton near it) where that is
    clearly deeper, and `refine_ends` puts each end node one cap radius below the tip of
@@ -56,8 +57,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components, dijkstra
-from scipy.spatial import cKDTree
+from scipy.sparse.csgraph import connected_components
 
 
 @dataclass(frozen=True)
@@ -302,360 +302,6 @@ def refine_embedding(points: np.ndarray, normals: np.ndarray, labels: np.ndarray
     return np.linalg.solve(A, b[..., None])[..., 0]
 
 
-def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
-                     near: float = 1.0, far: float = 4.0) -> np.ndarray:
-    """Move each branch node to where the axes of its branches meet.
-
-    Around a junction the cross-sections of the branches overlap, so a node centred on its
-    own points drifts into the widest branch (0.5–1 radius on a Y of tubes). The branches
-    away from the junction are clean: for each branch, a line is fitted (PCA) to its nodes
-    between `near` and `far` × the junction radius along the skeleton (at least three nodes
-    past `near` when the branch has them), and the node is put
-    at the least-squares meeting point of those lines, weakly held at its old position for
-    the directions the lines leave free; a move of more than the junction's radius (nearly
-    parallel branches, whose lines meet far away) is not made.
-
-    Parameters
-    ----------
-    nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm
-
-    Returns
-    -------
-    nodes : (N, 3) mm, branch nodes moved, others unchanged
-    """
-    adj = _adjacency_lists(len(nodes), edges)
-    out = nodes.copy()
-    for b in [v for v in range(len(nodes)) if len(adj[v]) > 2]:
-        A = np.zeros((3, 3))
-        rhs = np.zeros(3)
-        lines = 0
-        for _, c, d in _branch_axes(nodes, adj, b, near * radii[b], far * radii[b]):
-            proj = np.eye(3) - np.outer(d, d)
-            A += proj
-            rhs += proj @ c
-            lines += 1
-        if lines >= 2:
-            x = np.linalg.solve(A + 0.05 * lines * np.eye(3), rhs + 0.05 * lines * nodes[b])
-            # nearly parallel branches (two legs) meet far away or nowhere: keep the node
-            if np.linalg.norm(x - nodes[b]) <= radii[b]:
-                out[b] = x
-    return out
-
-
-def _branch_axes(nodes: np.ndarray, adj: list[set[int]], b: int, lo: float,
-                 hi: float) -> list[tuple[int, np.ndarray, np.ndarray]]:
-    """Axis of each branch at branch node `b`: a PCA line through the branch's nodes between
-    `lo` and `hi` mm from `b` along the skeleton (at least three past `lo` when it has them).
-
-    Returns (first node of the branch, centre (3,) mm, unit direction (3,) pointing towards
-    `b`) for each branch with at least two such nodes.
-    """
-    axes = []
-    for first in adj[b]:
-        path, prev, cur, dist = [], b, first, 0.0
-        while True:
-            dist += float(np.linalg.norm(nodes[cur] - nodes[prev]))
-            if dist > hi and len(path) >= 3:
-                break
-            if dist >= lo:
-                path.append(cur)
-            nxt = [x for x in adj[cur] if x != prev]
-            if len(adj[cur]) != 2:
-                break
-            prev, cur = cur, nxt[0]
-        if len(path) < 2:
-            continue
-        pts = nodes[path]
-        c = pts.mean(0)
-        d = np.linalg.svd(pts - c)[2][0]
-        axes.append((first, c, d if (nodes[b] - c) @ d >= 0 else -d))
-    return axes
-
-
-def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
-                    radii: np.ndarray, near: float = 1.0, far: float = 4.0, apart: float = 0.75,
-                    reach: float = 2.0, before: float = 0.5, rank: int = 4,
-                    depth_range: tuple[float, float] = (0.5, 0.95)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Split off a junction that the collapse fused into a neighbouring one.
-
-    Where a handle of the shape rests on a limb next to a junction (a hand on the hip, an
-    arm's breadth from the pelvis), the collapse can run the handle's branch into the body's
-    junction, which then has one branch too many (the pelvis with a spine, two legs and the
-    hand). The handle and the limb it touches still show where their own junction is: their
-    axes (`refine_junctions`' lines, fitted between `near` and `far` × the node radius r)
-    meet there, beside the node. For each node of valence ≥ 4 and each pair of its
-    branches whose axes cross at more than 30° and come within 0.5 r of each other, the
-    meeting point m qualifies when
-
-    - it lies between `apart` × r and `reach` × r from the node (not the node itself);
-    - it is past the node's projection by at most `before` × r on either axis, and level
-      with it (within `before` × r) on at least one: beside the node, not beyond it (the
-      arms of a chest meet above the head) nor ahead of it on both (that is only a
-      misplaced node, which `refine_junctions` moves);
-    - no other branch's axis passes within `apart` × r of m (where a third axis passes
-      too, as the trunk's does where both arms of a T-pose cross it, the whole junction
-      is at m);
-    - its depth (distance to the `rank`-th nearest input point) is within `depth_range`
-      × r: inside the shape, and in a part thinner than the node's cross-section (a
-      limb's); two halves of one junction (a split chest) share its widest ball.
-
-    Of the qualifying pairs, the one whose meeting point is deepest is peeled off: a new
-    node at m takes the pair's two branches and those of the node's points nearer to m
-    than to the node, and is joined to the node. Repeated while some node qualifies.
-    Measured on the bench's 21 cases (20k points), before the rule: on the hand-on-hip
-    humanoid with noise and with holes, the hand and the left leg meet 1.0 r from the fused
-    pelvis node, at the hip, at a depth of 0.61 and 0.86 r; at the chests of valence 4 the
-    closest pairs meet 1.0–1.2 r from the node, but with a third axis through m (T-pose),
-    at a depth of 1.06–1.2 r (hand-on-hip clean, wave with holes), or ahead of the node on
-    both axes; no other node is split.
-
-    Parameters
-    ----------
-    points : (n, 3) mm ; labels : (n,) node of each point ; nodes : (N, 3) mm ;
-    edges : (E, 2) ; radii : (N,) mm
-
-    Returns
-    -------
-    labels : (n,) int64 ; nodes : (N', 3) mm ; edges : (E', 2) int64, with the new nodes
-    appended after the N old ones
-    """
-    labels = labels.copy()
-    nodes = nodes.copy()
-    edges = edges.copy()
-    tree = cKDTree(points)
-    while True:
-        adj = _adjacency_lists(len(nodes), edges)
-        best = None
-        for b in [v for v in range(len(nodes)) if len(adj[v]) > 3]:
-            r = float(radii[b])
-            axes = _branch_axes(nodes, adj, b, near * r, far * r)
-            for i in range(len(axes)):
-                for j in range(i + 1, len(axes)):
-                    (fi, ci, di), (fj, cj, dj) = axes[i], axes[j]
-                    cos = float(di @ dj)
-                    if cos * cos > 0.75:
-                        continue
-                    w = ci - cj
-                    ti = (cos * (dj @ w) - di @ w) / (1.0 - cos * cos)
-                    tj = ((dj @ w) - cos * (di @ w)) / (1.0 - cos * cos)
-                    pi, pj = ci + ti * di, cj + tj * dj
-                    m = 0.5 * (pi + pj)
-                    dist = float(np.linalg.norm(m - nodes[b]))
-                    if np.linalg.norm(pi - pj) > 0.5 * r or not apart * r <= dist <= reach * r:
-                        continue
-                    # past the node on neither axis, level with it on one: beside the node
-                    ahead_i, ahead_j = (nodes[b] - ci) @ di - ti, (nodes[b] - cj) @ dj - tj
-                    if min(ahead_i, ahead_j) < -before * r or min(abs(ahead_i), abs(ahead_j)) > before * r:
-                        continue
-                    # where a third branch's axis passes too, the whole junction is at m and
-                    # the node is only misplaced (`refine_junctions` moves it)
-                    if any(np.linalg.norm((m - ck) - ((m - ck) @ dk) * dk) < apart * r
-                           for k, (_, ck, dk) in enumerate(axes) if k not in (i, j)):
-                        continue
-                    depth = float(tree.query(m, rank)[0][-1])
-                    # the inscribed ball at m is a limb's, smaller than the node's cross-section;
-                    # two halves of one junction (a split chest) share its widest ball
-                    if not depth_range[0] * r <= depth <= depth_range[1] * r:
-                        continue
-                    if best is None or depth > best[0]:
-                        best = (depth, b, fi, fj, m)
-        if best is None:
-            return labels, nodes, edges
-        _, b, fi, fj, m = best
-        new = len(nodes)
-        mine = np.nonzero(labels == b)[0]
-        moved = mine[np.linalg.norm(points[mine] - m, axis=1) < np.linalg.norm(points[mine] - nodes[b], axis=1)]
-        if len(moved) == 0 or len(moved) == len(mine):
-            return labels, nodes, edges
-        labels[moved] = new
-        nodes = np.vstack([nodes, m])
-        radii = np.append(radii, radii[b])
-        rewired = [[new if (a == b and c in (fi, fj)) else a, new if (c == b and a in (fi, fj)) else c]
-                   for a, c in edges.tolist()]
-        edges = np.array(rewired + [[b, new]], np.int64)
-
-
-def centre_junctions(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
-                     reach: float = 3.0, tolerance: float = 0.05, rank: int = 4,
-                     samples: int = 10) -> np.ndarray:
-    """Move each branch node to the centre of the largest ball inscribed in its junction.
-
-    Where branches meet, the cross-sections overlap and no node is centred by its own
-    points: the contraction leaves wide parts of the body (a torso) as sheets whose edges
-    move under the flow (the crotch of two legs rises, the belly between a quadruped's legs
-    sags), so the collapse puts the branch node anywhere on the sheet, and the axes of the
-    branches (two legs and a trunk) are often near parallel and meet nowhere. The centre of
-    a junction in the medial sense is the centre of its largest inscribed ball: the surface
-    distance of the skeleton has its maximum where the branches' cross-sections merge into
-    the widest one (the middle of a pelvis between two legs and a spine). The search runs
-    over the skeleton within `reach` × the node's radius r (along the skeleton and in
-    space), its edges sampled at `samples` points each, over the part of the skeleton
-    nearer (along it) to this branch node than to any other, so that two junctions side by
-    side (a hip where a hand rests, next to the pelvis) do not both move into the larger
-    ball. The depth of a point is its
-    distance to the `rank`-th nearest input point, which noise of a few points does not
-    pull in. The deepest point counts only if it is a local maximum within r/2 and lies at
-    least r/2 inside the search (on a trunk that thickens away from the junction the depth
-    grows up to the edge of the search, which is no junction). The node moves only when
-    its own depth is below (1 − `tolerance`) × that maximum, and then to the nearest point
-    whose depth is above it: a tube or a trunk of even thickness has a flat depth along it,
-    and there the node stays where `refine_junctions` (the branches' axes) put it.
-
-    Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
-    the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
-    off; a chest stays 2–3 % above its joint (module docstring of the bench).
-
-    Parameters
-    ----------
-    points : (n, 3) mm, input points ; nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm
-    reach : float, search radius in units of the branch node's radius (≥ 1)
-    tolerance : float, relative depth below the deepest point at which the node moves
-    rank : int, the distance to the surface is that of the rank-th nearest input point
-    samples : int, points per edge at which the distance is evaluated
-
-    Returns
-    -------
-    nodes : (N, 3) mm, branch nodes moved, others unchanged
-    """
-    out = nodes.copy()
-    deg = np.bincount(edges.ravel(), minlength=len(nodes)) if len(edges) else np.zeros(len(nodes), int)
-    branch = np.nonzero(deg > 2)[0]
-    if len(branch) == 0:
-        return out
-    length = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1)
-    g = sp.csr_matrix((np.maximum(length, 1e-9), (edges[:, 0], edges[:, 1])), shape=(len(nodes),) * 2)
-    along = dijkstra(g, directed=False, indices=branch, limit=reach * float(radii[branch].max()))
-    tree = cKDTree(points)
-    t = np.linspace(0.0, 1.0, samples + 1)[:, None, None]
-    for row, b in enumerate(branch.tolist()):
-        limit = reach * float(radii[b])
-        near = along[row] <= limit
-        pick = near[edges[:, 0]] | near[edges[:, 1]]
-        sel, span = edges[pick], length[pick]
-        cand = (nodes[sel[:, 0]][None] + t * (nodes[sel[:, 1]] - nodes[sel[:, 0]])[None]).reshape(-1, 3)
-        # path distance of each sample from every branch node; a junction searches only
-        # its own part of the skeleton (a hip next to a pelvis does not move into it)
-        frac = t[:, :, 0]
-        path = np.minimum(along[:, sel[:, 0]][:, None] + frac[None] * span,
-                          along[:, sel[:, 1]][:, None] + (1.0 - frac[None]) * span).reshape(len(branch), -1)
-        own = (path[row] <= path.min(0)) & (path[row] <= limit)
-        cand = cand[own & (np.linalg.norm(cand - nodes[b], axis=1) <= limit)]
-        cand = np.vstack([nodes[b], cand])
-        depth = tree.query(cand, rank)[0][:, -1]
-        # only a maximum inside the search counts: along a trunk that thickens away from
-        # the junction the depth grows up to the edge of the search, which is no junction
-        window = 0.5 * float(radii[b])
-        pairs = cKDTree(cand).query_pairs(window, output_type="ndarray")
-        around = depth.copy()
-        np.maximum.at(around, pairs[:, 0], depth[pairs[:, 1]])
-        np.maximum.at(around, pairs[:, 1], depth[pairs[:, 0]])
-        peak = depth >= around
-        inside = np.linalg.norm(cand - nodes[b], axis=1) <= limit - window
-        ok = np.nonzero(peak & inside)[0]
-        if len(ok) and depth[0] < (1.0 - tolerance) * depth[ok].max():
-            good = np.nonzero(inside & (depth >= (1.0 - tolerance) * depth[ok].max()))[0]
-            out[b] = cand[good[np.argmin(np.linalg.norm(cand[good] - nodes[b], axis=1))]]
-    return out
-
-
-def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
-                radii: np.ndarray, surface_edges: np.ndarray | None = None) -> np.ndarray:
-    """Put each end node one local radius below the tip of its branch.
-
-    An end node centred on its own points sits at their mean position along the branch,
-    short of the end by about half its extent. The end of a limb (the centre of its end cap,
-    where a rig puts the end joint) lies one cap radius ρ below the tip of the surface: the
-    tip is found among the points of the end node and its neighbour that lie within r/2 of
-    the branch axis (r the larger radius of the two, as a small node at the very tip holds
-    few points; the 90th percentile of their distance along the axis, robust to noise), ρ
-    is fitted to the points of the cap (lateral² = 2ρδ − δ² at
-    depth δ < r below the tip, least squares, clamped to [r/4, r]), and the node is moved
-    along the axis to tip − ρ. The axis points from the end node to the tip: the point of
-    the end node and its neighbour farthest along the surface graph D (`surface_edges`)
-    from the neighbour's points, or without D the point farthest in space from the node
-    ≈ 2 r back along the branch. Along the surface a foot bent at the ankle is followed to
-    the toe even when the shin slopes back towards the heel (a crouch), where the heel is
-    the farther in space. Moves of more than 4 r are not made: a foot whose instep a hole
-    took collapses, ankle to toes, into one end node near the ankle, 3 r short of its tip
-    (the T-posed humanoid with 10 % missing: a 23 mm move at r = 8.5 mm, 2.7 r; the end was
-    9 % of the height off with a limit of 2 r). Elsewhere on the bench's figures ends move
-    up to 1.5 r.
-
-    Parameters
-    ----------
-    points : (n, 3) mm ; labels : (n,) node of each point ; nodes : (N, 3) mm ;
-    edges : (E, 2) ; radii : (N,) mm
-    surface_edges : (F, 2) int64, optional, edges of D over `points`
-
-    Returns
-    -------
-    nodes : (N, 3) mm, end nodes moved
-    """
-    adj = _adjacency_lists(len(nodes), edges)
-    order = np.argsort(labels, kind="stable")
-    bounds = np.searchsorted(labels[order], np.arange(len(nodes) + 1))
-    out = nodes.copy()
-    for e in [v for v in range(len(nodes)) if len(adj[v]) == 1]:
-        prev, cur, dist = e, next(iter(adj[e])), 0.0
-        first = cur
-        # a small node at the very tip holds few points and has a small radius; its
-        # neighbour sees the same cross-section
-        r = float(max(radii[e], radii[first]))
-        while True:
-            dist += float(np.linalg.norm(nodes[cur] - nodes[prev]))
-            if dist >= 2 * r or len(adj[cur]) != 2:
-                break
-            nxt = [x for x in adj[cur] if x != prev][0]
-            prev, cur = cur, nxt
-        ids = np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (e, first)])
-        if not r > 0 or len(ids) == 0:
-            continue
-        # the tip is the point farthest from the branch behind the end (a foot bent at
-        # the ankle points along the foot, not along the shin)
-        if surface_edges is not None:
-            far = points[_geodesic_tip(points, surface_edges, ids, order[bounds[first]:bounds[first + 1]])]
-        else:
-            far = points[ids[np.argmax(np.linalg.norm(points[ids] - nodes[cur], axis=1))]]
-        axis = far - nodes[e]
-        if np.linalg.norm(axis) == 0:
-            continue
-        axis /= np.linalg.norm(axis)
-        rel = points[ids] - nodes[e]
-        along = rel @ axis
-        lateral = np.linalg.norm(rel - along[:, None] * axis, axis=1)
-        near = along[(lateral < 0.5 * r) & (along > 0)]
-        if len(near) < 3:
-            continue
-        apex = float(np.percentile(near, 90))
-        # radius of curvature of the tip: lateral² = 2 ρ δ − δ² at depth δ below the apex
-        depth = apex - along
-        cap = (depth > 0) & (depth < r)
-        if cap.sum() >= 6:
-            dd, ll = depth[cap], lateral[cap]
-            rho = float((dd * (ll * ll + dd * dd)).sum() / (2 * (dd * dd).sum()))
-            rho = min(max(rho, 0.25 * r), r)
-        else:
-            rho = r
-        shift = apex - rho
-        if abs(shift) <= 4 * r:
-            out[e] = nodes[e] + shift * axis
-    return out
-
-
-def _geodesic_tip(points: np.ndarray, surface_edges: np.ndarray, region: np.ndarray,
-                  sources: np.ndarray) -> int:
-    """Point of `region` farthest along D (within the region) from any of `sources`."""
-    local = np.full(len(points), -1, np.int64)
-    local[region] = np.arange(len(region))
-    e = local[surface_edges]
-    e = e[(e >= 0).all(1)]
-    w = np.linalg.norm(points[region[e[:, 0]]] - points[region[e[:, 1]]], axis=1)
-    g = sp.csr_matrix((np.maximum(w, 1e-9), (e[:, 0], e[:, 1])), shape=(len(region),) * 2)
-    d = dijkstra(g, directed=False, indices=local[sources], min_only=True)
-    d[~np.isfinite(d)] = -1.0
-    return int(region[int(np.argmax(d))])
-
-
 def node_means(values: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:
     """Mean of `values` (n, 3) over the points of each node, (count, 3)."""
     sizes = np.maximum(np.bincount(labels, minlength=count), 1).astype(np.float64)
@@ -693,7 +339,7 @@ def point_to_skeleton_distances(points: np.ndarray, labels: np.ndarray, nodes: n
 # --------------------------------------------------------------------------------------
 # 4. pruning of spurious branches, merging of split junctions
 # --------------------------------------------------------------------------------------
-def _adjacency_lists(count: int, edges: np.ndarray) -> list[set[int]]:
+def adjacency_sets(count: int, edges: np.ndarray) -> list[set[int]]:
     adj: list[set[int]] = [set() for _ in range(count)]
     for a, b in edges.tolist():
         adj[a].add(b)
@@ -739,7 +385,7 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     edges : (E', 2) int64, remaining edges
     """
     n_nodes = len(nodes)
-    adj = _adjacency_lists(n_nodes, edges)
+    adj = adjacency_sets(n_nodes, edges)
     alive = np.ones(n_nodes, bool)
     owner = np.arange(n_nodes)
     mass = np.bincount(labels, minlength=n_nodes).astype(np.float64)
@@ -837,7 +483,7 @@ def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     rad = radii.astype(np.float64).copy()
     e = edges
     while True:
-        adj = _adjacency_lists(count, e)
+        adj = adjacency_sets(count, e)
         worst = None
         for cyc in _fundamental_cycles(count, adj):
             p = pos[cyc]
@@ -881,7 +527,7 @@ def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
                 rb = owner[rb]
             if ra != rb:
                 owner[rb] = ra
-        owner = _resolve(owner)
+        owner = resolve_owners(owner)
         members = np.bincount(owner, minlength=count).astype(np.float64)
         pos = np.stack([np.bincount(owner, nodes[:, c], count) for c in range(3)], 1) / np.maximum(members, 1)[:, None]
         rad = np.bincount(owner, radii, count) / np.maximum(members, 1)
@@ -890,71 +536,7 @@ def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     return owner[labels], e
 
 
-def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
-                             labels: np.ndarray, merge_factor: float) -> tuple[np.ndarray, np.ndarray]:
-    """Merge branch nodes joined by a skeleton path shorter than `merge_factor` × radius.
-
-    A junction of four branches often comes out of the collapse as two valence-3 nodes a
-    little apart; they are one junction if their distance along the skeleton is below the
-    shape's local radius. A merge that would close or open a cycle is not done, nor one
-    along a path that lies on a cycle: the cycles left at this stage are handles of the
-    shape (a hand on the hip), and a handle meets the body at a junction of its own, next
-    to the body's (the hip beside the pelvis, 1.3–1.7 radii apart).
-
-    Returns
-    -------
-    labels, edges : as in `prune_short_branches`
-    """
-    n_nodes = len(nodes)
-    adj = _adjacency_lists(n_nodes, edges)
-    deg = np.array([len(a) for a in adj])
-    owner = np.arange(n_nodes)
-    for b in np.nonzero(deg > 2)[0].tolist():
-        for first in list(adj[b]):
-            path, prev, cur = [b, first], b, first
-            while deg[cur] == 2:
-                nxt = [x for x in adj[cur] if x != prev]
-                prev, cur = cur, nxt[0]
-                path.append(cur)
-            if deg[cur] < 3 or cur == b:
-                continue
-            length = float(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1).sum())
-            if length >= merge_factor * max(radii[b], radii[cur]):
-                continue
-            if _on_cycle(n_nodes, edges, path):
-                continue
-            ob, oc = owner[b], owner[cur]
-            while owner[ob] != ob:
-                ob = owner[ob]
-            while owner[oc] != oc:
-                oc = owner[oc]
-            if ob == oc:
-                continue
-            trial = owner.copy()
-            for v in path:
-                r = v
-                while trial[r] != r:
-                    r = trial[r]
-                trial[r] = ob
-            if _cycles(_resolve(trial), edges) == _cycles(_resolve(owner), edges):
-                owner = trial
-    owner = _resolve(owner)
-    e = owner[edges]
-    e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
-    return owner[labels], e
-
-
-def _on_cycle(count: int, edges: np.ndarray, path: list[int]) -> bool:
-    """Whether the ends of `path` stay connected without the path's edges."""
-    steps = {(min(a, b), max(a, b)) for a, b in zip(path[:-1], path[1:])}
-    keep = np.array([(min(a, b), max(a, b)) not in steps for a, b in edges.tolist()], bool)
-    e = edges[keep]
-    g = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(count, count))
-    comp = connected_components(g, directed=False)[1]
-    return bool(comp[path[0]] == comp[path[-1]])
-
-
-def _resolve(owner: np.ndarray) -> np.ndarray:
+def resolve_owners(owner: np.ndarray) -> np.ndarray:
     out = owner.copy()
     for _ in range(len(out)):
         nxt = out[out]
@@ -964,11 +546,3 @@ def _resolve(owner: np.ndarray) -> np.ndarray:
     return out
 
 
-def _cycles(owner: np.ndarray, edges: np.ndarray) -> int:
-    e = owner[edges]
-    e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
-    used = np.unique(owner)
-    n = len(owner)
-    g = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    comps = connected_components(g, directed=False)[0] - (n - len(used))
-    return int(len(e) - len(used) + comps)

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from skeleton.simplification import (centre_junctions, collapse_to_skeleton, merge_close_branch_nodes,
-                                     prune_short_branches, split_junctions, zip_spurious_cycles)
+from skeleton.junctions import centre_junctions, merge_close_branch_nodes, split_junctions
+from skeleton.simplification import collapse_to_skeleton, prune_short_branches, zip_spurious_cycles
 
 from skeleton_shapes import capsule_union
 
