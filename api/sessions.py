@@ -280,7 +280,7 @@ class SessionManager:
              ) -> tuple[list[dict[str, Any]], int]:
         """Sessions oldest first, optionally of one `state`; and how many there are."""
         out = [(s.doc["created_utc"], s.directory.name, s) for s in self._stored("not listed")
-               if state is None or s.state == state]
+               if state is None or _API_STATE.get(s.state, s.state) == state]
         out.sort(key=lambda t: (t[0], t[1]))
         return [self._out(s, sid) for _, sid, s in out[offset:offset + limit]], len(out)
 

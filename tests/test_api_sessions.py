@@ -157,6 +157,15 @@ def test_a_session_scans_the_figure_streams_progress_and_stores_the_cloud(servic
     assert e.status == 409 and e.body["error"] == "not_running"
     assert [x["id"] for x in alice.sessions(state="done")["items"]] == [sid]
     assert alice.sessions(state="running")["total"] == 0
+    # The states stored between capture and merge ("captured", "merged") are "merging" to the
+    # API, in the list's filter too.
+    doc_file = tmp_path / "data" / "sessions" / sid / "session.json"
+    stored = doc_file.read_text()
+    for inner in ("captured", "merged"):
+        doc_file.write_text(json.dumps({**json.loads(stored), "state": inner}))
+        assert [x["id"] for x in alice.sessions(state="merging")["items"]] == [sid]
+        assert alice.sessions(state="done")["total"] == 0
+    doc_file.write_text(stored)
     # Unknown view, finished session: 404 naming the index.
     e = error(lambda: alice.download_view(sid, 3, tmp_path / "x.ply"))
     assert e.status == 404 and fields(e) == ["path.index"]
