@@ -194,6 +194,29 @@ def _minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(axis / s * np.arctan2(s, c)).as_matrix()
 
 
+#: A target bone shorter than this fraction of the target's extent has no direction to rotate.
+MIN_BONE_FRACTION = 1e-6
+
+
+def _check_target(nodes: np.ndarray, edges: np.ndarray) -> None:
+    """Refuse a target skeleton the transfer cannot animate, naming the first problem."""
+    if nodes.ndim != 2 or nodes.shape[1] != 3 or len(nodes) < 2:
+        raise SkeletonError(f"target skeleton: nodes must be (N ≥ 2, 3), got {nodes.shape}")
+    if not np.isfinite(nodes).all():
+        raise SkeletonError(f"target skeleton: node {int(np.flatnonzero(~np.isfinite(nodes).all(1))[0])} "
+                            "is not finite")
+    if len(edges) == 0 or edges.min() < 0 or edges.max() >= len(nodes):
+        raise SkeletonError(f"target skeleton: edges must index its {len(nodes)} nodes "
+                            f"({len(edges)} edges, ids {edges.min(initial=0)}…{edges.max(initial=0)})")
+    length = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1)
+    short = np.flatnonzero(length <= MIN_BONE_FRACTION * float(np.ptp(nodes, axis=0).max()))
+    if short.size:
+        a, b = edges[short[0]]
+        raise SkeletonError(f"target skeleton: bone {int(short[0])} (nodes {a}–{b}) has length "
+                            f"{length[short[0]]:.3g} mm; merge coincident nodes first "
+                            f"({short.size} such bones)")
+
+
 def transfer_animation(anim: Animation, target_nodes: np.ndarray, target_edges: np.ndarray, *,
                        target_root: int | None = None, yaw_search: bool = True,
                        min_gap: float = 0.02) -> TransferResult:
@@ -219,6 +242,7 @@ def transfer_animation(anim: Animation, target_nodes: np.ndarray, target_edges: 
     """
     target_nodes = np.asarray(target_nodes, float)
     target_edges = np.asarray(target_edges, int).reshape(-1, 2)
+    _check_target(target_nodes, target_edges)
     s_nodes, s_edges, node_of_joint, carrier = bone_skeleton(anim)
     if len(s_edges) == 0:
         raise SkeletonError("the animation's skeleton has no bone of nonzero length")

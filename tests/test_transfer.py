@@ -98,3 +98,17 @@ def test_malformed_bvh_names_the_problem(tmp_path, text, where):
     p.write_text(text)
     with pytest.raises(BvhError, match=where):
         read_bvh(p)
+
+
+def test_a_target_with_a_zero_length_bone_is_refused_naming_it(pair):
+    """Such a bone has no direction: without the check every rotation became NaN, silently."""
+    from skeleton.errors import SkeletonError
+    a, b = pair
+    nodes, bones = b[0].rest_joints, np.array(b[0].bones)
+    parent, child = bones[5]
+    nodes = np.vstack([nodes, nodes[parent]])
+    bones = np.vstack([np.delete(bones, 5, 0), [[parent, len(nodes) - 1], [len(nodes) - 1, child]]])
+    with pytest.raises(SkeletonError, match=rf"nodes {parent}–{len(nodes) - 1}\) has length 0 mm"):
+        transfer_animation(animation_of(a), nodes, bones)
+    with pytest.raises(SkeletonError, match="node 3 is not finite"):
+        transfer_animation(animation_of(a), np.where(np.arange(len(nodes))[:, None] == 3, np.nan, nodes), bones)
