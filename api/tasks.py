@@ -221,9 +221,10 @@ class TransferParams(JobParams):
     joints result (`joints`, in its reference pose); coincident nodes are merged, and of a
     target in several pieces the largest (by bone length) is animated. ``format="bvh"`` gives
     an ``animation`` artefact (BVH, y up, mm); ``format="glb"`` needs `cloud`, the cloud the
-    target was extracted from: its Poisson surface is bound to the target's bones by
-    nearest-bone weights and the result is a ``model`` artefact (skinned, animated glTF
-    binary).
+    target was extracted from: its Poisson surface is bound to the target's bones, by the
+    skin weights of a skinned glb (`weights`, skeleton texture mapping, paper section 6.3)
+    or by nearest-bone weights, and the result is a ``model`` artefact (skinned, animated
+    glTF binary).
     """
 
     kind: Literal["transfer"]
@@ -237,6 +238,9 @@ class TransferParams(JobParams):
     clip: Annotated[int, Field(ge=0)] | Annotated[str, Field(min_length=1, max_length=128)] | None = Field(
         None, description="glb source: animation index or name (default the first)")
     poisson_depth: int = Field(8, ge=5, le=10, description="octree depth of the Poisson surface (glb)")
+    weights: ArtefactRef | None = Field(
+        None, description="glb animation artefact whose skin weights are carried onto the surface by "
+                          "skeleton texture mapping (glb; default nearest-bone weights)")
 
     @model_validator(mode="after")
     def _one_target_and_a_mesh_for_glb(self) -> "TransferParams":
@@ -245,8 +249,8 @@ class TransferParams(JobParams):
         if self.format == "glb" and self.cloud is None:
             raise ValueError("format 'glb' needs a mesh: give 'cloud', the cloud the target skeleton "
                              "was extracted from (its Poisson surface is skinned)")
-        if self.format == "bvh" and self.cloud is not None:
-            raise ValueError("'cloud' is only used by format 'glb'")
+        if self.format == "bvh" and (self.cloud is not None or self.weights is not None):
+            raise ValueError("'cloud' and 'weights' are only used by format 'glb'")
         return self
 
 
@@ -353,8 +357,24 @@ def _poisson_surface(ctx: JobContext, cloud: str, depth: int,
     return v, f, estimated
 
 
+def _skin_source(ctx: JobContext, ref: str) -> tuple:
+    """The skinned mesh of a glb animation artefact (`skeleton.gltf.read_gltf_skin`)."""
+    from api.animations import glb_path
+    from skeleton.errors import SkeletonError
+    from skeleton.gltf import read_gltf_skin
+    art = ctx.store.get(ref, "animation")
+    if art.meta.get("format") != "glb":
+        raise JobFailed(f"weights {art.name}: skin weights come from a skinned glb, this is "
+                        f"{art.meta.get('format', '?')}")
+    try:
+        with glb_path(ctx.store.path(art.id), ctx.store.tmp) as link:
+            return read_gltf_skin(link)
+    except (SkeletonError, ValueError) as e:
+        raise JobFailed(f"weights {art.name}: {e}") from None
+
+
 @job_kind(TransferParams, inputs={"animation": "animation", "target": "skeleton", "joints": "joints",
-                                  "cloud": "cloud"})
+                                  "cloud": "cloud", "weights": "animation"})
 def run_transfer(ctx: JobContext, p: TransferParams) -> Artefact:
     """Load and cut the clip, read the target, transfer, then write BVH, or build the Poisson
     surface, skin it and write glb. Result metadata: ``format``, ``joints`` (of the written
@@ -370,7 +390,7 @@ def run_transfer(ctx: JobContext, p: TransferParams) -> Artefact:
     from skeleton.bvh import write_bvh
     from skeleton.errors import SkeletonError
     from skeleton.gltf import write_glb
-    from skeleton.skinning import bone_weights
+    from skeleton.retarget import skin
     from skeleton.transfer import transfer_animation
 
     src = ctx.store.get(p.animation, "animation")
@@ -408,13 +428,16 @@ def run_transfer(ctx: JobContext, p: TransferParams) -> Artefact:
         else:
             ctx.progress(0.4, f"Poisson surface (depth {p.poisson_depth}) of cloud {p.cloud[:12]}")
             verts, faces, estimated = _poisson_surface(ctx, p.cloud, p.poisson_depth, nodes)
-            ctx.progress(0.7, f"skinning {len(verts)} vertices to {len(res.rest) - 1} bones")
-            bones = np.flatnonzero(res.parents >= 0)
-            idx, w = bone_weights(verts, res.rest[res.parents[bones]], res.rest[bones])
-            rig, carrier = res.joint_rig()
+            source = _skin_source(ctx, p.weights) if p.weights else None
+            how = f"the skin of {p.weights[:12]}" if source else "nearest bones"
+            ctx.progress(0.7, f"skinning {len(verts)} vertices to {len(res.rest) - 1} bones by {how}")
+            try:
+                rig, joints4, w4, weights = skin(res, verts, faces, nodes, edges, source)
+            except (SkeletonError, ValueError) as e:
+                raise JobFailed(f"cannot skin the surface by {how} onto the {what}: {e}") from None
             ctx.progress(0.85, "writing glTF binary")
-            write_glb(out, rig, verts, faces, carrier[bones[idx]], w)
-            meta = {"format": "glb", "joints": len(rig.names), **meta,
+            write_glb(out, rig, verts, faces, joints4, w4)
+            meta = {"format": "glb", "joints": len(rig.names), **meta, "weights": weights,
                     "vertices": int(len(verts)), "triangles": int(len(faces)),
                     "normals": "estimated" if estimated else "from the cloud"}
             span = float(res.times[-1] - res.times[0])

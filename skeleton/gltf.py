@@ -228,6 +228,13 @@ def write_glb(path: str | Path, rig: JointRig, vertices: np.ndarray, faces: np.n
     if np.any(joints4 < 0) or np.any(joints4 >= len(rig.names)):
         raise GltfError("joints4 refers to a joint the rig does not have")
     weights4 = np.where(weights4 > 0, weights4, 0.0)
+    # A joint named in two slots of a vertex (two source bones carried to one target bone)
+    # gets their summed weight once: glTF allows one non-zero weight per joint and vertex.
+    for c in range(1, 4):
+        for d in range(c):
+            same = (joints4[:, c] == joints4[:, d]) & (weights4[:, d] > 0)
+            weights4[same, d] += weights4[same, c]
+            weights4[same, c] = 0.0
     sums = weights4.sum(1, keepdims=True)
     if np.any(sums <= 0):
         raise GltfError(f"{int((sums <= 0).sum())} vertices have no skin weight")

@@ -48,6 +48,51 @@ def _read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
+def skin(res: TransferResult, vertices: np.ndarray, faces: np.ndarray, target_nodes: np.ndarray,
+         target_edges: np.ndarray, source: tuple | None = None):
+    """Skin weights binding a target mesh to the rig of a transfer result.
+
+    Parameters
+    ----------
+    res : TransferResult
+        The animation carried onto the target skeleton (`target_nodes`, `target_edges`).
+    vertices, faces : (V, 3) mm, (F, 3)
+        The target mesh in the target skeleton's rest pose.
+    source : (vertices, faces, weights, rest), optional
+        A skinned source (`skeleton.gltf.read_gltf_skin`) whose weights are carried over by
+        skeleton texture mapping (`skeleton.stm`); without it, nearest-bone weights.
+
+    Returns
+    -------
+    rig : JointRig
+        ``res.joint_rig()``.
+    joints : (V, 4) int ndarray
+        Rig joints influencing each vertex.
+    weights : (V, 4) float ndarray
+        Their weights, rows summing to 1.
+    info : dict
+        ``method``, and for a texture transfer ``reliable_fraction`` (vertices whose texel
+        could be trusted; the others got nearest-bone weights).
+    """
+    bones = np.flatnonzero(res.parents >= 0)
+    heads, tails = res.rest[res.parents[bones]], res.rest[bones]
+    if source is not None:
+        from skeleton.stm import transfer_skin_weights
+        wt = transfer_skin_weights(*source, vertices, faces, target_nodes, target_edges, target_root=res.root)
+        # The texture transfer has its own subdivided tree: carry each of its bones to the
+        # bone of this transfer that holds its midpoint.
+        other = wt.transfer
+        mid = 0.5 * (other.rest[np.maximum(other.parents, 0)] + other.rest)
+        d, _ = segment_distances(mid, heads, tails)
+        b4, w4 = bones[d.argmin(axis=1)][wt.bones], wt.weights
+        info = {"method": "skeleton texture mapping", "reliable_fraction": float(wt.reliable.mean())}
+    else:
+        idx, w4 = bone_weights(vertices, heads, tails)
+        b4, info = bones[idx], {"method": "nearest bones"}
+    rig, carrier = res.joint_rig()
+    return rig, carrier[b4], w4, info
+
+
 def run_transfer(animation: str, target: str, out: str, *, clip: str | None = None,
                  source_skeleton: str | None = None, mesh: str | None = None,
                  weights: str | None = None, unit_mm: float | None = None) -> dict:
@@ -74,28 +119,9 @@ def run_transfer(animation: str, target: str, out: str, *, clip: str | None = No
         if not mesh:
             raise InputError("a .glb output needs --mesh TARGET.ply")
         verts, faces = _read_mesh(mesh)
-        bones = np.flatnonzero(res.parents >= 0)
-        heads, tails = res.rest[res.parents[bones]], res.rest[bones]
-        if weights:
-            from skeleton.stm import transfer_skin_weights
-            sv, sf, sw, srest = read_gltf_skin(weights, scale=1000.0 if unit_mm is None else unit_mm)
-            wt = transfer_skin_weights(sv, sf, sw, srest, verts, faces, tgt.nodes, tgt.edges,
-                                       target_root=res.root)
-            # The texture transfer has its own subdivided tree: carry each of its bones to
-            # the bone of this transfer that holds its midpoint.
-            other = wt.transfer
-            mid = 0.5 * (other.rest[np.maximum(other.parents, 0)] + other.rest)
-            d, _ = segment_distances(mid, heads, tails)
-            nearest = bones[d.argmin(axis=1)]
-            b4, w4 = nearest[wt.bones], wt.weights
-            report["weights"] = {"method": "skeleton texture mapping",
-                                 "reliable_fraction": float(wt.reliable.mean())}
-        else:
-            idx, w4 = bone_weights(verts, heads, tails)
-            b4 = bones[idx]
-            report["weights"] = {"method": "nearest bones"}
-        rig, carrier = res.joint_rig()
-        write_glb(out_path, rig, verts, faces, carrier[b4], w4)
+        source = read_gltf_skin(weights, scale=1000.0 if unit_mm is None else unit_mm) if weights else None
+        rig, joints4, w4, report["weights"] = skin(res, verts, faces, tgt.nodes, tgt.edges, source)
+        write_glb(out_path, rig, verts, faces, joints4, w4)
     else:
         raise InputError(f"{out}: output must be .bvh or .glb")
     report["seconds"] = round(time.perf_counter() - t0, 2)

@@ -337,6 +337,32 @@ def test_a_glb_clip_chosen_by_name_onto_the_target(service, humanoid):
     assert job["state"] == "failed" and "clip 'Swim'" in job["error"] and "Walk" in job["error"]
 
 
+def test_skin_weights_of_a_skinned_glb_are_carried_onto_the_surface(service, humanoid, bvh_id, validator,
+                                                                   tmp_path):  # noqa: F811
+    c, _ = service
+    r = _upload(c, FOX.read_bytes())
+    assert r.status_code in (200, 201), r.text
+    fox = r.json()["id"]
+    job = _run(c, animation=bvh_id, target=humanoid["skeleton"], cloud=humanoid["cloud"], format="glb",
+               weights=fox, max_seconds=0.2, poisson_depth=6)
+    assert job["state"] == "succeeded", job["error"]
+    art = c.get(f"/api/v1/artefacts/{job['result']}").json()
+    w = art["meta"]["weights"]
+    assert w["method"] == "skeleton texture mapping" and 0.3 < w["reliable_fraction"] <= 1, w
+    path = tmp_path / "skinned.glb"
+    path.write_bytes(c.get(art["content_url"]).content)
+    report = validate(validator, path)
+    assert report["errors"] == 0, report["messages"]
+    # Without `weights`: nearest bones, said so.
+    job = _run(c, animation=bvh_id, target=humanoid["skeleton"], cloud=humanoid["cloud"], format="glb",
+               max_seconds=0.2, poisson_depth=6)
+    assert c.get(f"/api/v1/artefacts/{job['result']}").json()["meta"]["weights"] == {"method": "nearest bones"}
+    # A BVH has no skin: the job fails naming it.
+    job = _run(c, animation=bvh_id, target=humanoid["skeleton"], cloud=humanoid["cloud"], format="glb",
+               weights=bvh_id, max_seconds=0.2, poisson_depth=6)
+    assert job["state"] == "failed" and "skin weights come from a skinned glb, this is bvh" in job["error"]
+
+
 def test_a_target_without_usable_limbs_fails_with_the_reason(service, bvh_id):
     c, _ = service
     ring = [[50 * np.cos(t), 0.0, 100 + 50 * np.sin(t)] for t in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
@@ -353,7 +379,8 @@ def test_transfer_parameters_are_checked_at_submit(service, humanoid, bvh_id):
     cases = [({"format": "glb"}, "format 'glb' needs a mesh"),
              ({"target": None}, "exactly one of 'target'"),
              ({"joints": humanoid["skeleton"]}, "exactly one of 'target'"),
-             ({"cloud": humanoid["cloud"]}, "'cloud' is only used by format 'glb'"),
+             ({"cloud": humanoid["cloud"]}, "'cloud' and 'weights' are only used by format 'glb'"),
+             ({"weights": bvh_id}, "'cloud' and 'weights' are only used by format 'glb'"),
              ({"fps": 0}, "fps"), ({"clip": -1}, "clip")]
     for extra, message in cases:
         body = {"kind": "transfer", "animation": bvh_id, "target": humanoid["skeleton"], **extra}

@@ -62,6 +62,30 @@ def test_written_glb_passes_the_khronos_validator(validator, transferred):
     assert report["warnings"] == 0, report["messages"]
 
 
+def test_a_joint_named_twice_for_a_vertex_is_written_once_with_the_summed_weight(validator, transferred, tmp_path):
+    """Two source bones carried onto one target bone name the same joint twice: glTF allows
+    one non-zero weight per joint and vertex (the validator's ACCESSOR_JOINTS_INDEX_DUPLICATE)."""
+    _, fig, rig = transferred
+    V = len(fig.vertices)
+    joints4 = np.tile([3, 5, 3, 7], (V, 1))
+    weights4 = np.tile([0.4, 0.3, 0.2, 0.1], (V, 1))
+    path = tmp_path / "dup.glb"
+    write_glb(path, rig, fig.vertices, fig.faces, joints4, weights4)
+    assert validate(validator, path)["errors"] == 0
+    g = pygltflib.GLTF2().load(str(path))
+    attr = g.meshes[0].primitives[0].attributes
+    blob = g.binary_blob()
+
+    def read(acc_id, dtype):
+        acc = g.accessors[acc_id]
+        view = g.bufferViews[acc.bufferView]
+        at = (view.byteOffset or 0) + (acc.byteOffset or 0)
+        return np.frombuffer(blob, dtype, acc.count * 4, at).reshape(-1, 4)
+    w = read(attr.WEIGHTS_0, np.float32)
+    j = read(attr.JOINTS_0, np.uint16 if g.accessors[attr.JOINTS_0].componentType == 5123 else np.uint8)
+    assert np.allclose(w[0], [0.6, 0.3, 0.0, 0.1]) and j[0].tolist() == [3, 5, 0, 7]
+
+
 def test_written_glb_holds_mesh_skin_and_animation(transferred):
     path, fig, rig = transferred
     g = pygltflib.GLTF2().load(str(path))
