@@ -5,7 +5,8 @@ For each pose set and seed: every pose of the procedural humanoid is sampled int
 (`skeleton.extract.extract_skeleton`), the union skeleton built and joints detected, by
 this tree's `skeleton.union` / `skeleton.joints` and by the peer: the same two modules as
 they were at commit PEER (loaded from git, run on the same skeletons; they import this
-tree's matching and branches modules).
+tree's matching and branches modules, called with ``break_cycles=False`` as matching was
+then).
 
 All distances are taken in the union's reference pose, against that pose's true joints;
 the tolerance is 3 % of the figure's rest-pose height (299 mm: 8.97 mm). The figure has 22
@@ -94,11 +95,12 @@ def peer_modules() -> tuple[types.ModuleType, types.ModuleType]:
     return mods[0], mods[1]
 
 
-def score(union_mod, joints_mod, skels, figs, tol: float, reference: int | None = None) -> dict:
+def score(union_mod, joints_mod, skels, figs, tol: float, reference: int | None = None,
+          **options) -> dict:
     """Found fraction, false joints (see the module docstring), mean distance and the
     explanation lines of one detection (`reference`: the union's reference input, default
-    the union's own choice)."""
-    u = union_mod.union_skeleton(skels, **({} if reference is None else {"reference": reference}))
+    the union's own choice; `options` go to `union_skeleton`)."""
+    u = union_mod.union_skeleton(skels, **options, **({} if reference is None else {"reference": reference}))
     j = joints_mod.detect_joints(u)
     ref = figs[u.reference]
     names = ref.joint_names
@@ -181,7 +183,7 @@ def main() -> None:
                 raise SystemExit(f"--reference {args.reference}: not one of the poses {','.join(poses)}")
             ref = None if args.reference is None else poses.index(args.reference)
             ours = score(our_union, our_joints, skels, fs, tol, ref)
-            peer = score(peer_union, peer_joints, skels, fs, tol)
+            peer = score(peer_union, peer_joints, skels, fs, tol, break_cycles=False)
             ours_all.append(ours)
             peer_all.append(peer)
             tag = f"{'+'.join(poses)} seed={seed} n={args.points} ref={poses[ours['reference']]}"

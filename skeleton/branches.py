@@ -8,6 +8,10 @@ matching is cheap (the paper's section 5.2 and Figure 3).
 
 A cycle with no key node at all (a ring) keeps one arbitrary node as its key node, so every
 skeleton collapses to a non-empty graph.
+
+A cycle (a hand resting on a hip closes one) is broken into a tree as the issue defines it:
+one edge of the cycle is broken by duplicating its node at the same position, the duplicate
+keeping a pointer to its twin (`break_cycle`; `cycle_branches` lists where it may be broken).
 """
 from __future__ import annotations
 
@@ -178,6 +182,75 @@ def collapse(nodes: np.ndarray, edges: np.ndarray) -> CollapsedGraph:
     return CollapsedGraph(key_nodes, nodes[key_nodes], branches,
                           [frozenset(s) for s in neighbours], valence[key_nodes],
                           [tuple(s) for s in incident], nodes)
+
+
+def cycle_branches(graph: CollapsedGraph) -> list[int]:
+    """Indices of the branches that lie on a cycle of the collapsed graph: a loop, a branch
+    with a parallel one, or one whose ends stay connected without it (not a bridge)."""
+    out = []
+    for i, br in enumerate(graph.branches):
+        u, v = br.ends
+        if u == v:
+            out.append(i)
+            continue
+        seen, stack = {u}, [u]
+        while stack and v not in seen:
+            x = stack.pop()
+            for j in graph.incident[x]:
+                if j == i:
+                    continue
+                a, b = graph.branches[j].ends
+                y = b if a == x else a
+                if y not in seen:
+                    seen.add(y)
+                    stack.append(y)
+        if v in seen:
+            out.append(i)
+    return out
+
+
+def break_cycle(nodes: np.ndarray, edges: np.ndarray, graph: CollapsedGraph, branch: int,
+                end: int) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """Break a cycle at one end of a branch that lies on it (see `cycle_branches`).
+
+    The branch's edge at key node ``graph.branches[branch].ends[end]`` is detached from that
+    node and attached to a duplicate of it at the same position, appended to the nodes: the
+    branch now ends in a leaf there.
+
+    Parameters
+    ----------
+    nodes : (N, 3) float ndarray
+        Node positions of the skeleton `graph` was collapsed from, mm.
+    edges : (E, 2) int ndarray
+        Its edges.
+    graph : CollapsedGraph
+        ``collapse(nodes, edges)``.
+    branch : int
+        Index into ``graph.branches``.
+    end : {0, 1}
+        Which end of the branch is duplicated.
+
+    Returns
+    -------
+    nodes : (N + 1, 3) float ndarray
+    edges : (E, 2) int ndarray
+    twin : (int, int)
+        (id of the duplicate, id of the node it duplicates).
+    """
+    if end not in (0, 1):
+        raise ValueError(f"end={end!r}: expected 0 or 1")
+    if not 0 <= branch < len(graph.branches):
+        raise ValueError(f"branch={branch}: the skeleton has {len(graph.branches)} branches")
+    path = graph.branches[branch].path
+    key, inner = (path[0], path[1]) if end == 0 else (path[-1], path[-2])
+    edges = np.asarray(edges, int).reshape(-1, 2).copy()
+    hit = np.flatnonzero(((edges[:, 0] == key) & (edges[:, 1] == inner))
+                         | ((edges[:, 0] == inner) & (edges[:, 1] == key)))
+    if hit.size != 1:
+        raise ValueError(f"branch {branch}: no single edge {key}-{inner} in the skeleton")
+    dup = len(nodes)
+    edges[hit[0]] = (dup, inner)
+    return np.vstack([np.asarray(nodes, float), np.asarray(nodes, float)[key]]), edges, (dup, int(key))
 
 
 def central_key_node(graph: CollapsedGraph) -> int:

@@ -39,12 +39,13 @@ from __future__ import annotations
 import json
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from skeleton.branches import CollapsedGraph, central_key_node, collapse, merge_junctions
+from skeleton.branches import (CollapsedGraph, break_cycle, central_key_node, collapse, cycle_branches,
+                               merge_junctions)
 
 UNMATCHED = -1
 
@@ -82,6 +83,9 @@ class Match:
     root_a: int
     root_b: int
     searched: int = 0  # partial assignments visited
+    # Cycles of B broken into a tree (`match_skeletons`' `break_cycles`): id of each
+    # duplicated node in ``b.nodes`` → id of its twin.
+    twins: dict[int, int] = field(default_factory=dict)
 
     @property
     def best(self) -> Solution:
@@ -109,7 +113,8 @@ class Match:
         return {"format": "scanrig.match/v1", "units": "mm",
                 "root_a": int(self.a.key_nodes[self.root_a]),
                 "root_b": int(self.b.key_nodes[self.root_b]),
-                **one(best), "alternatives": [one(s) for s in rest]}
+                **one(best), "alternatives": [one(s) for s in rest],
+                "twins_b": [[int(d), int(t)] for d, t in sorted(self.twins.items())]}
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_json(), indent=1))
@@ -393,9 +398,17 @@ def geometry_sort(a: CollapsedGraph, b: CollapsedGraph, solutions: list[Solution
     return sorted(rated, key=lambda s: (round(s.geometry, 6), s.error))
 
 
+def _solve(a: CollapsedGraph, root_a: int, b: CollapsedGraph, **options) -> tuple[list[Solution], int]:
+    """Solutions of A onto B within the tolerance of the best, geometry-sorted, and the count
+    of partial assignments visited."""
+    solutions, visited = match_graphs(a, b, root_a, **options)
+    return geometry_sort(a, b, solutions, root_a), visited
+
+
 def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarray,
                     edges_b: np.ndarray, *, length_weight: float = 0.5, tolerance: float = 1.0,
-                    exhaustive: bool = False, junction_merge: float | None = 0.15) -> Match:
+                    exhaustive: bool = False, junction_merge: float | None = 0.15,
+                    break_cycles: bool = True) -> Match:
     """Algorithm 1 (MatchSkeletons): match skeleton A onto skeleton B.
 
     Parameters
@@ -412,6 +425,19 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
         extraction split in one skeleton matches its single counterpart in the other). Node
         ids stay those of the inputs; a merged junction sits at ``match.a.nodes[id]``. None
         turns it off.
+    break_cycles : bool
+        Break B's cycles into a tree where that matches A better (the issue's definition:
+        one edge of the cycle broken by duplicating its node, `skeleton.branches.break_cycle`).
+        A scan whose limbs touch (a hand resting on the hip) closes a loop the figure does not
+        have: its arm joins the pelvis junction, so neither that junction nor the arm can take
+        the image of the other pose's hand, and the arm matches nothing. Every way of breaking
+        one cycle (each branch on it, at either end) is matched, and so is B as it is; of the
+        solutions of all of them within `tolerance` of the least error, the geometrically
+        closest wins (the rule `geometry_sort` applies to one graph's solutions), and the next
+        cycle is broken the same way until none is left or leaving it whole matches best. On
+        the simulated humanoid's hand on hip (20k points, seeds 0-3) the arm broken off the
+        pelvis rates 3.3-6.6 against the wave pose, where the whole loop rated 26-30. The
+        duplicates are appended to ``match.b.nodes`` and listed in ``match.twins``.
 
     Returns
     -------
@@ -422,12 +448,33 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
         extent = max(float(np.ptp(np.asarray(n, float), axis=0).max()) for n in (nodes_a, nodes_b))
         nodes_a, edges_a = merge_junctions(nodes_a, edges_a, junction_merge * extent)
         nodes_b, edges_b = merge_junctions(nodes_b, edges_b, junction_merge * extent)
-    a, b = collapse(nodes_a, edges_a), collapse(nodes_b, edges_b)
+    options = dict(length_weight=length_weight, tolerance=tolerance, exhaustive=exhaustive)
+    a = collapse(nodes_a, edges_a)
     root_a = central_key_node(a)
-    solutions, visited = match_graphs(a, b, root_a, length_weight=length_weight,
-                                      tolerance=tolerance, exhaustive=exhaustive)
-    solutions = geometry_sort(a, b, solutions, root_a)
+    b = collapse(nodes_b, edges_b)
+    solutions, visited = _solve(a, root_a, b, **options)
+    twins: dict[int, int] = {}
+    while break_cycles:
+        candidates = [(b, np.asarray(nodes_b, float), np.asarray(edges_b, int), None, solutions)]
+        for i in cycle_branches(b):
+            for end in (0, 1):
+                nb, eb, twin = break_cycle(nodes_b, edges_b, b, i, end)
+                cut = collapse(nb, eb)
+                sols, seen = _solve(a, root_a, cut, **options)
+                visited += seen
+                candidates.append((cut, nb, eb, twin, sols))
+        if len(candidates) == 1:
+            break
+        least = min(s.error for c in candidates for s in c[4])
+        within = [(s.geometry, s.error, k) for k, c in enumerate(candidates) for s in c[4]
+                  if s.error <= least + tolerance]
+        k = min(within)[2]
+        b, nodes_b, edges_b, twin, solutions = candidates[k]
+        solutions = [s for s in solutions if s.error <= least + tolerance]
+        if twin is None:
+            break
+        twins[twin[0]] = twins.get(twin[1], twin[1])
     root_b = solutions[0].assignment[root_a]
     if root_b == UNMATCHED:
         root_b = central_key_node(b)
-    return Match(a, b, solutions, root_a, root_b, visited)
+    return Match(a, b, solutions, root_a, root_b, visited, twins)

@@ -383,7 +383,7 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         m = matches[i]
         images = {} if m is None else {u: v for u, v in enumerate(m.best.assignment) if v != UNMATCHED}
         found: list[tuple[int, np.ndarray]] = []
-        add_skeleton(branches, images, i, graphs[i], np.asarray(n, float), m, key_of_ref,
+        add_skeleton(branches, images, i, graphs[i], graphs[i].nodes, m, key_of_ref,
                      merge_threshold, found)
         extras += [(i, hang, path) for hang, path in found]
 

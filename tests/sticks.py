@@ -76,3 +76,10 @@ JOINTED = {
     "r_hip": ((-18, 0, 135), "pelvis"), "r_knee": ((-18, 0, 75), "r_hip"),
     "r_foot": ((-18, 0, 5), "r_knee"),
 }
+
+
+# JOINTED with the left hand resting on the left hip (the simulator's hand_on_hip): the upper
+# arm hangs down and out, the forearm runs in to the hip, and the skeleton closes a loop
+# through the hand (`HAND_ON_HIP_EDGE`).
+HAND_ON_HIP = dict(JOINTED, l_elbow=((60, 0, 175), "l_shoulder"), l_hand=((24.6, 0, 139.6), "l_elbow"))
+HAND_ON_HIP_EDGE = [("l_hand", "l_hip")]

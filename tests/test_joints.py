@@ -438,3 +438,34 @@ def test_a_scan_whose_skeleton_folds_back_is_left_out_of_the_union(seed):
     assert union_skeleton(inputs, fold_deg=None).reference == 4
     # Fewer than three scans that do not fold: none is left out.
     assert not union_skeleton(inputs[2:]).excluded.any()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_pose_with_the_hand_on_the_hip_gives_its_arm_joints(seed):
+    # The hand resting on the hip closes a loop through the arm. Matched as a tree broken off
+    # the hip (`skeleton.matching.match_skeletons`' break_cycles), that pose's arm is part of
+    # the union: the left shoulder and elbow are found and placed in it too, within 3 % of
+    # the height. Matched whole, its arm maps onto nothing: it is cut out of the union (or
+    # the pose left out), and the joints have no position in that pose.
+    from sticks import HAND_ON_HIP, HAND_ON_HIP_EDGE
+    rng = np.random.default_rng(seed)
+    ps = poses()
+    ps[2] = posed(HAND_ON_HIP, "l_knee", 0.7, (1, 0, 0))
+    data = [stick(p, step=rng.uniform(3.0, 5.0), rng=rng, noise=0.3,
+                  extra=HAND_ON_HIP_EDGE if k == 2 else ())[:2] for k, p in enumerate(ps)]
+    tol = 0.03 * 295
+
+    def arm_error(**options):
+        u = union_skeleton(data, **options)
+        j = detect_joints(u)
+        worst = 0.0
+        for name in ("l_shoulder", "l_elbow"):
+            at_ref = np.linalg.norm(j.xyz() - np.array(ps[u.reference][name][0]), axis=1)
+            if not at_ref.size or at_ref.min() >= tol:
+                return np.inf
+            in_hoh = np.linalg.norm(j.positions[2, at_ref.argmin()] - np.array(ps[2][name][0]))
+            worst = max(worst, in_hoh if np.isfinite(in_hoh) else np.inf)
+        return worst
+
+    assert arm_error() < tol
+    assert not arm_error(break_cycles=False) < tol

@@ -94,3 +94,50 @@ def test_pruned_search_finds_what_the_exhaustive_one_finds_visiting_less():
     slow = match_skeletons(na, ea, nb, eb, exhaustive=True)
     assert fast.best.assignment == slow.best.assignment
     assert fast.searched < slow.searched
+
+
+def test_a_hand_on_hip_loop_is_broken_off_the_hip_to_match_a_free_arm():
+    # The hand resting on the hip closes a loop that the free-armed figure has not: the arm
+    # joins the hip junction (merged with the pelvis, as extraction gives it). Unbroken, the
+    # free hand can map onto no node of the loop and the whole arm goes unmatched; broken by
+    # duplicating the junction at the arm's end, the arm is a limb again and maps onto the arm.
+    from sticks import HAND_ON_HIP, HAND_ON_HIP_EDGE, JOINTED
+    na, ea, ida = stick(JOINTED, step=5.0)
+    nb, eb, idb = stick(HAND_ON_HIP, step=4.0, extra=HAND_ON_HIP_EDGE)
+    whole = match_skeletons(na, ea, nb, eb, break_cycles=False)
+    assert dict(whole.node_pairs()).get(ida["l_hand"]) is None
+    m = match_skeletons(na, ea, nb, eb)
+    pairs = dict(m.node_pairs())
+    hand = pairs[ida["l_hand"]]
+    assert m.twins == {hand: idb["pelvis"]}            # the pelvis, with l_hip merged into it
+    assert np.allclose(m.b.nodes[hand], m.b.nodes[idb["pelvis"]])
+    for limb in ("head", "r_hand", "l_foot", "r_foot", "pelvis", "chest"):
+        assert pairs[ida[limb]] == idb[limb], limb
+    arm = next(j for i, j in m.best.branch_pairs if ida["l_elbow"] in m.a.branches[i].path)
+    assert idb["l_elbow"] in m.b.branches[arm].path
+    assert len(m.best.branch_pairs) == len(m.a.branches)
+    assert m.best.error < whole.best.error / 3
+    assert m.to_json()["twins_b"] == [[hand, idb["pelvis"]]]
+
+
+def test_break_cycle_duplicates_the_node_at_one_end_of_a_branch():
+    from skeleton.branches import break_cycle, cycle_branches
+    nodes, edges, ids = stick(HUMANOID, extra=[("l_hand", "pelvis")])
+    g = collapse(nodes, edges)
+    # The loop: the spine and the arm, both from the chest to the pelvis; legs, head and the
+    # other arm are bridges.
+    loop = cycle_branches(g)
+    assert len(loop) == 2
+    assert all(set(g.key_nodes[list(g.branches[i].ends)]) == {ids["pelvis"], ids["chest"]} for i in loop)
+    arm = next(i for i in loop if ids["l_elbow"] in g.branches[i].path)
+    end = 0 if g.branches[arm].path[0] == ids["pelvis"] else 1
+    n2, e2, (dup, twin) = break_cycle(nodes, edges, g, arm, end)
+    assert twin == ids["pelvis"] and dup == len(nodes) and np.allclose(n2[dup], n2[twin])
+    tree = collapse(n2, e2)
+    assert cycle_branches(tree) == []
+    assert len(tree.branches) == len(g.branches) and len(e2) == len(edges)
+    hand_end = next(b for b in tree.branches if ids["l_elbow"] in b.path)
+    assert dup in (hand_end.path[0], hand_end.path[-1])
+    assert hand_end.length == pytest.approx(g.branches[arm].length)
+    with pytest.raises(ValueError, match="branch=99"):
+        break_cycle(nodes, edges, g, 99, 0)
