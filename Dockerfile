@@ -18,8 +18,7 @@ COPY sim ./sim
 COPY reconstruction ./reconstruction
 COPY skeleton ./skeleton
 COPY api ./api
-# Service dependencies beyond the package's own (the lead adds them to pyproject).
-RUN pip install . "pydantic-settings>=2.2,<3" "huey>=2.5,<4" "redis>=5" "python-multipart>=0.0.9" "httpx>=0.27"
+RUN pip install .
 
 RUN useradd --system --uid 10001 --home /data scanrig && mkdir -p /data && chown scanrig /data
 USER scanrig
