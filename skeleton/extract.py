@@ -307,7 +307,9 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     count = len(nodes)
     radii = _radii(P, labels, nodes, kedges, count)
     nodes = refine_junctions(nodes, kedges, radii)
-    nodes = centre_junctions(P, nodes, kedges, radii, sparams.junction_reach, sparams.junction_tolerance)
+    labels, nodes, kedges, radii = centre_junctions(P, labels, nodes, kedges, radii, sparams.junction_reach,
+                                                    sparams.junction_tolerance)
+    count = len(nodes)
     nodes = refine_ends(P, labels, nodes, kedges, radii, edges)
     radii = _radii(P, labels, nodes, kedges, count)
     timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t

@@ -191,9 +191,10 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         edges = np.array(rewired + [[b, new]], np.int64)
 
 
-def centre_junctions(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
-                     reach: float = 3.0, tolerance: float = 0.05, rank: int = 4,
-                     samples: int = 10) -> np.ndarray:
+def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
+                     radii: np.ndarray, reach: float = 3.0, tolerance: float = 0.05, rank: int = 4,
+                     samples: int = 10, gap: float = 0.25
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Move each branch node to the centre of the largest ball inscribed in its junction.
 
     Where branches meet, the cross-sections overlap and no node is centred by its own
@@ -217,46 +218,68 @@ def centre_junctions(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, r
     whose depth is above it: a tube or a trunk of even thickness has a flat depth along it,
     and there the node stays where `refine_junctions` (the branches' axes) put it.
 
+    The node moves along the skeleton, so it can land on a node of one of its branches
+    (the samples include the nodes themselves) or pass over some: on the bench's humanoid
+    poses with noise of 0.5 mm at 20k points, two of 32 clouds (nod seed 1, crouch seed 2)
+    had a branch node moved 7 and 11 mm exactly onto its valence-2 neighbour, an edge of
+    length 0. The valence-2 nodes on the skeleton path from the node's old place to its
+    new one, and a valence-2 neighbour left within `gap` × r of it, are therefore merged
+    into the branch node (their points become its points, their other edges its edges):
+    they stood for the part of the branch the junction now covers. A merge that would
+    join two neighbours of the node (and so lose a cycle) is not made. After it, no edge at
+    a branch node of those 32 skeletons is shorter than 0.25 r; on the bench's 21 cases the
+    junction and end errors are unchanged and the node p95 drops where a node folded
+    back is gone (humanoid rest with noise 0.48 → 0.42 %, crouch with holes 1.48 → 1.38 %).
+
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
     off; a chest stays 2–3 % above its joint (module docstring of the bench).
 
     Parameters
     ----------
-    points : (n, 3) mm, input points ; nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm
+    points : (n, 3) mm, input points ; labels : (n,) node of each point ; nodes : (N, 3) mm ;
+    edges : (E, 2) ; radii : (N,) mm
     reach : float, search radius in units of the branch node's radius (≥ 1)
     tolerance : float, relative depth below the deepest point at which the node moves
     rank : int, the distance to the surface is that of the rank-th nearest input point
     samples : int, points per edge at which the distance is evaluated
+    gap : float, a neighbour nearer than `gap` × r to the moved node is merged into it
 
     Returns
     -------
-    nodes : (N, 3) mm, branch nodes moved, others unchanged
+    labels : (n,) int64 ; nodes : (N', 3) mm, branch nodes moved ; edges : (E', 2) int64 ;
+    radii : (N',) mm, the rows of the nodes kept (N' = N less the merged nodes, in order)
     """
     out = nodes.copy()
+    owner = np.arange(len(nodes))
     deg = np.bincount(edges.ravel(), minlength=len(nodes)) if len(edges) else np.zeros(len(nodes), int)
     branch = np.nonzero(deg > 2)[0]
     if len(branch) == 0:
-        return out
+        return labels.copy(), out, edges.copy(), radii.copy()
+    adj = adjacency_sets(len(nodes), edges)
     length = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1)
     g = sp.csr_matrix((np.maximum(length, 1e-9), (edges[:, 0], edges[:, 1])), shape=(len(nodes),) * 2)
-    along = dijkstra(g, directed=False, indices=branch, limit=reach * float(radii[branch].max()))
+    along, pred = dijkstra(g, directed=False, indices=branch, return_predecessors=True,
+                           limit=reach * float(radii[branch].max()))
     tree = cKDTree(points)
     t = np.linspace(0.0, 1.0, samples + 1)[:, None, None]
     for row, b in enumerate(branch.tolist()):
         limit = reach * float(radii[b])
         near = along[row] <= limit
-        pick = near[edges[:, 0]] | near[edges[:, 1]]
+        pick = np.nonzero(near[edges[:, 0]] | near[edges[:, 1]])[0]
         sel, span = edges[pick], length[pick]
         cand = (nodes[sel[:, 0]][None] + t * (nodes[sel[:, 1]] - nodes[sel[:, 0]])[None]).reshape(-1, 3)
         # path distance of each sample from every branch node; a junction searches only
         # its own part of the skeleton (a hip next to a pelvis does not move into it)
         frac = t[:, :, 0]
-        path = np.minimum(along[:, sel[:, 0]][:, None] + frac[None] * span,
-                          along[:, sel[:, 1]][:, None] + (1.0 - frac[None]) * span).reshape(len(branch), -1)
+        via0 = along[:, sel[:, 0]][:, None] + frac[None] * span
+        via1 = along[:, sel[:, 1]][:, None] + (1.0 - frac[None]) * span
+        path = np.minimum(via0, via1).reshape(len(branch), -1)
+        # the node through which the path from b reaches each sample
+        entry = np.where(via0[row] <= via1[row], sel[None, :, 0], sel[None, :, 1]).ravel()
         own = (path[row] <= path.min(0)) & (path[row] <= limit)
-        cand = cand[own & (np.linalg.norm(cand - nodes[b], axis=1) <= limit)]
-        cand = np.vstack([nodes[b], cand])
+        keep = own & (np.linalg.norm(cand - nodes[b], axis=1) <= limit)
+        cand, entry = np.vstack([nodes[b], cand[keep]]), np.concatenate([[b], entry[keep]])
         depth = tree.query(cand, rank)[0][:, -1]
         # only a maximum inside the search counts: along a trunk that thickens away from
         # the junction the depth grows up to the edge of the search, which is no junction
@@ -268,10 +291,46 @@ def centre_junctions(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, r
         peak = depth >= around
         inside = np.linalg.norm(cand - nodes[b], axis=1) <= limit - window
         ok = np.nonzero(peak & inside)[0]
-        if len(ok) and depth[0] < (1.0 - tolerance) * depth[ok].max():
-            good = np.nonzero(inside & (depth >= (1.0 - tolerance) * depth[ok].max()))[0]
-            out[b] = cand[good[np.argmin(np.linalg.norm(cand[good] - nodes[b], axis=1))]]
-    return out
+        if not (len(ok) and depth[0] < (1.0 - tolerance) * depth[ok].max()):
+            continue
+        good = np.nonzero(inside & (depth >= (1.0 - tolerance) * depth[ok].max()))[0]
+        best = good[np.argmin(np.linalg.norm(cand[good] - nodes[b], axis=1))]
+        out[b] = cand[best]
+        # the nodes passed over, from the new place back to b, then neighbours left beside it
+        passed, v = [], int(entry[best])
+        while v != b and v >= 0:
+            passed.append(v)
+            v = int(pred[row, v])
+        for v in passed[::-1]:
+            _absorb(b, v, adj, deg, owner)
+        for v in list(adj[b]):
+            if np.linalg.norm(nodes[v] - out[b]) < gap * float(radii[b]):
+                _absorb(b, v, adj, deg, owner)
+    kept = np.nonzero(owner == np.arange(len(nodes)))[0]
+    if len(kept) == len(nodes):
+        return labels.copy(), out, edges.copy(), radii.copy()
+    remap = np.full(len(nodes), -1, np.int64)
+    remap[kept] = np.arange(len(kept))
+    e = owner[edges]
+    e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
+    return remap[owner[labels]], out[kept], remap[e], radii[kept]
+
+
+def _absorb(b: int, v: int, adj: list[set[int]], deg: np.ndarray, owner: np.ndarray) -> None:
+    """Merge valence-2 node `v`, a neighbour of `b`, into `b` (in `adj` and `owner`), unless
+    its other neighbour is a neighbour of `b` already (the merge would lose a cycle)."""
+    if v not in adj[b] or deg[v] != 2 or owner[v] != v:
+        return
+    (other,) = adj[v] - {b}
+    if other in adj[b]:
+        return
+    owner[v] = b
+    owner[owner == v] = b
+    adj[b].discard(v)
+    adj[b].add(other)
+    adj[other].discard(v)
+    adj[other].add(b)
+    adj[v] = set()
 
 
 def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,

@@ -127,15 +127,17 @@ def test_branch_node_is_centred_in_a_pelvis_between_parallel_legs():
     edges = [[0, 1], [1, 2], [2, 3], [3, 4], [4, 5], [0, 6], [6, 7], [7, 8], [8, 9],
              [0, 10], [10, 11], [11, 12], [12, 13]]
     radii = np.full(len(nodes), 15.0)
-    out = centre_junctions(pts, nodes, np.array(edges), radii)
+    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
+    _, out, out_edges, _ = centre_junctions(pts, labels, nodes, np.array(edges), radii)
     assert np.linalg.norm(out[0]) < 3.0, out[0]
-    assert np.array_equal(out[1:], nodes[1:])
+    assert np.array_equal(out[1:], nodes[1:]) and np.array_equal(out_edges, np.sort(edges, 1))
     # on a tube of even thickness the depth is flat: the node stays where it is
     tube = capsule_union([((0, 0, -200), (0, 0, 200), 20.0)], 8000, seed=4)
     line = np.array([[0, 0, z] for z in np.linspace(-150, 150, 13)] + [[15, 0, 0.0], [0, 15, 0.0]])
     star = np.array([[i, i + 1] for i in range(12)] + [[6, 13], [6, 14]])
-    moved = centre_junctions(tube, line, star, np.full(len(line), 20.0))
-    assert np.linalg.norm(moved[6] - line[6]) < 5.0
+    tube_labels = np.argmin(np.linalg.norm(tube[:, None] - line[None], axis=2), axis=1)
+    _, moved, _, _ = centre_junctions(tube, tube_labels, line, star, np.full(len(line), 20.0))
+    assert len(moved) == len(line) and np.linalg.norm(moved[6] - line[6]) < 5.0
 
 
 def test_collapse_of_a_triangle_strip_leaves_a_path():
