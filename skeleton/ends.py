@@ -8,37 +8,72 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from skeleton.simplification import adjacency_sets
+from skeleton.simplification import adjacency_sets, refine_embedding
+
+#: The cap whose normal lines place an end: points less than this many end radii below the
+#: tip (on a round tip, those whose normals are within 60 degrees of the limb's axis).
+CAP_DEPTH = 0.5
 
 
 def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
-                radii: np.ndarray, surface_edges: np.ndarray | None = None) -> np.ndarray:
-    """Put each end node one local radius below the tip of its branch.
+                radii: np.ndarray, surface_edges: np.ndarray | None = None,
+                normals: np.ndarray | None = None, anchor_weight: float = 0.05) -> np.ndarray:
+    """Put each end node at the centre of the round tip of its branch.
 
     An end node centred on its own points sits at their mean position along the branch,
     short of the end by about half its extent. The end of a limb (the centre of its end cap,
-    where a rig puts the end joint) lies one cap radius ρ below the tip of the surface: the
-    tip is found among the points of the end node and its neighbour that lie within r/2 of
-    the branch axis (r the larger radius of the two, as a small node at the very tip holds
-    few points; the 90th percentile of their distance along the axis, robust to noise), ρ
-    is fitted to the points of the cap (lateral² = 2ρδ − δ² at
-    depth δ < r below the tip, least squares, clamped to [r/4, r]), and the node is moved
-    along the axis to tip − ρ. The axis points from the end node to the tip: the point of
-    the end node and its neighbour farthest along the surface graph D (`surface_edges`)
-    from the neighbour's points, or without D the point farthest in space from the node
-    ≈ 2 r back along the branch. Along the surface a foot bent at the ankle is followed to
-    the toe even when the shin slopes back towards the heel (a crouch), where the heel is
-    the farther in space. Moves of more than 4 r are not made: a foot whose instep a hole
-    took collapses, ankle to toes, into one end node near the ankle, 3 r short of its tip
-    (the T-posed humanoid with 10 % missing: a 23 mm move at r = 8.5 mm, 2.7 r; the end was
-    9 % of the height off with a limit of 2 r). Elsewhere on the bench's figures ends move
-    up to 1.5 r.
+    where a rig puts the end joint) lies one cap radius ρ below the tip of the surface.
+
+    1. The tip direction. The axis points from the end node to the tip: the point of the end
+       node and its neighbour farthest along the surface graph D (`surface_edges`), within
+       the points of the branch's last ≈ 2 r (r the larger radius of the end node and its
+       neighbour, as a small node at the very tip holds few points), from the points of the
+       node ≈ 2 r back; without D, the point farthest in space from that node. Along the
+       surface a foot bent at the ankle is followed to the toe even when the shin slopes back
+       towards the heel (a crouch), where the heel is the farther in space. The distance is
+       measured from 2 r back rather than from the neighbour because the collapse may leave
+       the end node and its neighbour side by side over the same part (the crouched humanoid
+       with 10 % missing: two nodes 1.4 mm apart each spanning the whole foot, whose toe a
+       hole took; from the neighbour the heel was the farthest, and the end went there,
+       26.7 mm = 11.4 % of the height from the true end; from 2 r back it goes to the toe
+       stub, 12.2 mm = 5.2 % with step 3; the hole took the foot's last 13 mm, the nearest
+       point left is 9.6 mm = 4.1 % from the true end, so no end inside the cloud is nearer).
+    2. A first estimate. The tip is found among the points of the end node and its neighbour
+       that lie within r/2 of the axis (the 90th percentile of their distance along the axis,
+       robust to noise), ρ is fitted to the points of the cap (lateral² = 2ρδ − δ² at depth
+       δ < r below the tip, least squares, clamped to [r/4, r]), and the estimate is the
+       node moved along the axis to tip − ρ.
+    3. The centre of the cap. With `normals`, the end is the point nearest the normal lines
+       of the branch's points less than `CAP_DEPTH` r below the tip (`refine_embedding`,
+       pulled by `anchor_weight` to the estimate of step 2 in the directions the normals
+       leave free). On a round tip every normal line passes through the centre of its
+       sphere, and on the side of a tube through its axis, so the centre is found whatever
+       part of the cap the end node's own points cover, and wherever the end node sits
+       across the limb: step 2 alone moves the node along the axis only, and an end node
+       off the axis stays off it (a 45-point node on the face of the T-posed humanoid's
+       head, with noise: 9.4 mm in front of the head's axis, end 2.25 % of the height off;
+       the dog's muzzle, whose end node holds the whole head and sits 3 mm above the muzzle's
+       axis: 2.05 %). Bench, 21 cases at 20k points, worst end per case (% of height): mean
+       2.09 → 1.25, within 2 % 17 → 20 of 21; tpose/noise 2.25 → 0.97, dog clean / noise /
+       missing 1.75 / 2.05 / 2.30 → 0.37 / 0.49 / 0.39; hands and feet mostly 0.1–0.7 →
+       0.02–0.5. Deeper caps take in the flanks of the ellipsoidal heads, whose normals
+       pass below the top's centre of curvature: 0.4 / 0.5 / 0.6 / 1.0 / 1.5 r gave a mean
+       worst end of 1.20 / 1.25 / 1.34 / 2.23 / 2.93 %. A humanoid's head end lies 12 mm
+       below the top of a head whose top curves with radii 12–15 mm; the cap's centre is
+       found 3.5–3.8 mm below it (1.2–1.3 %, the largest end error left on clean clouds).
+
+    Moves of more than 4 r are not made: a foot whose instep a hole took collapses, ankle
+    to toes, into one end node near the ankle, 3 r short of its tip (the T-posed humanoid
+    with 10 % missing: a 23 mm move at r = 8.5 mm, 2.7 r; the end was 9 % of the height off
+    with a limit of 2 r).
 
     Parameters
     ----------
     points : (n, 3) mm ; labels : (n,) node of each point ; nodes : (N, 3) mm ;
     edges : (E, 2) ; radii : (N,) mm
     surface_edges : (F, 2) int64, optional, edges of D over `points`
+    normals : (n, 3) float64, optional, unit normals of `points` (sign irrelevant)
+    anchor_weight : float, pull to the estimate of step 2, as in `refine_embedding`
 
     Returns
     -------
@@ -47,26 +82,29 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     adj = adjacency_sets(len(nodes), edges)
     order = np.argsort(labels, kind="stable")
     bounds = np.searchsorted(labels[order], np.arange(len(nodes) + 1))
+
+    def members(vs: list[int]) -> np.ndarray:
+        return np.concatenate([order[bounds[v]:bounds[v + 1]] for v in vs])
+
     out = nodes.copy()
     for e in [v for v in range(len(nodes)) if len(adj[v]) == 1]:
         prev, cur, dist = e, next(iter(adj[e])), 0.0
         first = cur
-        # a small node at the very tip holds few points and has a small radius; its
-        # neighbour sees the same cross-section
+        path = [e]
         r = float(max(radii[e], radii[first]))
         while True:
             dist += float(np.linalg.norm(nodes[cur] - nodes[prev]))
+            path.append(cur)
             if dist >= 2 * r or len(adj[cur]) != 2:
                 break
             nxt = [x for x in adj[cur] if x != prev][0]
             prev, cur = cur, nxt
-        ids = np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (e, first)])
+        ids = members([e, first])
         if not r > 0 or len(ids) == 0:
             continue
-        # the tip is the point farthest from the branch behind the end (a foot bent at
-        # the ankle points along the foot, not along the shin)
+        branch = members(path)
         if surface_edges is not None:
-            far = points[_geodesic_tip(points, surface_edges, ids, order[bounds[first]:bounds[first + 1]])]
+            far = points[_geodesic_tip(points, surface_edges, branch, members([cur]), ids)]
         else:
             far = points[ids[np.argmax(np.linalg.norm(points[ids] - nodes[cur], axis=1))]]
         axis = far - nodes[e]
@@ -90,20 +128,31 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         else:
             rho = r
         shift = apex - rho
-        if abs(shift) <= 4 * r:
-            out[e] = nodes[e] + shift * axis
+        if abs(shift) > 4 * r:
+            continue
+        end = nodes[e] + shift * axis
+        if normals is not None:
+            below = apex - (points[branch] - nodes[e]) @ axis
+            top = branch[(below > 0) & (below < CAP_DEPTH * r)]
+            if len(top) >= 6:
+                centre = refine_embedding(points[top], normals[top], np.zeros(len(top), np.int64),
+                                          end[None], anchor_weight)[0]
+                if np.linalg.norm(centre - nodes[e]) <= 4 * r:
+                    end = centre
+        out[e] = end
     return out
 
 
 def _geodesic_tip(points: np.ndarray, surface_edges: np.ndarray, region: np.ndarray,
-                  sources: np.ndarray) -> int:
-    """Point of `region` farthest along D (within the region) from any of `sources`."""
+                  sources: np.ndarray, candidates: np.ndarray) -> int:
+    """Point of `candidates` farthest along D (within `region`, which holds the sources and
+    the candidates) from any of `sources`."""
     local = np.full(len(points), -1, np.int64)
     local[region] = np.arange(len(region))
     e = local[surface_edges]
     e = e[(e >= 0).all(1)]
     w = np.linalg.norm(points[region[e[:, 0]]] - points[region[e[:, 1]]], axis=1)
     g = sp.csr_matrix((np.maximum(w, 1e-9), (e[:, 0], e[:, 1])), shape=(len(region),) * 2)
-    d = dijkstra(g, directed=False, indices=local[sources], min_only=True)
+    d = dijkstra(g, directed=False, indices=local[sources], min_only=True)[local[candidates]]
     d[~np.isfinite(d)] = -1.0
-    return int(region[int(np.argmax(d))])
+    return int(candidates[int(np.argmax(d))])

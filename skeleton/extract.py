@@ -310,7 +310,7 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     labels, nodes, kedges, radii = centre_junctions(P, labels, nodes, kedges, radii, sparams.junction_reach,
                                                     sparams.junction_tolerance)
     count = len(nodes)
-    nodes = refine_ends(P, labels, nodes, kedges, radii, edges)
+    nodes = refine_ends(P, labels, nodes, kedges, radii, edges, normals, sparams.anchor_weight)
     radii = _radii(P, labels, nodes, kedges, count)
     timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t
     counts["final"] += count
