@@ -436,7 +436,8 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
         closest wins (the rule `geometry_sort` applies to one graph's solutions), and the next
         cycle is broken the same way until none is left or leaving it whole matches best. On
         the simulated humanoid's hand on hip (20k points, seeds 0-3) the arm broken off the
-        pelvis rates 3.3-6.6 against the wave pose, where the whole loop rated 26-30. The
+        pelvis rates 7.9-11.5 against the wave pose (nod and walk 4.6-11.2), where the
+        whole loop rated 26-30. The
         duplicates are appended to ``match.b.nodes`` and listed in ``match.twins``.
 
     Returns

@@ -289,12 +289,16 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         elbows lie 69–70 mm from them in every pose, but a crouching figure's feet end near
         the ankles, 26 mm short, which "leaf" cannot absorb (see bench/bench_joints.py).
     outlier_factor : float or None
-        With at least three inputs besides the reference, an input onto which some key node
+        With at least two inputs besides the reference, an input onto which some key node
         of the reference does not map and whose match error is more than this many times
-        the median of theirs is left out of the union (`UnionSkeleton.excluded`): on the
-        simulated humanoid a crouch skeleton that lost a limb, or a nod skeleton with a
-        split chest junction, rated 5-6 times the others' median (the others within 1.4
-        times it). None keeps every input.
+        the median of the other inputs' errors is left out of the union
+        (`UnionSkeleton.excluded`): on the simulated humanoid a crouch skeleton that lost a
+        limb, or a nod skeleton with a split chest junction, rated 5-6 times the others'
+        median (the others within 1.4 times it). The median is of the others only, so that
+        it holds with two of them: walk, wave, crouch at 20k points, seed 3, the crouch lost
+        an arm and rated 61.6 against the walk's 9.8 (the median of all three, 35.7, kept it,
+        and it cut both arms out of the union: found 0.22 -> 0.56; over seeds 0-7 0.847 ->
+        0.889, false 0.5 unchanged). None keeps every input.
     reference : int or None
         Index of the input to take as the reference instead of the paper's rule (`_reference`:
         the fewest nodes, among the inputs of the most common topology). On the simulated
@@ -371,9 +375,9 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
     # out of the intersection, or swap them: it is left out.
     excluded = np.zeros(len(skeletons), bool)
     errors = {i: float(m.best.error) for i, m in enumerate(matches) if m is not None}
-    if outlier_factor is not None and len(errors) >= 3:
-        typical = float(np.median(list(errors.values())))
+    if outlier_factor is not None and len(errors) >= 2:
         for i, error in errors.items():
+            typical = float(np.median([e for k, e in errors.items() if k != i]))
             partial = UNMATCHED in matches[i].best.assignment
             excluded[i] = partial and error > outlier_factor * typical
     excluded |= folded

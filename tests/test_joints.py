@@ -248,6 +248,24 @@ def test_a_scan_that_lost_a_limb_is_left_out_of_the_union(seed):
             assert near(np.linalg.norm(found - np.array(ref[name][0]), axis=1).min()), name
 
 
+@pytest.mark.parametrize("seed", range(2))
+def test_of_three_scans_the_one_that_lost_a_limb_is_left_out(seed):
+    # Two scans and a third whose skeleton lost the left arm (the simulated humanoid's crouch
+    # at 20k points, seed 3, lost an arm and matched the wave 6.3 times worse than the walk
+    # did): measured against the median of the others, here the one other scan, it is the
+    # outlier and is left out; the two whole scans are not.
+    data = scans(seed)[:3]
+    rng = np.random.default_rng(seed)
+    lost = {k: v for k, v in posed(JOINTED, "r_foot", 0.8, (1, 0, 0)).items()
+            if k not in ("l_shoulder", "l_elbow", "l_hand")}
+    nodes, edges, _ = stick(lost, step=4.0, rng=rng, noise=0.4)
+    inputs = [(n, e) for n, e, _, _ in data[:2]] + [(nodes, edges)]
+    u = union_skeleton(inputs)
+    assert u.excluded.tolist() == [False, False, True]
+    assert u.shared().sum() > 0.9 * len(u.shared())
+    assert not union_skeleton([(n, e) for n, e, _, _ in data]).excluded.any()
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_a_junction_that_moves_makes_no_trunk_joint(seed):
     # In one scan the pelvis junction sits 6 mm forward, so the trunk and both legs turn into
