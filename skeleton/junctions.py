@@ -213,7 +213,13 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     distance to the `rank`-th nearest input point, which noise of a few points does not
     pull in. The deepest point counts only if it is a local maximum within r/2 and lies at
     least r/2 inside the search (on a trunk that thickens away from the junction the depth
-    grows up to the edge of the search, which is no junction). The node moves only when
+    grows up to the edge of the search, which is no junction), a maximum among all the
+    samples within the reach, not only the junction's own: at the border of its own part
+    the depth of a hip beside a pelvis keeps growing into the pelvis's part, and that is
+    the pelvis's ball (hand on hip, bench at 20k points: the left hip moved half way to
+    the pelvis, 3.36 and 3.09 % of the height from its joint clean and with noise, where
+    its branches' axes meet 0.52 and 1.41 % from it; now 0.52 and 1.78 %, no other
+    junction of the 21 cases moves). The node moves only when
     its own depth is below (1 − `tolerance`) × that maximum, and then to the nearest point
     whose depth is above it: a tube or a trunk of even thickness has a flat depth along it,
     and there the node stays where `refine_junctions` (the branches' axes) put it.
@@ -277,19 +283,21 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
         path = np.minimum(via0, via1).reshape(len(branch), -1)
         # the node through which the path from b reaches each sample
         entry = np.where(via0[row] <= via1[row], sel[None, :, 0], sel[None, :, 1]).ravel()
-        own = (path[row] <= path.min(0)) & (path[row] <= limit)
-        keep = own & (np.linalg.norm(cand - nodes[b], axis=1) <= limit)
+        keep = (path[row] <= limit) & (np.linalg.norm(cand - nodes[b], axis=1) <= limit)
+        own = np.concatenate([[True], (path[row] <= path.min(0))[keep]])
         cand, entry = np.vstack([nodes[b], cand[keep]]), np.concatenate([[b], entry[keep]])
         depth = tree.query(cand, rank)[0][:, -1]
         # only a maximum inside the search counts: along a trunk that thickens away from
-        # the junction the depth grows up to the edge of the search, which is no junction
+        # the junction the depth grows up to the edge of the search, which is no junction;
+        # nor one at the border of the junction's own part, where the depth keeps growing
+        # into the next junction's part (a hip beside a pelvis)
         window = 0.5 * float(radii[b])
         pairs = cKDTree(cand).query_pairs(window, output_type="ndarray")
         around = depth.copy()
         np.maximum.at(around, pairs[:, 0], depth[pairs[:, 1]])
         np.maximum.at(around, pairs[:, 1], depth[pairs[:, 0]])
         peak = depth >= around
-        inside = np.linalg.norm(cand - nodes[b], axis=1) <= limit - window
+        inside = own & (np.linalg.norm(cand - nodes[b], axis=1) <= limit - window)
         ok = np.nonzero(peak & inside)[0]
         if not (len(ok) and depth[0] < (1.0 - tolerance) * depth[ok].max()):
             continue

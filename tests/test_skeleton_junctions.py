@@ -9,6 +9,10 @@ from skeleton.junctions import centre_junctions
 from skeleton_shapes import capsule_union
 
 
+def _chain(a, b, k: int) -> list[np.ndarray]:
+    return [np.asarray(a, float) + t * np.subtract(b, a) for t in np.linspace(0, 1, k)]
+
+
 def _y_over_a_ball(trunk_top: list[float]):
     """A Y: a trunk down the z axis and two arms up at 45°, meeting at the origin, with a
     ball of radius 25 mm (the deepest part of the shape) on the trunk 15 mm below the
@@ -50,3 +54,32 @@ def test_branch_node_moved_along_its_branch_takes_over_the_nodes_it_reaches(trun
     rest = np.arange(len(merged), len(nodes))
     assert np.array_equal(out[np.arange(len(out)) != b], nodes[rest])
     assert np.array_equal(np.unique(new_labels[np.isin(labels, rest)]), np.arange(1, len(out)))
+
+
+def test_junction_beside_a_deeper_one_stays_where_its_branches_meet():
+    # a pelvis (a ball of radius 22 mm at the origin, a spine up, a right leg down) and, 26 mm
+    # to its left, a hip: the left leg (radius 10) and a hand coming down at 45° (radius 6)
+    # meet there. Along the 26 mm from hip to pelvis the depth grows all the way into the
+    # pelvis's ball; the deepest point of the hip's own part of the skeleton is at its border
+    # with the pelvis's (before: the hip node moved 13 mm there, half way to the pelvis).
+    hip = np.array([26.0, 0, 0])
+    up = np.array([1.0, 0, 1]) / np.sqrt(2)
+    shape = [((0, 0, -0.1), (0, 0, 0.1), 22.0), ((0, 0, 0), (0, 0, 200), 13.0), ((-18, 0, 0), (-18, 0, -200), 10.0),
+             ((0, 0, 0), tuple(hip), 10.0), (tuple(hip), (26, 0, -200), 10.0), (tuple(hip), tuple(hip + 150 * up), 6.0)]
+    pts = capsule_union(shape, 20000, seed=7)
+    nodes = [np.zeros(3), hip, hip / 2]                     # pelvis, hip, a node between them
+    edges = [[0, 2], [2, 1]]
+    for at, a, b in ((0, (0, 0, 25), (0, 0, 190)), (0, (-18, 0, -25), (-18, 0, -190)),
+                     (1, (26, 0, -20), (26, 0, -190)), (1, hip + 20 * up, hip + 140 * up)):
+        start = len(nodes)
+        nodes += _chain(a, b, 8)
+        edges += [[at, start]] + [[start + i, start + i + 1] for i in range(7)]
+    nodes, edges = np.array(nodes), np.array(edges)
+    radii = np.full(len(nodes), 10.0)
+    radii[0] = 20.0
+    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
+    _, out, out_edges, _ = centre_junctions(pts, labels, nodes, edges, radii)
+    deg = np.bincount(out_edges.ravel(), minlength=len(out))
+    assert (deg > 2).sum() == 2
+    assert np.linalg.norm(out[1] - hip) < 2.0, out[1]
+    assert np.linalg.norm(out[0]) < 3.0, out[0]              # the pelvis is in its ball
