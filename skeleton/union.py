@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from skeleton.branches import CollapsedGraph, central_key_node, collapse, merge_junctions
+from skeleton.branches import CollapsedGraph, central_key_node, collapse, cycle_branches, merge_junctions
 from skeleton.matching import UNMATCHED, Match, match_skeletons
 
 
@@ -227,10 +227,18 @@ def _leaf_anchor(leaf: np.ndarray, ends: tuple[int, int]) -> int | None:
 def _reference(skeletons: list[tuple[np.ndarray, np.ndarray]]) -> int:
     """The reference input: the one with the fewest nodes (section 5.3) among those whose
     topology (sorted key-node valences) is the most common, so that one scan whose
-    extraction lost a limb does not impose its topology on the others."""
-    shapes = [tuple(sorted(collapse(np.asarray(n, float), e).valence.tolist())) for n, e in skeletons]
-    common = max(set(shapes), key=lambda t: (shapes.count(t), -min(len(skeletons[i][0]) for i, x in enumerate(shapes) if x == t)))
-    return min((i for i, t in enumerate(shapes) if t == common), key=lambda i: len(skeletons[i][0]))
+    extraction lost a limb does not impose its topology on the others; and among the inputs
+    without a cycle, when there are any. A scan whose limbs touch (a hand on the hip) closes
+    a loop the figure does not have, which the other inputs' trees cannot match; the
+    matching breaks the other inputs' cycles to fit the reference (`match_skeletons`'
+    `break_cycles`), not the reference's. Walk and hand on hip (20k points, seeds 1 and 2)
+    made the looped skeleton, the one with fewer nodes, the reference."""
+    graphs = [collapse(np.asarray(n, float), e) for n, e in skeletons]
+    trees = [i for i, g in enumerate(graphs) if not cycle_branches(g)] or list(range(len(skeletons)))
+    shapes = {i: tuple(sorted(graphs[i].valence.tolist())) for i in trees}
+    counts = list(shapes.values())
+    common = max(set(counts), key=lambda t: (counts.count(t), -min(len(skeletons[i][0]) for i, x in shapes.items() if x == t)))
+    return min((i for i, t in shapes.items() if t == common), key=lambda i: len(skeletons[i][0]))
 
 
 def folds_back(nodes: np.ndarray, edges: np.ndarray, bone: float, fold_deg: float) -> bool:

@@ -487,3 +487,18 @@ def test_a_pose_with_the_hand_on_the_hip_gives_its_arm_joints(seed):
 
     assert arm_error() < tol
     assert not arm_error(break_cycles=False) < tol
+
+
+def test_the_reference_is_a_tree_when_one_scan_closes_a_loop():
+    # Of a free-armed scan and a hand-on-hip one, the looped skeleton has fewer nodes (the
+    # paper's rule would make it the reference), but the free arm cannot match its loop:
+    # the tree is the reference, the loop is broken to fit it, and the arm is shared.
+    from sticks import HAND_ON_HIP, HAND_ON_HIP_EDGE
+    free = stick(posed(JOINTED, "l_knee", 0.7, (1, 0, 0)), step=3.0)
+    loop = stick(HAND_ON_HIP, step=5.0, extra=HAND_ON_HIP_EDGE)
+    assert len(loop[0]) < len(free[0])
+    u = union_skeleton([free[:2], loop[:2]])
+    assert u.reference == 0
+    elbow = np.array(JOINTED["l_elbow"][0], float)
+    near = np.linalg.norm(u.positions[0] - elbow, axis=1) < 5.0
+    assert (near & u.shared()).any()
