@@ -321,10 +321,13 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         An input whose skeleton doubles back on a branch (`folds_back`: chords of
         `fold_bone` times the largest extent turn by more than `fold_deg` degrees) is left
         out of the union (`UnionSkeleton.excluded`) and not taken as the reference, when at
-        least three inputs that do not fold remain (and it is not the given `reference`). On the
+        least two inputs that do not fold remain (and it is not the given `reference`). On the
         simulated humanoid this is a crouch with a pelvis junction 25 mm low, which made
         both hips miss and five false joints (20k points, seed 4); without it the other
-        three poses find all nine joints. None keeps every input.
+        three poses find all nine joints. Two remaining are enough: walk, wave and that
+        crouch found 0.78 with one false joint, walk and wave alone 1.00 and none (seeds 0-7
+        of that pose set: found 0.889 -> 0.917, false 0.5 -> 0.375; it took three before).
+        None keeps every input.
     match_options
         Passed to `match_skeletons`. Its `tolerance` defaults here to 5 (percent) rather
         than 1: the two arms of one extracted skeleton differ in length by up to 8 mm, enough
@@ -349,7 +352,7 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
     folded = np.zeros(len(skeletons), bool)
     if fold_deg is not None:
         folded = np.array([folds_back(n, e, fold_bone * extent, fold_deg) for n, e in skeletons])
-        if (~folded).sum() < 3:
+        if (~folded).sum() < 2:
             folded[:] = False
         if reference is not None:
             folded[reference] = False

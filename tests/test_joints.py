@@ -454,8 +454,10 @@ def test_a_scan_whose_skeleton_folds_back_is_left_out_of_the_union(seed):
     u = union_skeleton(inputs)
     assert u.excluded.tolist() == [False] * 4 + [True] and u.reference != 4
     assert union_skeleton(inputs, fold_deg=None).reference == 4
-    # Fewer than three scans that do not fold: none is left out.
-    assert not union_skeleton(inputs[2:]).excluded.any()
+    # Two scans that do not fold are enough to leave it out (walk, wave and a folded
+    # crouch); with only one, none is left out.
+    assert union_skeleton(inputs[2:]).excluded.tolist() == [False, False, True]
+    assert not union_skeleton(inputs[3:]).excluded.any()
 
 
 @pytest.mark.parametrize("seed", range(3))
