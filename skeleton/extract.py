@@ -5,6 +5,8 @@
            ─► Laplacian contraction (cotangent Laplacian of the one-rings)
            ─► simplification of D over the contracted points (QEM collapse)
            ─► embedding refinement, radii, pruning of spurious branches
+           ─► junction rules, branch nodes centred on their normal lines
+              (`centre_branch_nodes`), ends at the centres of their tips (`refine_ends`)
            ─► `Skeleton` (nodes carry the ids of the input points they stand for)
 
 Input rules
@@ -53,6 +55,9 @@ MIN_POINTS = 50
 #: A component of at most this fraction of the largest one's points may be the tip of a
 #: limb cut off by a hole (`attach_piece`); larger ones are parts of their own.
 PIECE_FRACTION = 0.1
+
+#: Passes of `centre_branch_nodes`.
+BRANCH_PASSES = 2
 
 _COMPONENT_MODES = ("largest", "all", "error")
 
@@ -310,6 +315,7 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     labels, nodes, kedges, radii = centre_junctions(P, labels, nodes, kedges, radii, sparams.junction_reach,
                                                     sparams.junction_tolerance)
     count = len(nodes)
+    nodes = centre_branch_nodes(P, normals, labels, nodes, kedges, sparams.anchor_weight)
     nodes = refine_ends(P, labels, nodes, kedges, radii, edges, normals, sparams.anchor_weight)
     radii = _radii(P, labels, nodes, kedges, count)
     timings["refinement"] = timings.get("refinement", 0.0) + time.perf_counter() - t
@@ -380,6 +386,49 @@ def _prune(P: np.ndarray, normals: np.ndarray, C: np.ndarray, labels: np.ndarray
     labels, edges = prune_short_branches(anchors, edges, radii, labels, sparams.prune_factor,
                                          sparams.support_fraction)
     return _compact(labels, edges)
+
+
+def centre_branch_nodes(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, nodes: np.ndarray,
+                        edges: np.ndarray, anchor_weight: float, passes: int = BRANCH_PASSES) -> np.ndarray:
+    """Nodes inside a branch (valence 2) moved to the point nearest their points' normal lines.
+
+    `refine_embedding` pulls each node to its anchor, the mean of its contracted positions,
+    for the directions the normals leave free; across a tube, where the normals do fix the
+    centre, the pull still moves the node by μ/(½ + μ) ≈ 9 % (μ = `anchor_weight` = 0.05) of
+    the anchor's offset. The contraction's last iterations can carry whole parts away while
+    their cross-sections are already thin: on the crouched humanoid (clean, 20k points),
+    iterations 4–6 draw the torso's contracted points 22 mm forward, out of the body (61 % of
+    all contracted points end outside it), and the spine nodes sat 3.2–3.6 mm in front of the
+    spine, whose cross-sections are centred on it (< 0.01 mm, measured on 300k points).
+    Each of `passes` further passes of `refine_embedding` takes the previous result as the
+    anchor (a proximal-point iteration towards the point nearest the normal lines): it divides
+    the pull across a tube by ≈ 11 and keeps the anchor where the normals leave a direction
+    free. Junction nodes and ends are left where they are: their points' normal lines do not
+    meet at one point, and the junction and end rules place them. Bench, 21 cases at 20k
+    points: node error mean 0.267 → 0.177 % (every case better), p95 0.829 → 0.688 %
+    (crouch clean 0.49 / 1.56 → 0.22 / 1.13 %, quadruped clean 0.56 / 1.99 → 0.35 / 1.94 %,
+    noise 0.77 / 2.19 → 0.44 / 2.07 %; worst change tpose/missing p95 0.62 → 0.65 %),
+    junction and end errors unchanged (±0.02 %); 2 and 9 passes measured the same to 0.01 %.
+    Applied to junction nodes too, the junction figures moved both ways (crouch clean 2.86 →
+    1.21 %, quadruped noise 0.98 → 2.74 %).
+
+    Parameters
+    ----------
+    points : (n, 3) mm ; normals : (n, 3) unit ; labels : (n,) node of each point
+    nodes : (N, 3) mm ; edges : (E, 2)
+    anchor_weight : float, μ of `refine_embedding`
+    passes : int
+
+    Returns
+    -------
+    nodes : (N, 3) mm, valence-2 nodes moved
+    """
+    deg = np.bincount(edges.ravel(), minlength=len(nodes))
+    inner = deg == 2
+    out = nodes.copy()
+    for _ in range(passes):
+        out = refine_embedding(points, normals, labels, out, anchor_weight)
+    return np.where(inner[:, None], out, nodes)
 
 
 def _compact(labels: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:

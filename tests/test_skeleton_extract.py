@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from skeleton.errors import ComponentsError, InputError
-from skeleton.extract import extract_skeleton, run_extraction
+from skeleton.extract import centre_branch_nodes, extract_skeleton, run_extraction
+from skeleton.neighbourhood import local_delaunay_one_rings
 from skeleton.preview import render_preview
+from skeleton.simplification import refine_embedding
 
 from skeleton_shapes import Y_SHAPE, capsule_union, segment_distance, torus
 
@@ -184,3 +186,20 @@ def test_a_limb_tip_cut_off_by_a_hole_is_joined_to_its_end():
     assert s.cycle_count() == 0 and s.component_count() == 1
     tip = b + OFFSET
     assert np.linalg.norm(s.nodes[s.ends()] - tip, axis=1).min() < 0.02 * np.ptp(pts[:, 2])
+
+
+def test_branch_nodes_leave_a_far_anchor_for_their_normal_lines():
+    # A tube of radius 10 along z in five slabs; the anchors (contracted positions) lie 30 mm
+    # off the axis, as the crouched humanoid's torso does. One pass of the embedding keeps
+    # ~9 % of that offset; the branch nodes are then centred, and the ends left alone.
+    pts = capsule_union([((0, 0, 0), (0, 0, 100), 10.0)], 4000, seed=4)
+    normals = local_delaunay_one_rings(pts, 10).normals
+    labels = np.clip(np.round((pts[:, 2] - 10) / 20), 0, 4).astype(np.int64)
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 4]])
+    anchors = np.column_stack([np.full(5, 30.0), np.zeros(5), 10.0 + 20.0 * np.arange(5)])
+    once = refine_embedding(pts, normals, labels, anchors, 0.05)
+    off_axis = np.linalg.norm(once[:, :2], axis=1)
+    assert (off_axis[1:4] > 2.0).all()
+    out = centre_branch_nodes(pts, normals, labels, once, edges, 0.05)
+    assert (np.linalg.norm(out[1:4, :2], axis=1) < 0.3).all()
+    assert np.array_equal(out[[0, 4]], once[[0, 4]])
