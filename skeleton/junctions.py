@@ -193,7 +193,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
 
 def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
                      radii: np.ndarray, reach: float = 3.0, tolerance: float = 0.05, rank: int = 4,
-                     samples: int = 10, gap: float = 0.25
+                     samples: int = 10, gap: float = 0.25, waist: float = 0.1
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Move each branch node to the centre of the largest ball inscribed in its junction.
 
@@ -219,7 +219,16 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     the pelvis's ball (hand on hip, bench at 20k points: the left hip moved half way to
     the pelvis, 3.36 and 3.09 % of the height from its joint clean and with noise, where
     its branches' axes meet 0.52 and 1.41 % from it; now 0.52 and 1.78 %, no other
-    junction of the 21 cases moves). The node moves only when
+    junction of the 21 cases moves), and one not beyond a waist: a deeper ball past a
+    narrowing of the body is another part of it. A sample counts only if the depth along
+    the skeleton path to it, past r/2 from the node, stays above (1 − `waist`) × the lesser
+    of the sample's depth and the deepest point within r/2 of the node, unless that point
+    is less than r/2 deep (a node in a crotch, at the surface, lies in no ball yet). The
+    quadruped's trunk has balls at the hips, spine and chest (21.8, 21.0 and 24.9 mm deep,
+    from its mesh) with waists of 16.9 and 17.8 mm between them; on its noisy and holed
+    clouds at seeds 2 and 3 (20k points) the hips node jumped 30–38 mm across the first
+    waist into the spine's ball, 22–25 % of the height from the hips joint, 2.2–2.3 % with
+    the rule; no other junction of the 63 cases of seeds 1–3 moves. The node moves only when
     its own depth is below (1 − `tolerance`) × that maximum, and then to the nearest point
     whose depth is above it: a tube or a trunk of even thickness has a flat depth along it,
     and there the node stays where `refine_junctions` (the branches' axes) put it.
@@ -239,7 +248,12 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
 
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
-    off; a chest stays 2–3 % above its joint (module docstring of the bench).
+    off; a chest stays 2–3 % above its joint (module docstring of the bench). That is
+    geometric: from the figures' meshes, the largest ball inscribed in the humanoid's chest
+    is centred 6 mm above the chest joint (2.0 % of the height at rest, 1.7–2.8 % over the
+    six poses), the quadruped's 8 mm behind it (4.5 %), and the depth between joint and
+    centre is flat (15.3 and 16.0 mm on the humanoid, within `tolerance`), so a node on that
+    plateau stays wherever it reached it.
 
     Parameters
     ----------
@@ -250,6 +264,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     rank : int, the distance to the surface is that of the rank-th nearest input point
     samples : int, points per edge at which the distance is evaluated
     gap : float, a neighbour nearer than `gap` × r to the moved node is merged into it
+    waist : float, relative narrowing on the way to a deeper ball that makes it another part
 
     Returns
     -------
@@ -285,19 +300,30 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
         entry = np.where(via0[row] <= via1[row], sel[None, :, 0], sel[None, :, 1]).ravel()
         keep = (path[row] <= limit) & (np.linalg.norm(cand - nodes[b], axis=1) <= limit)
         own = np.concatenate([[True], (path[row] <= path.min(0))[keep]])
+        on_edge = tree.query(cand, rank)[0][:, -1].reshape(samples + 1, len(pick))
+        depth0 = float(tree.query(nodes[b], rank)[0][-1])
+        window = 0.5 * float(radii[b])
+        start = (path[row] <= window).reshape(on_edge.shape)
+        # how deep the shape is at the node: the deepest point within r/2 of it (a node in a
+        # crotch, at the surface, is deep only a little way in)
+        there = max(depth0, float(on_edge[start].max(initial=0.0)))
+        low = np.where(start, np.inf, on_edge)
+        low = np.concatenate([[np.inf], _lowest_on_the_way(b, along[row], pred[row], sel, low, np.inf)[keep]])
         cand, entry = np.vstack([nodes[b], cand[keep]]), np.concatenate([[b], entry[keep]])
-        depth = tree.query(cand, rank)[0][:, -1]
+        depth = np.concatenate([[depth0], on_edge.ravel()[keep]])
         # only a maximum inside the search counts: along a trunk that thickens away from
         # the junction the depth grows up to the edge of the search, which is no junction;
         # nor one at the border of the junction's own part, where the depth keeps growing
         # into the next junction's part (a hip beside a pelvis)
-        window = 0.5 * float(radii[b])
         pairs = cKDTree(cand).query_pairs(window, output_type="ndarray")
         around = depth.copy()
         np.maximum.at(around, pairs[:, 0], depth[pairs[:, 1]])
         np.maximum.at(around, pairs[:, 1], depth[pairs[:, 0]])
         peak = depth >= around
-        inside = own & (np.linalg.norm(cand - nodes[b], axis=1) <= limit - window)
+        # a deeper ball beyond a waist (the quadruped's spine, between its hips and chest) is
+        # another part of the body, not this junction's
+        level = (low >= (1.0 - waist) * np.minimum(there, depth)) | (there < window)
+        inside = own & level & (np.linalg.norm(cand - nodes[b], axis=1) <= limit - window)
         ok = np.nonzero(peak & inside)[0]
         if not (len(ok) and depth[0] < (1.0 - tolerance) * depth[ok].max()):
             continue
@@ -322,6 +348,28 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     e = owner[edges]
     e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
     return remap[owner[labels]], out[kept], remap[e], radii[kept]
+
+
+def _lowest_on_the_way(b: int, along: np.ndarray, pred: np.ndarray, sel: np.ndarray,
+                       on_edge: np.ndarray, depth0: float) -> np.ndarray:
+    """Lowest depth on the skeleton path from node `b` to each sample of the edges `sel`.
+
+    `along`, `pred` : (N,) path length from b and predecessor of each node (dijkstra);
+    `on_edge` : (S + 1, M) depth of the samples t = 0 … 1 of the M edges `sel` (M, 2);
+    `depth0` : the depth at b. Returns (S + 1) · M values, in the order of `on_edge.ravel()`.
+    """
+    edge_of = {(int(u), int(w)): i for i, (u, w) in enumerate(sel.tolist())}
+    edge_of.update({(w, u): i for (u, w), i in list(edge_of.items())})
+    low = np.full(len(along), -np.inf)
+    low[b] = depth0
+    lowest = on_edge.min(0)
+    for v in np.argsort(along).tolist():
+        p = int(pred[v])
+        if v != b and np.isfinite(along[v]) and p >= 0 and (p, v) in edge_of:
+            low[v] = min(low[p], lowest[edge_of[(p, v)]])
+    from_0 = np.minimum(np.minimum.accumulate(on_edge, axis=0), low[sel[:, 0]][None])
+    from_1 = np.minimum(np.minimum.accumulate(on_edge[::-1], axis=0)[::-1], low[sel[:, 1]][None])
+    return np.maximum(from_0, from_1).ravel()
 
 
 def _absorb(b: int, v: int, adj: list[set[int]], deg: np.ndarray, owner: np.ndarray) -> None:

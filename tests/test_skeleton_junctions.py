@@ -83,3 +83,27 @@ def test_junction_beside_a_deeper_one_stays_where_its_branches_meet():
     assert (deg > 2).sum() == 2
     assert np.linalg.norm(out[1] - hip) < 2.0, out[1]
     assert np.linalg.norm(out[0]) < 3.0, out[0]              # the pelvis is in its ball
+
+
+def test_junction_does_not_move_into_a_deeper_ball_beyond_a_waist():
+    # a trunk along -y: hips (a ball of radius 20 mm at the origin) with two legs, then a
+    # waist (radius 14) and a deeper ball (radius 22) 36 mm on, like a quadruped's spine
+    # ahead of its hips. The branch node sits 3 mm low in the hips; the hips' deepest point
+    # is less than 0.95 of the other ball's, so before the rule the node jumped 36 mm
+    # across the waist into it.
+    shape = [((0, 0, -0.1), (0, 0, 0.1), 20.0), ((0, -36, -0.1), (0, -36, 0.1), 22.0), ((0, 0, 0), (0, -150, 0), 14.0),
+             ((10, 0, 0), (10, 0, -150), 8.0), ((-10, 0, 0), (-10, 0, -150), 8.0)]
+    pts = capsule_union(shape, 20000, seed=8)
+    nodes = [np.array([0.0, 0, -3])]
+    edges = []
+    for a, b in (((0, -8, 0), (0, -140, 0)), ((10, 0, -25), (10, 0, -140)), ((-10, 0, -25), (-10, 0, -140))):
+        start = len(nodes)
+        nodes += _chain(a, b, 10)
+        edges += [[0, start]] + [[start + i, start + i + 1] for i in range(9)]
+    nodes, edges = np.array(nodes), np.array(edges)
+    radii = np.full(len(nodes), 16.0)
+    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
+    _, out, out_edges, _ = centre_junctions(pts, labels, nodes, edges, radii)
+    deg = np.bincount(out_edges.ravel(), minlength=len(out))
+    (b,) = np.nonzero(deg > 2)[0]
+    assert np.linalg.norm(out[b]) < 5.0, out[b]
