@@ -705,11 +705,21 @@ def _lost_ends(union: UnionSkeleton, scale: float, fraction: float | None,
 
 
 def _mirror_joints(union: UnionSkeleton, joints: list[int], tolerance: float,
-                   scale: float) -> list[int]:
+                   scale: float, radius: float = 1.5) -> list[int]:
     """Joints to add on twin limbs: for each pair of sibling leaf paths (from one branch node
     to two leaves, through the same number of branch nodes) of similar length, each joint at
     normalised position t on one gets a twin at t on the other unless one is within
-    `scale` there."""
+    `radius` `scale` there.
+
+    The twin stands in for a joint the other limb did not show. `radius` is the one within
+    which `detect_joints` counts two bend peaks as one joint: a joint the twin limb shows
+    that near is the same joint, placed a little differently on each side. Within one
+    `scale` only, on the simulated humanoid (nod, walk, wave, hand on hip; 20k points, seed
+    0) the left elbow mirrored onto the right arm 17 mm from its detected elbow (1.4 mm from
+    the true one) was a false joint; at 10k points seed 0 (nod, walk, wave, crouch) the shoulders' peaks,
+    15 and 19 mm off on the crouch's skeleton, crossed over as two mirrored joints, one of
+    them 7 mm from the true left shoulder, the other a false joint, and cut the right
+    shoulder's parent bone too short to place it (19 mm off; 11 mm without the mirrors)."""
     ref = union.positions[union.reference]
     shared = union.shared()
     adj = adjacency(len(ref), union.edges)
@@ -736,7 +746,7 @@ def _mirror_joints(union: UnionSkeleton, joints: list[int], tolerance: float,
                         continue
                     target = int(np.argmin(np.abs(sj - si[k])))
                     v = pj[target]
-                    if all(np.linalg.norm(ref[v] - ref[w]) > scale for w in have if w in pj):
+                    if all(np.linalg.norm(ref[v] - ref[w]) > radius * scale for w in have if w in pj):
                         added.append(v)
                         have.add(v)
     return added

@@ -504,3 +504,20 @@ def test_the_reference_is_a_tree_when_one_scan_closes_a_loop():
     elbow = np.array(JOINTED["l_elbow"][0], float)
     near = np.linalg.norm(u.positions[0] - elbow, axis=1) < 5.0
     assert (near & u.shared()).any()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_no_twin_joint_beside_a_joint_the_twin_limb_shows(seed):
+    # Both elbows bend, but the right one sits 20 mm (1.2 bone scales) further out along its
+    # arm than the left one's mirror image (the arms are equally long): the right arm's own
+    # elbow is that joint, and no second one is mirrored onto the arm beside it (within one
+    # bone scale only, it was: a false joint 20 mm from the elbow).
+    body = dict(JOINTED, r_elbow=((-100, 0, 215), "r_shoulder"))
+    ps = [body, posed(body, "l_hand", 0.9), posed(body, "r_hand", -0.9), posed(body, "l_foot", 0.7, (1, 0, 0))]
+    rng = np.random.default_rng(seed)
+    u = union_skeleton([stick(p, step=rng.uniform(3, 5), rng=rng, noise=0.3)[:2] for p in ps])
+    j = detect_joints(u)
+    ref = ps[u.reference]
+    forearm_and_elbow = [x for x in j.xyz() if x[0] < -55 and x[2] > 190]
+    assert len(forearm_and_elbow) == 1, np.round(forearm_and_elbow, 1)
+    assert np.linalg.norm(forearm_and_elbow[0] - np.array(ref["r_elbow"][0])) < 0.03 * 295
