@@ -241,8 +241,8 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     new one, and a valence-2 neighbour left within `gap` × r of it, are therefore merged
     into the branch node (their points become its points, their other edges its edges):
     they stood for the part of the branch the junction now covers. A merge that would
-    join two neighbours of the node (and so lose a cycle) is not made. After it, no edge at
-    a branch node of those 32 skeletons is shorter than 0.25 r; on the bench's 21 cases the
+    join two neighbours of the node (and so lose a cycle) is not made. After it, the
+    shortest edge at a branch node of those 32 skeletons is 0.23 r; on the bench's 21 cases the
     junction and end errors are unchanged and the node p95 drops where a node folded
     back is gone (humanoid rest with noise 0.48 → 0.42 %, crouch with holes 1.48 → 1.38 %).
 
