@@ -354,6 +354,10 @@ def _lowest_on_the_way(b: int, along: np.ndarray, pred: np.ndarray, sel: np.ndar
                        on_edge: np.ndarray, depth0: float) -> np.ndarray:
     """Lowest depth on the skeleton path from node `b` to each sample of the edges `sel`.
 
+    The path runs along the shortest-path tree from b to one end of the sample's edge, then
+    along the edge; of its two ends, the one that keeps the path deeper. Nodes the tree
+    does not reach through `sel` block the path (−inf).
+
     `along`, `pred` : (N,) path length from b and predecessor of each node (dijkstra);
     `on_edge` : (S + 1, M) depth of the samples t = 0 … 1 of the M edges `sel` (M, 2);
     `depth0` : the depth at b. Returns (S + 1) · M values, in the order of `on_edge.ravel()`.
