@@ -34,6 +34,14 @@ The default pose set is nod, walk, wave, crouch: every listed joint turns by mor
 20 degree threshold in at least one pose but the left elbow (14 degrees in walk, so it can
 only be placed by symmetry); nod is the only pose that turns the neck.
 
+Other pose sets (``--poses``): nod,walk,wave,hand_on_hip, where the left hand rests on the
+hip and its skeleton closes a loop through the arm (matched as a tree broken off the hip,
+`skeleton.matching.match_skeletons`' break_cycles); the hips turn only in walk there, by 20
+(left) and 17 (right) degrees, at the 20 degree threshold. walk,wave,crouch, the service
+demo's poses: none turns the neck joint itself (wave and crouch turn the head joint, 11 mm
+above it, and a detection there may land within the tolerance of the neck: at 20k points,
+seeds 0-7, the neck is found in 7 of 8 scan sets).
+
 Skeletons are cached in bench/out/joints-skeletons/ (or --cache DIR) keyed by pose, points,
 seed and noise (delete the files, or name a new directory, after changing extraction).
 Run: .venv/bin/python bench/bench_joints.py [--points 20000] [--seeds 0,1] [--explain] [--cache DIR]
