@@ -98,6 +98,9 @@ class Match:
                 for i, j in enumerate(s.assignment) if j != UNMATCHED]
 
     def to_json(self) -> dict:
+        """scanrig.match/v1: node ids are those of the inputs, but for the duplicates that
+        broke B's cycles (ids from B's node count on), each listed in ``twins_b`` as
+        [duplicate, the node it duplicates]."""
         def one(s: Solution) -> dict:
             return {
                 "error": float(s.error),
