@@ -38,8 +38,10 @@ shared/PEERS.md). Its weights are tuned for metre-scale input and it drops contr
 points near the origin, so it is given the cloud scaled to a 1.8 m tall figure (the scale
 at which the issue measured it) and shifted by 2 m on each axis; its nodes are mapped back.
 
-Run: ``.venv/bin/python bench/bench_skeleton.py [--n 20000] [--quick] [--no-peer]``.
-Prints one JSON object per line.
+Run: ``.venv/bin/python bench/bench_skeleton.py [--n 20000] [--quick] [--no-peer] [--seeds 1,2,3]``.
+Prints one JSON object per line, and how many cases meet each of the issue's targets
+(``skeleton/all/cases_meeting/...``). Seed 1 alone is optimistic: run several seeds before
+reading a figure as met.
 """
 from __future__ import annotations
 
@@ -197,43 +199,59 @@ def run_peer(pts_mm: np.ndarray, height_mm: float) -> tuple[np.ndarray, np.ndarr
     return nodes, np.asarray(out["edges"], np.int64).reshape(-1, 2), float(out["seconds"])
 
 
+#: The issue's targets, per case.
+TARGETS = {
+    "topology": lambda r: r["topology_ok"] == 1,
+    "node_mean_under_0.5pct": lambda r: r["node_err_mean_pct"] < 0.5,
+    "node_p95_under_1.5pct": lambda r: r["node_err_p95_pct"] < 1.5,
+    "junctions_within_2pct": lambda r: r["junction_err_pct"] <= 2.0,
+    "ends_within_2pct": lambda r: r["end_err_pct"] <= 2.0,
+}
+
+
 def quality(args: argparse.Namespace) -> None:
     poses = [("humanoid", "rest"), ("humanoid", "hand_on_hip")] if args.quick else \
         [("humanoid", p) for p in ("rest", "tpose", "walk", "wave", "hand_on_hip", "crouch")] + \
         [("quadruped", "rest")]
     conditions = [("clean", 0.0, 0.0), ("noise0.3%", 0.003, 0.0), ("missing10%", 0.0, 0.1)]
     totals: dict[str, list] = {}
-    for body, pose in poses:
-        fig = make_figure(body, pose)
-        for cname, noise, missing in conditions:
-            pts, _ = sample_cloud(fig, args.n, noise_mm=noise * fig.height_mm, missing_fraction=missing, seed=1)
-            if args.peer_only:
-                run_peer(pts, fig.height_mm)
-                continue
-            t = time.perf_counter()
-            res = run_extraction(pts)
-            ours_t = time.perf_counter() - t
-            ours = score(fig, res.skeleton.nodes, res.skeleton.edges)
-            ours["seconds"] = ours_t
-            peer = None
-            if args.peer:
-                out = run_peer(pts, fig.height_mm)
-                if out is not None:
-                    peer = score(fig, out[0], out[1])
-                    peer["seconds"] = out[2]
-            case = f"{body}/{pose}/{cname}/n={args.n}"
-            for key, unit in (("topology_ok", "bool"), ("ends", "count"), ("branch_nodes", "count"),
-                              ("cycles", "count"), ("node_err_mean_pct", "% height"),
-                              ("node_err_p95_pct", "% height"), ("junction_err_pct", "% height"),
-                              ("end_err_pct", "% height"), ("junction_hausdorff_pct", "% height"),
-                              ("end_hausdorff_pct", "% height"), ("seconds", "s")):
-                emit(f"skeleton/{case}/{key}", ours[key], unit, None if peer is None else peer[key])
-                totals.setdefault(key, []).append((ours[key], None if peer is None else peer[key]))
-            for name, value in ours["junction_by_joint"].items():
-                emit(f"skeleton/{case}/junction/{name}", value, "% height",
-                     None if peer is None else peer["junction_by_joint"][name])
-            emit(f"skeleton/{case}/true_ends_branch_cycles",
-                 100 * ours["true_ends"] + 10 * ours["true_branch_nodes"] + ours["true_cycles"], "code")
+    meets: dict[str, list[bool]] = {name: [] for name in TARGETS}
+    cases = [(body, pose, c, seed) for body, pose in poses for c in conditions for seed in args.seeds]
+    figures = {bp: make_figure(*bp) for bp in poses}
+    for body, pose, (cname, noise, missing), seed in cases:
+        fig = figures[(body, pose)]
+        pts, _ = sample_cloud(fig, args.n, noise_mm=noise * fig.height_mm, missing_fraction=missing, seed=seed)
+        if args.peer_only:
+            run_peer(pts, fig.height_mm)
+            continue
+        t = time.perf_counter()
+        res = run_extraction(pts)
+        ours_t = time.perf_counter() - t
+        ours = score(fig, res.skeleton.nodes, res.skeleton.edges)
+        ours["seconds"] = ours_t
+        peer = None
+        if args.peer:
+            out = run_peer(pts, fig.height_mm)
+            if out is not None:
+                peer = score(fig, out[0], out[1])
+                peer["seconds"] = out[2]
+        case = f"{body}/{pose}/{cname}/n={args.n}" + (f"/seed={seed}" if len(args.seeds) > 1 else "")
+        for name, ok in TARGETS.items():
+            meets[name].append(bool(ok(ours)))
+        for key, unit in (("topology_ok", "bool"), ("ends", "count"), ("branch_nodes", "count"),
+                          ("cycles", "count"), ("node_err_mean_pct", "% height"),
+                          ("node_err_p95_pct", "% height"), ("junction_err_pct", "% height"),
+                          ("end_err_pct", "% height"), ("junction_hausdorff_pct", "% height"),
+                          ("end_hausdorff_pct", "% height"), ("seconds", "s")):
+            emit(f"skeleton/{case}/{key}", ours[key], unit, None if peer is None else peer[key])
+            totals.setdefault(key, []).append((ours[key], None if peer is None else peer[key]))
+        for name, value in ours["junction_by_joint"].items():
+            emit(f"skeleton/{case}/junction/{name}", value, "% height",
+                 None if peer is None else peer["junction_by_joint"][name])
+        emit(f"skeleton/{case}/true_ends_branch_cycles",
+             100 * ours["true_ends"] + 10 * ours["true_branch_nodes"] + ours["true_cycles"], "code")
+    for name, oks in meets.items():
+        emit(f"skeleton/all/cases_meeting/{name}", int(np.sum(oks)), f"of {len(oks)} cases")
     for key, pairs in totals.items():
         ours_v = float(np.mean([p[0] for p in pairs]))
         peer_vals = [p[1] for p in pairs if p[1] is not None]
@@ -268,6 +286,8 @@ def main() -> None:
     ap.add_argument("--no-peer", dest="peer", action="store_false", help="skip pc-skeletor")
     ap.add_argument("--only", choices=("quality", "scaling"), default=None)
     ap.add_argument("--peer-only", action="store_true", help="only fill the peer cache")
+    ap.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], default=[1],
+                    help="sampling seeds, comma separated (default 1); case names get /seed=S when several")
     args = ap.parse_args()
     if args.only in (None, "quality"):
         quality(args)
