@@ -143,11 +143,13 @@ def can_match(b: CollapsedGraph, a: CollapsedGraph, node_a: int, node_b: int,
 class _Rater:
     """Per-branch costs of Algorithm 4, with the B branches available between node pairs."""
 
-    def __init__(self, a: CollapsedGraph, b: CollapsedGraph, length_weight: float) -> None:
+    def __init__(self, a: CollapsedGraph, b: CollapsedGraph, length_weight: float,
+                 loose_b: frozenset[int] = frozenset()) -> None:
         if not 0.0 <= length_weight <= 1.0:
             raise ValueError(f"length_weight must lie in [0, 1], got {length_weight}")
         self.w_l, self.w_n = 100.0 * length_weight, 100.0 * (1.0 - length_weight)
         self.a, self.b = a, b
+        self.loose_b = loose_b
         self.seg_a, self.len_a = self._shares(a)
         self.seg_b, self.len_b = self._shares(b)
         self.between: dict[tuple[int, int], list[int]] = {}
@@ -164,6 +166,8 @@ class _Rater:
         return self.w_n * self.seg_a[i] + self.w_l * self.len_a[i] + 1.0
 
     def pair(self, i: int, j: int) -> float:
+        if j in self.loose_b:
+            return 0.0
         return (self.w_n * abs(self.seg_a[i] - self.seg_b[j])
                 + self.w_l * abs(self.len_a[i] - self.len_b[j]))
 
@@ -185,11 +189,11 @@ class _Rater:
 
 
 def evaluate(a: CollapsedGraph, b: CollapsedGraph, assignment: list[int],
-             length_weight: float = 0.5) -> tuple[float, list[tuple[int, int]]]:
+             length_weight: float = 0.5, loose_b: frozenset[int] = frozenset()) -> tuple[float, list[tuple[int, int]]]:
     """Algorithm 4 (Evaluate): topological error of a complete assignment, and the branch
     pairs it implies. Defined on its own so a reader can hold it against the paper; the
     search computes the same sum incrementally."""
-    rater = _Rater(a, b, length_weight)
+    rater = _Rater(a, b, length_weight, loose_b)
     groups: dict[tuple[int, int], list[int]] = {}
     for i, br in enumerate(a.branches):
         groups.setdefault(tuple(sorted(br.ends)), []).append(i)
@@ -227,7 +231,7 @@ def _bfs_order(a: CollapsedGraph, root: int) -> list[int]:
 def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None,
                  root_b: int | None = None, *, length_weight: float = 0.5,
                  tolerance: float = 1.0, exhaustive: bool = False,
-                 max_solutions: int = 64) -> tuple[list[Solution], int]:
+                 max_solutions: int = 64, loose_b: frozenset[int] = frozenset()) -> tuple[list[Solution], int]:
     """Algorithm 2 (MatchGraphs): all assignments of A's key nodes within `tolerance` of the
     best, sorted by error.
 
@@ -245,13 +249,18 @@ def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None
         Visit every assignment (no bound), as the paper's plain backtracking does.
     max_solutions : int
         At most this many solutions are returned.
+    loose_b : frozenset of int
+        Branches of B that end where a cycle was broken (`match_skeletons`' break_cycles):
+        paired with any branch of A at no cost. Such a branch ends where the limb touched
+        the body, not at its tip, so its length and node count say nothing about which limb
+        it is, and geometry (`geometry_sort`) decides.
 
     Returns
     -------
     solutions, visited
         Solutions best first, and the number of partial assignments visited.
     """
-    rater = _Rater(a, b, length_weight)
+    rater = _Rater(a, b, length_weight, loose_b)
     order = _bfs_order(a, central_key_node(a) if root_a is None else root_a)
     position = {u: k for k, u in enumerate(order)}
     # The A branches decided when node order[k] is assigned, grouped by their end pair.
@@ -401,10 +410,13 @@ def geometry_sort(a: CollapsedGraph, b: CollapsedGraph, solutions: list[Solution
     return sorted(rated, key=lambda s: (round(s.geometry, 6), s.error))
 
 
-def _solve(a: CollapsedGraph, root_a: int, b: CollapsedGraph, **options) -> tuple[list[Solution], int]:
+def _solve(a: CollapsedGraph, root_a: int, b: CollapsedGraph, duplicates: set[int] = frozenset(),
+           **options) -> tuple[list[Solution], int]:
     """Solutions of A onto B within the tolerance of the best, geometry-sorted, and the count
-    of partial assignments visited."""
-    solutions, visited = match_graphs(a, b, root_a, **options)
+    of partial assignments visited; B's branches that end at a node of `duplicates` (original
+    ids) are loose (`match_graphs`)."""
+    loose = frozenset(j for j, br in enumerate(b.branches) if {br.path[0], br.path[-1]} & set(duplicates))
+    solutions, visited = match_graphs(a, b, root_a, loose_b=loose, **options)
     return geometry_sort(a, b, solutions, root_a), visited
 
 
@@ -437,11 +449,16 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
         one cycle (each branch on it, at either end) is matched, and so is B as it is; of the
         solutions of all of them within `tolerance` of the least error, the geometrically
         closest wins (the rule `geometry_sort` applies to one graph's solutions), and the next
-        cycle is broken the same way until none is left or leaving it whole matches best. On
-        the simulated humanoid's hand on hip (20k points, seeds 0-3) the arm broken off the
-        pelvis rates 7.9-11.5 against the wave pose (nod and walk 4.6-11.2), where the
-        whole loop rated 26-30. The
-        duplicates are appended to ``match.b.nodes`` and listed in ``match.twins``.
+        cycle is broken the same way until none is left or leaving it whole matches best. The branch
+        a cut leaves ends where the limb touched the body, so its length and node count are
+        not rated (``loose_b`` of `match_graphs`): rated, the broken arm, which runs on from
+        the hand to the pelvis, fitted the other arm of the reference better than the arm did
+        in two of four scan sets at 10k points (nod, walk, wave, hand on hip), and the
+        correct assignment, 6 points dearer, fell out of the shortlist along with the
+        correctly sided legs. On the simulated humanoid's hand on hip (20k points, seeds 0-3)
+        the arm broken off the pelvis rates 6.6-9.1 against the wave pose (nod and walk
+        4.6-11.2), where the whole loop rated 26-30. The duplicates are appended to
+        ``match.b.nodes`` and listed in ``match.twins``.
 
     Returns
     -------
@@ -464,7 +481,7 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
             for end in (0, 1):
                 nb, eb, twin = break_cycle(nodes_b, edges_b, b, i, end)
                 cut = collapse(nb, eb)
-                sols, seen = _solve(a, root_a, cut, **options)
+                sols, seen = _solve(a, root_a, cut, set(twins) | {twin[0]}, **options)
                 visited += seen
                 candidates.append((cut, nb, eb, twin, sols))
         if len(candidates) == 1:

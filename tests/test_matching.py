@@ -141,3 +141,19 @@ def test_break_cycle_duplicates_the_node_at_one_end_of_a_branch():
     assert hand_end.length == pytest.approx(g.branches[arm].length)
     with pytest.raises(ValueError, match="branch=99"):
         break_cycle(nodes, edges, g, 99, 0)
+
+
+def test_the_branch_a_broken_cycle_leaves_does_not_rate_by_its_length():
+    # The free figure's right arm is 8 mm longer than its left (as extracted arms are); the
+    # hand-on-hip figure's broken arm runs on from the hand to the hip junction, longer
+    # than any arm. Rated by length, the free right arm fits the broken arm better than the
+    # right arm does, the left/right swap rates best and the geometry never sees the
+    # right assignment; the broken branch pairs at no cost and the geometry decides.
+    from sticks import HAND_ON_HIP, HAND_ON_HIP_EDGE, JOINTED
+    longer = dict(JOINTED, r_hand=((-138, 0, 215), "r_elbow"))
+    na, ea, ida = stick(longer, step=5.0)
+    nb, eb, idb = stick(HAND_ON_HIP, step=4.0, extra=HAND_ON_HIP_EDGE)
+    m = match_skeletons(na, ea, nb, eb)
+    pairs = dict(m.node_pairs())
+    assert pairs[ida["r_hand"]] == idb["r_hand"]
+    assert m.twins == {pairs[ida["l_hand"]]: idb["pelvis"]}
