@@ -46,8 +46,8 @@ from skeleton.neighbourhood import default_k, local_delaunay_one_rings
 from skeleton.ends import refine_ends
 from skeleton.junctions import centre_junctions, merge_close_branch_nodes, refine_junctions, split_junctions
 from skeleton.simplification import (SimplificationParams, cluster_contracted, collapse_to_skeleton, node_means,
-                                     point_to_skeleton_distances, prune_short_branches, refine_embedding,
-                                     zip_spurious_cycles)
+                                     adjacency_sets, point_to_skeleton_distances, prune_short_branches,
+                                     refine_embedding, zip_spurious_cycles)
 
 #: Smallest cloud (or component) that is skeletonised.
 MIN_POINTS = 50
@@ -55,6 +55,10 @@ MIN_POINTS = 50
 #: A component of at most this fraction of the largest one's points may be the tip of a
 #: limb cut off by a hole (`attach_piece`); larger ones are parts of their own.
 PIECE_FRACTION = 0.1
+
+#: Largest angle between an end's branch and the way to a piece of the cloud beyond a long
+#: gap, for the piece to be joined to it as its continuation (`attach_piece`).
+ATTACH_CONE = np.radians(30.0)
 
 #: Passes of `centre_branch_nodes`.
 BRANCH_PASSES = 2
@@ -332,10 +336,18 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     A hole in the scan can cut the tip off a limb (the toes of a foot, a shin and its foot):
     D then falls apart, the tip is a small component of its own and the main skeleton ends
     at the edge of the hole. The piece is taken for the limb's continuation when its own
-    skeleton is a path (so joining it adds no limb, end or cycle), and its points come
-    within `attach_factor` × r of the points of an end node of the main skeleton and of its
-    neighbour (r the larger radius of the two), on the far side of the end (beyond it along
-    the branch). The nearest such end is joined to the nearer end of the piece's path.
+    skeleton is a path (so joining it adds no limb, end or cycle), its points lie on the far
+    side of an end of the main skeleton (beyond it along the branch), and the gap between
+    them and the points of the end node and its neighbour is either below `attach_factor` ×
+    r (r the larger radius of the two), or shorter than the end's branch (end to the first
+    node of valence ≠ 2) with the piece's nearest point within `ATTACH_CONE` of the
+    branch's axis (from the node ≈ 2 r back to the end). The second case is a straight
+    limb that a hole cut across: the simulator's holes are balls of 5 % of the height
+    (15 mm on the humanoid), and a forearm of radius 4.6–6.4 mm loses 23–62 mm, 4.5–9.7 r
+    (seed 2, 10 % missing: rest, tpose, walk, hand on hip, each its right hand's tip, end
+    errors 9.3, 12.9, 27.6, 26.6 % of the height); those pieces lay 5–18 degrees off the
+    axis, 80–130 mm branches; toe pieces, 54–71 degrees off the shin, are within 3.5 r.
+    The end with the smallest gap / r is joined to the nearer end of the piece's path.
 
     Parameters
     ----------
@@ -355,24 +367,44 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     if connected_components(g, directed=False)[0] != 1 or pdeg.max() > 2 or len(piece_edges) != m - 1:
         return None
     piece_ends = np.nonzero(pdeg <= 1)[0]
-    deg = np.bincount(edges.ravel(), minlength=len(nodes))
+    adj = adjacency_sets(len(nodes), edges)
     tree = cKDTree(piece_points)
     best = None
-    for e in np.nonzero(deg == 1)[0].tolist():
-        nb = int(edges[(edges == e).any(1)][0].sum() - e)
+    for e in [v for v in range(len(nodes)) if len(adj[v]) == 1]:
+        nb = next(iter(adj[e]))
         r = float(max(radii[e], radii[nb]))
         own = np.nonzero((node_of == e) | (node_of == nb))[0]
         if len(own) == 0 or not r > 0:
             continue
-        gap, near = tree.query(points[own])
-        gap = float(gap.min())
+        gaps, near = tree.query(points[own])
+        gap = float(gaps.min())
         outward = nodes[e] - nodes[nb]
-        if gap >= attach_factor * r or (piece_points[near].mean(0) - nodes[e]) @ outward <= 0:
+        if (piece_points[near].mean(0) - nodes[e]) @ outward <= 0:
             continue
+        if gap >= attach_factor * r:
+            back, length = _branch_back(nodes, adj, e, 2 * r)
+            axis = nodes[e] - nodes[back]
+            to_piece = piece_points[near[int(np.argmin(gaps))]] - nodes[e]
+            cos = float(axis @ to_piece) / max(float(np.linalg.norm(axis) * np.linalg.norm(to_piece)), 1e-12)
+            if gap >= length or cos < np.cos(ATTACH_CONE):
+                continue
         if best is None or gap / r < best[0]:
             tip = piece_ends[np.argmin(np.linalg.norm(piece_nodes[piece_ends] - nodes[e], axis=1))]
             best = (gap / r, e, int(tip))
     return None if best is None else (best[1], best[2])
+
+
+def _branch_back(nodes: np.ndarray, adj: list[set[int]], end: int, reach: float) -> tuple[int, float]:
+    """Walking from an end node along its branch: the first node at least `reach` mm back
+    (or the branch's last node, of valence ≠ 2), and the branch's length to that last node."""
+    prev, cur, length, back = end, next(iter(adj[end])), 0.0, None
+    while True:
+        length += float(np.linalg.norm(nodes[cur] - nodes[prev]))
+        if back is None and length >= reach:
+            back = cur
+        if len(adj[cur]) != 2:
+            return (cur if back is None else back), length
+        prev, cur = cur, next(x for x in adj[cur] if x != prev)
 
 
 def _prune(P: np.ndarray, normals: np.ndarray, C: np.ndarray, labels: np.ndarray, edges: np.ndarray,

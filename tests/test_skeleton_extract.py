@@ -203,3 +203,21 @@ def test_branch_nodes_leave_a_far_anchor_for_their_normal_lines():
     out = centre_branch_nodes(pts, normals, labels, once, edges, 0.05)
     assert (np.linalg.norm(out[1:4, :2], axis=1) < 0.3).all()
     assert np.array_equal(out[[0, 4]], once[[0, 4]])
+
+
+def test_a_thin_limb_cut_across_by_a_wide_hole_is_joined_to_its_end():
+    # A Y with arms of radius 12; a 60 mm slab (5 radii, more than `attach_factor`) is
+    # missing across one arm, 130–70 mm short of its end. The tip lies on the arm's axis
+    # beyond the gap, which is shorter than the arm left on the body, so it is joined.
+    shape = [((0, 0, 0), (0, 0, 300), 30.0), ((0, 0, 300), (177, 0, 477), 12.0), ((0, 0, 300), (-177, 0, 477), 12.0)]
+    pts = capsule_union(shape, 8000, seed=6)
+    a, b = np.array([0.0, 0.0, 300.0]), np.array([177.0, 0.0, 477.0])
+    u = (b - a) / np.linalg.norm(b - a)
+    along = (pts - a) @ u
+    cut = (along > np.linalg.norm(b - a) - 130) & (along < np.linalg.norm(b - a) - 70) & (pts[:, 0] > 0)
+    pts = pts[~cut]
+    res = run_extraction(pts)
+    s = res.skeleton
+    assert len(res.component_sizes) == 2 and len(res.skipped_points) == 0
+    assert len(s.ends()) == 3 and len(s.branch_nodes()) == 1 and s.component_count() == 1
+    assert np.linalg.norm(s.nodes[s.ends()] - b, axis=1).min() < 0.02 * np.ptp(pts[:, 2])
