@@ -57,10 +57,13 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
        2.09 → 1.25, within 2 % 17 → 20 of 21; tpose/noise 2.25 → 0.97, dog clean / noise /
        missing 1.75 / 2.05 / 2.30 → 0.37 / 0.49 / 0.39; hands and feet mostly 0.1–0.7 →
        0.02–0.5. Deeper caps take in the flanks of the ellipsoidal heads, whose normals
-       pass below the top's centre of curvature: 0.4 / 0.5 / 0.6 / 1.0 / 1.5 r gave a mean
-       worst end of 1.20 / 1.25 / 1.34 / 2.23 / 2.93 %. A humanoid's head end lies 12 mm
+       pass below the top's centre of curvature; shallower ones hold fewer points and follow
+       the noise: 0.25 / 0.4 / 0.5 / 0.6 / 1.0 / 1.5 r gave a mean worst end of 1.17 / 1.19 /
+       1.25 / 1.33 / 1.89 / 2.80 %, and hand_on_hip/noise 2.18 / 1.81 / 1.33 % at 0.25 / 0.4 /
+       0.5 r (19, 20, 20 of 21 cases within 2 %). A humanoid's head end lies 12 mm
        below the top of a head whose top curves with radii 12–15 mm; the cap's centre is
-       found 3.5–3.8 mm below it (1.2–1.3 %, the largest end error left on clean clouds).
+       found 3.5–3.8 mm below it (1.0–1.6 % of the height on the clean clouds, the largest end
+       errors left there).
 
     Moves of more than 4 r are not made: a foot whose instep a hole took collapses, ankle
     to toes, into one end node near the ankle, 3 r short of its tip (the T-posed humanoid
