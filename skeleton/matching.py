@@ -383,7 +383,11 @@ def geometry_sort(a: CollapsedGraph, b: CollapsedGraph, solutions: list[Solution
     matched branch is compared at `samples` points of equal normalised arc length, walked
     from the end nearer `root_a` (default A's central key node). No
     rotation is removed: both skeletons are in the rig's world frame, and removing it would
-    let a 180° turn about the vertical swap left and right limbs."""
+    let a 180° turn about the vertical swap left and right limbs.
+
+    Solutions that pair fewer branches than others in the shortlist come after them: with a
+    wide tolerance, a stick figure matched onto itself with one elbow bent by 90 degrees
+    rated best, at 0.0 mm, the solution that leaves that arm unmatched."""
     depth_a = _depths(a, central_key_node(a) if root_a is None else root_a)
     t = np.linspace(0.0, 1.0, samples)
     # Poses move the far ends of limbs most; the parts next to a junction tell left from
@@ -406,8 +410,10 @@ def geometry_sort(a: CollapsedGraph, b: CollapsedGraph, solutions: list[Solution
         ca, cb = (ww[:, None] * pa).sum(0) / ww.sum(), (ww[:, None] * pb).sum(0) / ww.sum()
         g = float((ww * np.linalg.norm((pa - ca) - (pb - cb), axis=1)).sum() / ww.sum())
         rated.append(Solution(s.assignment, s.branch_pairs, s.error, g))
-    # Topology decided the shortlist; geometry orders it, topology breaks exact ties.
-    return sorted(rated, key=lambda s: (round(s.geometry, 6), s.error))
+    # Topology decided the shortlist; geometry orders it among the solutions that pair the
+    # most branches (a mean distance over fewer branches is no comparison: leaving out the
+    # limb that moved most lowers it), topology breaks exact ties.
+    return sorted(rated, key=lambda s: (-len(s.branch_pairs), round(s.geometry, 6), s.error))
 
 
 def _solve(a: CollapsedGraph, root_a: int, b: CollapsedGraph, duplicates: set[int] = frozenset(),

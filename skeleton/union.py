@@ -329,11 +329,16 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
         of that pose set: found 0.889 -> 0.917, false 0.5 -> 0.375; it took three before).
         None keeps every input.
     match_options
-        Passed to `match_skeletons`. Its `tolerance` defaults here to 5 (percent) rather
+        Passed to `match_skeletons`. Its `tolerance` defaults here to 10 (percent) rather
         than 1: the two arms of one extracted skeleton differ in length by up to 8 mm, enough
         for the left/right-swapped assignment to rate best topologically, and only a wider
         shortlist lets the geometry sort tell left from right (on the simulated humanoid
-        this cut the inconsistently labelled limb ends from 29 to 9 of 112).
+        5 cut the inconsistently labelled limb ends from 29 to 9 of 112; since
+        `geometry_sort` puts the solutions that pair the most branches first, 10 cuts them
+        from 4 to 0 of 340 over the scan sets of nod, walk, wave and crouch at 20k and 10k
+        points, of hand on hip and of rest, walk, wave, crouch: a walk's arms 161 and 155 mm
+        long, a wave's 151 and 162, put the correct pairing 9 points above the swapped one,
+        at 10k points, seed 2, without changing the joint figures).
 
     Returns
     -------
@@ -346,7 +351,7 @@ def union_skeleton(skeletons: list[tuple[np.ndarray, np.ndarray]], *,
     extent = max(float(np.ptp(np.asarray(n, float), axis=0).max()) for n, _ in skeletons)
     if junction_merge is not None:
         skeletons = [merge_junctions(n, e, junction_merge * extent) for n, e in skeletons]
-    match_options.setdefault("tolerance", 5.0)
+    match_options.setdefault("tolerance", 10.0)
     if reference is not None and not 0 <= reference < len(skeletons):
         raise ValueError(f"reference={reference}: expected an input index in 0..{len(skeletons) - 1}")
     folded = np.zeros(len(skeletons), bool)

@@ -521,3 +521,19 @@ def test_no_twin_joint_beside_a_joint_the_twin_limb_shows(seed):
     forearm_and_elbow = [x for x in j.xyz() if x[0] < -55 and x[2] > 190]
     assert len(forearm_and_elbow) == 1, np.round(forearm_and_elbow, 1)
     assert np.linalg.norm(forearm_and_elbow[0] - np.array(ref["r_elbow"][0])) < 0.03 * 295
+
+
+def test_arms_of_crosswise_lengths_map_left_onto_left():
+    # The free right arm is 22 mm shorter in one scan, the left arm in the other (a walk's
+    # extracted arms were 161 and 155 mm long, a wave's 151 and 162): topologically the
+    # left/right swap rates best, by more than the matching's default shortlist. The
+    # union's wider shortlist (tolerance 10) lets the geometry pair left with left (with
+    # 5 it swapped them).
+    a = dict(JOINTED, r_hand=((-108, 0, 215), "r_elbow"))
+    b = posed(dict(JOINTED, l_hand=((108, 0, 215), "l_elbow")), "l_hand", 0.6)
+    (na, ea, ida), (nb, eb, idb) = stick(a, step=4.0), stick(b, step=4.0)
+    u = union_skeleton([(na, ea), (nb, eb)])
+    ids_ref, ids_other = (ida, idb) if u.reference == 0 else (idb, ida)
+    pairs = dict(u.matches[1 - u.reference].node_pairs())
+    for limb in ("l_hand", "r_hand", "l_foot", "r_foot", "head"):
+        assert pairs[ids_ref[limb]] == ids_other[limb], limb

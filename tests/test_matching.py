@@ -157,3 +157,17 @@ def test_the_branch_a_broken_cycle_leaves_does_not_rate_by_its_length():
     pairs = dict(m.node_pairs())
     assert pairs[ida["r_hand"]] == idb["r_hand"]
     assert m.twins == {pairs[ida["l_hand"]]: idb["pelvis"]}
+
+
+def test_geometry_prefers_no_solution_that_leaves_a_limb_out():
+    # With a wide shortlist, leaving the arm that moved unmatched gives the smallest mean
+    # distance over the remaining branches (0 mm here); solutions that pair every branch
+    # come first, and among them the geometry finds the arm.
+    na, ea, ida = stick(HUMANOID, step=5.0)
+    nb, eb, idb = stick(posed(HUMANOID, "l_elbow", 1.6), step=4.0)
+    m = match_skeletons(na, ea, nb, eb, tolerance=40.0)
+    assert any(len(s.branch_pairs) < len(m.a.branches) for s in m.solutions)
+    assert len(m.best.branch_pairs) == len(m.a.branches)
+    pairs = dict(m.node_pairs())
+    for limb in ("head", "l_hand", "r_hand", "l_foot", "r_foot"):
+        assert pairs[ida[limb]] == idb[limb], limb
