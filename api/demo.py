@@ -114,11 +114,13 @@ def _skeleton_figures(skel, fig) -> dict[str, Any]:
             "node_to_bone_p95_pct": round(float(np.percentile(err, 95)), 3)}
 
 
-def _joint_figures(doc: dict, fig) -> dict[str, Any]:
-    """Detected joints (in the union's reference pose, which is `fig`'s) against the true ones."""
+def _joint_figures(doc: dict, fig, height_mm: float) -> dict[str, Any]:
+    """Detected joints (in the union's reference pose, which is `fig`'s) against the true ones,
+    within 3 % of `height_mm`, the figure's rest-pose height (as bench/bench_joints.py
+    measures: a crouch's own height would make the tolerance a pose's accident)."""
     xyz = np.array([j["xyz"] for j in doc["joints"]], np.float64).reshape(-1, 3)
     truth = np.array([fig.joints[fig.joint_names.index(n)] for n in TRUE_JOINTS])
-    tol = 0.03 * fig.height_mm
+    tol = 0.03 * height_mm
     d = (np.linalg.norm(truth[:, None] - xyz[None], axis=2) if len(xyz)
          else np.full((len(truth), 1), np.inf))
     d_any = (np.linalg.norm(fig.joints[:, None] - xyz[None], axis=2).min(axis=0) if len(xyz)
@@ -126,7 +128,7 @@ def _joint_figures(doc: dict, fig) -> dict[str, Any]:
     return {"detected": int(len(xyz)), "true_found_within_3pct": float((d.min(axis=1) < tol).mean()),
             "false": int((d.min(axis=0) >= tol).sum()) if len(xyz) else 0,
             "away_from_any_figure_joint": int((d_any >= tol).sum()),
-            "distance_pct_of_height": {n: round(100 * float(x) / fig.height_mm, 1)
+            "distance_pct_of_height": {n: round(100 * float(x) / height_mm, 1)
                                        for n, x in zip(TRUE_JOINTS, d.min(axis=1))}}
 
 
@@ -244,7 +246,8 @@ def run_demo(out_dir: str | Path, plan: DemoPlan = DemoPlan(),
         report["match"] = {"poses": list(plan.poses[:2]), "error": round(match["error"], 2),
                            "geometry_mm": round(match["geometry_mm"], 1), "node_pairs": len(match["node_pairs"]),
                            "branch_pairs": len(match["branch_pairs"]), "unmatched": len(match["unmatched_a"])}
-        report["joints"] = {"reference_pose": reference, **_joint_figures(joints, figures[reference])}
+        rest_height = make_figure(plan.body, "rest").height_mm
+        report["joints"] = {"reference_pose": reference, **_joint_figures(joints, figures[reference], rest_height)}
         report["match_joints_seconds"] = round(time.perf_counter() - t0, 1)
 
         # 4. A real BVH onto the first pose's skeleton: as BVH, and skinned over its scan as .glb.
@@ -293,10 +296,10 @@ def _markdown(r: dict) -> str:
               f"{m['branch_pairs']} topological branches paired, {m['unmatched']} left unmatched; error "
               f"{m['error']} % (Algorithm 4), matched key nodes {m['geometry_mm']} mm apart on average after centring.", "",
               f"{j['detected']} joints detected on the union skeleton (reference pose {j['reference_pose']}); "
-              f"{j['true_found_within_3pct']:.0%} of the 9 true joints within 3 % of the height; {j['false']} "
+              f"{j['true_found_within_3pct']:.0%} of the 9 true joints within 3 % of the rest-pose height; {j['false']} "
               f"detections away from those 9, {j['away_from_any_figure_joint']} away from any joint of the figure "
               f"({r['match_joints_seconds']} s).", "",
-              "| joint | distance to nearest detection (% of height) |", "|---|---|"]
+              "| joint | distance to nearest detection (% of rest-pose height) |", "|---|---|"]
     lines += [f"| {n} | {v} |" for n, v in j["distance_pct_of_height"].items()]
     t = r["transfer"]
     lines += ["", "## Animation", "",
