@@ -58,6 +58,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,11 @@ class SimplificationParams:
     junction_reach: float = 3.0
     junction_tolerance: float = 0.05
     attach_factor: float = 3.5
+
+
+#: Half-width of the segments from a cycle's centre to its nodes that look for the shape's
+#: wall (`ring_is_open`), in mean nearest-neighbour distances.
+RING_BAND = 3.0
 
 
 # --------------------------------------------------------------------------------------
@@ -457,7 +463,7 @@ def _fundamental_cycles(count: int, adj: list[set[int]]) -> list[list[int]]:
 
 
 def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, labels: np.ndarray,
-                        cycle_factor: float) -> tuple[np.ndarray, np.ndarray]:
+                        cycle_factor: float, points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Close up the cycles that encircle a hole in the sampling rather than a hole in the shape.
 
     A surface patch with a hole in its sampling contracts to a ring around the hole, on
@@ -473,6 +479,23 @@ def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     and the tip (the top of the head) is an end again. Repeated until no spurious cycle
     is left; positions of merged nodes are the means of their members.
 
+    The radius alone does not tell a handle whose hole is narrow: the rings round the holes
+    of Cao et al.'s plate with nine holes (9HandleTorus) score 1.4–2.2 and the arm rings of
+    their fertility statue 1.8–3.0, while a spurious loop between a camel's legs scores 2.9.
+    Given the input `points`, a cycle is zipped only if no wall of the shape lies between
+    the ring's centre and its nodes (`ring_is_open`): a hole in the sampling is a hole in
+    the body's surface, and the ring around it stays inside the body; a handle's ring goes
+    round empty space. Measured (run_extraction with the points passed): fertility_4n
+    cycles 3 → 4 (its genus), 9HandleTorus 2 → 5 of 9 (the other rings are lost earlier,
+    in `collapse_to_skeleton`); bench_skeleton's 21 cases (seed 1) unchanged to the last
+    digit, the three rings it zips (walk, 10 % missing) still zipped.
+
+    Parameters
+    ----------
+    nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm ; labels : (n,) node of each point
+    cycle_factor : float
+    points : (n, 3) mm, optional, the input points
+
     Returns
     -------
     labels, edges : as in `prune_short_branches`
@@ -482,6 +505,7 @@ def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     pos = nodes.copy()
     rad = radii.astype(np.float64).copy()
     e = edges
+    spacing = None if points is None else float(cKDTree(points).query(points, 2)[0][:, 1].mean())
     while True:
         adj = adjacency_sets(count, e)
         worst = None
@@ -489,8 +513,11 @@ def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
             p = pos[cyc]
             loop_radius = float(np.linalg.norm(p - p.mean(0), axis=1).mean())
             score = loop_radius / max(float(rad[cyc].mean()), 1e-12)
-            if score < cycle_factor and (worst is None or score < worst[0]):
-                worst = (score, cyc)
+            if score >= cycle_factor or (worst is not None and score >= worst[0]):
+                continue
+            if spacing is not None and ring_is_open(p, rad[cyc], points, spacing):
+                continue
+            worst = (score, cyc)
         if worst is None:
             break
         cyc = worst[1]
@@ -534,6 +561,44 @@ def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
         e = owner[edges]
         e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
     return owner[labels], e
+
+
+def ring_is_open(ring: np.ndarray, ring_radii: np.ndarray, points: np.ndarray, spacing: float) -> bool:
+    """Whether the space a cycle goes round is open: a handle's hole, not the inside of a body.
+
+    From the centre c of a handle's ring (in its hole) to each of its nodes x_i (on the axis
+    of the tube round the hole), the segment crosses the tube's inner wall; from the centre
+    of a ring round a hole in the sampling, or of a loop up a limb and back, it runs inside
+    the body to the node. A segment meets the wall when an input point lies within
+    w = `RING_BAND` × `spacing` of it, short of the last half radius r_i / 2 before x_i (a
+    disc of radius w holds ~7 points of a random sampling whose mean nearest-neighbour
+    distance is `spacing`, so a wall is not missed). The ring is open when most of its
+    segments meet a wall. Measured: the 9 holes of Cao et al.'s plate (9HandleTorus) and
+    the arm rings of their fertility statue are open, the rings round holes in the chest of
+    the walking humanoid with 10 % missing (bench_skeleton, seed 1) are not: their planes
+    face the holes front and back, so the line across the plane leaves the body too.
+
+    Parameters
+    ----------
+    ring : (m, 3) mm, the cycle's nodes ; ring_radii : (m,) mm, their radii
+    points : (n, 3) mm, input points
+    spacing : float, mm, mean nearest-neighbour distance of `points`
+
+    Returns
+    -------
+    bool
+    """
+    centre = ring.mean(0)
+    seg = ring - centre                                                    # (m, 3)
+    length = np.linalg.norm(seg, axis=1)
+    u = seg / np.maximum(length, 1e-300)[:, None]
+    d = points - centre                                                    # (n, 3)
+    t = d @ u.T                                                            # (n, m)
+    perp2 = (d * d).sum(1)[:, None] - t * t
+    band = RING_BAND * spacing
+    stop = length - 0.5 * ring_radii
+    wall = ((perp2 < band * band) & (t >= 0) & (t < stop[None, :])).any(0)
+    return bool(wall.mean() > 0.5)
 
 
 def resolve_owners(owner: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ import numpy as np
 from skeleton.junctions import centre_junctions, merge_close_branch_nodes, split_junctions
 from skeleton.simplification import collapse_to_skeleton, prune_short_branches, zip_spurious_cycles
 
-from skeleton_shapes import capsule_union
+from skeleton_shapes import capsule_union, torus
 
 
 def _chain(a, b, k):
@@ -65,6 +65,35 @@ def test_narrow_loop_is_zipped_from_its_tip_and_a_wide_one_kept():
     kept_labels, kept = zip_spurious_cycles(nodes, np.array(edges), np.full(len(nodes), 1.0), labels,
                                             cycle_factor=2.5)
     assert len(kept) == len(edges) and np.array_equal(kept_labels, labels)
+
+
+def _ring(R: float, count: int) -> np.ndarray:
+    a = np.linspace(0, 2 * np.pi, count, endpoint=False)
+    return np.column_stack([R * np.cos(a), R * np.sin(a), np.zeros(count)])
+
+
+def test_ring_round_a_narrow_handle_is_kept_and_one_inside_a_body_zipped():
+    # the core ring of a torus with R = 2 r: loop radius / node radius = 2 < cycle_factor,
+    # so the radius alone zips it; its points put a wall between the ring's centre and its
+    # nodes (the hole's inner side), so it is a handle and stays a cycle
+    nodes = _ring(20.0, 12)
+    edges = np.array([[i, (i + 1) % 12] for i in range(12)])
+    radii = np.full(12, 10.0)
+    pts = torus(20.0, 10.0, 6000, seed=3)
+    labels = np.argmin(np.linalg.norm(pts[:, None, :2] / np.linalg.norm(pts[:, None, :2], axis=2, keepdims=True)
+                                      * 20.0 - nodes[None, :, :2], axis=2), axis=1)
+    kept_labels, kept = zip_spurious_cycles(nodes, edges, radii, labels, 2.5, pts)
+    assert len(kept) == 12 and np.array_equal(kept_labels, labels)
+    _, zipped = zip_spurious_cycles(nodes, edges, radii, labels, 2.5)
+    assert len(zipped) == len(np.unique(zipped)) - 1          # without the points: zipped
+    # the same ring inside a sphere of radius 35 (a hole in the sampling of a body): no wall
+    # between its centre and its nodes, zipped
+    rng = np.random.default_rng(4)
+    ball = rng.normal(size=(6000, 3))
+    ball = 35.0 * ball / np.linalg.norm(ball, axis=1, keepdims=True)
+    labels = np.argmin(np.linalg.norm(ball[:, None] - nodes[None], axis=2), axis=1)
+    _, inside = zip_spurious_cycles(nodes, edges, radii, labels, 2.5, ball)
+    assert len(inside) == len(np.unique(inside)) - 1          # a tree
 
 
 def test_ring_around_a_hole_in_a_chest_becomes_one_junction():
