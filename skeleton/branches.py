@@ -303,3 +303,32 @@ def merge_junctions(nodes: np.ndarray, edges: np.ndarray, max_length: float) -> 
         remap[group] = group[0]
         e = remap[edges]
         edges = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0)
+
+
+def prune_detail(nodes: np.ndarray, edges: np.ndarray, max_length: float) -> np.ndarray:
+    """Edges without the leaf branches shorter than `max_length` (mm) that leave a branch node.
+
+    The matching compares limbs; details at their ends are resolved differently from scan to
+    scan. The fingers of a scanned hand (TOSCA's david, 20k points) come out as 5 leaf
+    branches in one pose and 4 in the next, of near-equal lengths: the hand junctions then
+    differ in valence, cannot match (CanMatch), and the backtracking tries every way of
+    pairing fingers and leaving them out (david0 onto david6: over 120 s; a stick humanoid
+    with five fingers a hand against one with four: 74 s, 5.6 million partial assignments).
+    Each removed branch is one pass over the skeleton's leaves (a hand whose fingers go
+    becomes the arm's end; no second pass eats into the arm). Node ids are kept: the
+    branch's nodes are left without edges, which `collapse` ignores.
+    """
+    edges = np.asarray(edges, int).reshape(-1, 2)
+    if len(edges) == 0:
+        return edges
+    g = collapse(nodes, edges)
+    drop: set[tuple[int, int]] = set()
+    for br in g.branches:
+        u, v = br.ends
+        if br.length < max_length and sorted((g.valence[u], g.valence[v]))[0] == 1 \
+                and max(g.valence[u], g.valence[v]) > 2:
+            drop.update((min(p, q), max(p, q)) for p, q in zip(br.path[:-1], br.path[1:]))
+    if not drop:
+        return edges
+    keep = np.array([(min(p, q), max(p, q)) not in drop for p, q in edges.tolist()], bool)
+    return edges[keep]

@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from skeleton.branches import (CollapsedGraph, break_cycle, central_key_node, collapse, cycle_branches,
-                               merge_junctions)
+                               merge_junctions, prune_detail)
 
 UNMATCHED = -1
 
@@ -83,6 +83,9 @@ class Match:
     root_a: int
     root_b: int
     searched: int = 0  # partial assignments visited
+    # False when a search ran out of its budget (`match_graphs`' max_visits): the best
+    # solution is the best found, not necessarily the best there is.
+    complete: bool = True
     # Cycles of B broken into a tree (`match_skeletons`' `break_cycles`): id of each
     # duplicated node in ``b.nodes`` → id of its twin.
     twins: dict[int, int] = field(default_factory=dict)
@@ -116,7 +119,7 @@ class Match:
         return {"format": "scanrig.match/v1", "units": "mm",
                 "root_a": int(self.a.key_nodes[self.root_a]),
                 "root_b": int(self.b.key_nodes[self.root_b]),
-                **one(best), "alternatives": [one(s) for s in rest],
+                **one(best), "alternatives": [one(s) for s in rest], "complete": self.complete,
                 "twins_b": [[int(d), int(t)] for d, t in sorted(self.twins.items())]}
 
     def save(self, path: str | Path) -> None:
@@ -228,10 +231,20 @@ def _bfs_order(a: CollapsedGraph, root: int) -> list[int]:
     return order
 
 
+#: Default budget of `match_graphs` (about 6 s): humanoid skeletons take 10²–10⁴ visits, the
+#: 20-branch-node benchmark pair ~10⁵ with the bound.
+MAX_VISITS = 500_000
+
+
+class _Exhausted(Exception):
+    """The search's budget is spent (or the greedy descent reached its solution)."""
+
+
 def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None,
                  root_b: int | None = None, *, length_weight: float = 0.5,
                  tolerance: float = 1.0, exhaustive: bool = False,
-                 max_solutions: int = 64, loose_b: frozenset[int] = frozenset()) -> tuple[list[Solution], int]:
+                 max_solutions: int = 64, loose_b: frozenset[int] = frozenset(),
+                 max_visits: int | None = MAX_VISITS) -> tuple[list[Solution], int]:
     """Algorithm 2 (MatchGraphs): all assignments of A's key nodes within `tolerance` of the
     best, sorted by error.
 
@@ -249,6 +262,12 @@ def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None
         Visit every assignment (no bound), as the paper's plain backtracking does.
     max_solutions : int
         At most this many solutions are returned.
+    max_visits : int or None
+        Budget of partial assignments (not for `exhaustive`). The bound prunes well when the
+        best assignment is near the admissible floor; two skeletons that match poorly leave
+        it loose and the search exponential. Past the budget the solutions found so far are
+        returned, or, when there are none, the one the cheapest-first descent reaches
+        without a bound; ``visited > max_visits`` tells the caller.
     loose_b : frozenset of int
         Branches of B that end where a cycle was broken (`match_skeletons`' break_cycles):
         paired with any branch of A at no cost. Such a branch ends where the limb touched
@@ -298,11 +317,17 @@ def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None
     for k in range(len(order) - 1, -1, -1):
         still[k] = still[k + 1] + sum(floor[i] for group in decided_at[k].values() for i in group)
 
+    greedy = [False]
+
     def recurse(k: int, error: float) -> None:
         visited[0] += 1
+        if not greedy[0] and not exhaustive and max_visits is not None and visited[0] > max_visits:
+            raise _Exhausted
         if k == len(order):
             found.append((error, tuple(assignment), tuple(pairs)))
             best[0] = min(best[0], error)
+            if greedy[0]:
+                raise _Exhausted
             return
         u = order[k]
         if k == 0 and root_b is not None:
@@ -347,13 +372,26 @@ def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None
         # everything; widen it until some assignment fits, then make sure every solution
         # within the tolerance of the best was inside the last bound.
         bound = still[0] + tolerance
-        while True:
-            search(bound)
-            if found:
-                break
-            bound = 2.0 * bound + 1.0
-        if best[0] + tolerance > bound:
-            search(best[0] + tolerance)
+        previous: list = []
+        try:
+            while True:
+                search(bound)
+                if found:
+                    break
+                bound = 2.0 * bound + 1.0
+            if best[0] + tolerance > bound:
+                previous = list(found)
+                search(best[0] + tolerance)
+        except _Exhausted:
+            if not found and previous:  # the widened pass ran out: keep what the last one found
+                found.extend(previous)
+            if not found:
+                greedy[0] = True
+                try:
+                    search(math.inf)
+                except _Exhausted:
+                    pass
+            best[0] = min(f[0] for f in found)
     found.sort(key=lambda s: s[0])
     keep = [Solution(asg, bp, err) for err, asg, bp in found if err <= best[0] + tolerance]
     return keep[:max_solutions], visited[0]
@@ -429,7 +467,8 @@ def _solve(a: CollapsedGraph, root_a: int, b: CollapsedGraph, duplicates: set[in
 def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarray,
                     edges_b: np.ndarray, *, length_weight: float = 0.5, tolerance: float = 1.0,
                     exhaustive: bool = False, junction_merge: float | None = 0.15,
-                    break_cycles: bool = True) -> Match:
+                    detail: float | None = 0.08, break_cycles: bool = True,
+                    max_visits: int | None = MAX_VISITS) -> Match:
     """Algorithm 1 (MatchSkeletons): match skeleton A onto skeleton B.
 
     Parameters
@@ -438,14 +477,21 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
         Node positions, mm, both in the same (world) frame.
     edges_a, edges_b : (E, 2) int ndarray
         Undirected edges.
-    length_weight, tolerance, exhaustive
-        See `match_graphs`.
+    length_weight, tolerance, exhaustive, max_visits
+        See `match_graphs` (the budget holds for each of its calls; ``match.complete`` says
+        whether every one finished).
     junction_merge : float or None
         First merge branch nodes joined by a branch shorter than this fraction of the larger
         skeleton's largest extent (`skeleton.branches.merge_junctions`: a junction that
         extraction split in one skeleton matches its single counterpart in the other). Node
         ids stay those of the inputs; a merged junction sits at ``match.a.nodes[id]``. None
         turns it off.
+    detail : float or None
+        Then leave out of the match the leaf branches shorter than this fraction of that
+        extent that leave a branch node (`skeleton.branches.prune_detail`: fingers, which
+        scans resolve differently, made the search explode). They stay unmatched; node ids
+        are kept. The procedural humanoid's shortest limb, the head, is 15–20 % of the
+        height. None turns it off.
     break_cycles : bool
         Break B's cycles into a tree where that matches A better (the issue's definition:
         one edge of the cycle broken by duplicating its node, `skeleton.branches.break_cycle`).
@@ -471,15 +517,21 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
     Match
         Solutions best first; ``match.node_pairs()`` gives the key-node pairs.
     """
+    extent = max(float(np.ptp(np.asarray(n, float), axis=0).max()) for n in (nodes_a, nodes_b))
+    if detail is not None:
+        edges_a = prune_detail(nodes_a, edges_a, detail * extent)
+        edges_b = prune_detail(nodes_b, edges_b, detail * extent)
     if junction_merge is not None:
-        extent = max(float(np.ptp(np.asarray(n, float), axis=0).max()) for n in (nodes_a, nodes_b))
         nodes_a, edges_a = merge_junctions(nodes_a, edges_a, junction_merge * extent)
         nodes_b, edges_b = merge_junctions(nodes_b, edges_b, junction_merge * extent)
-    options = dict(length_weight=length_weight, tolerance=tolerance, exhaustive=exhaustive)
+    options = dict(length_weight=length_weight, tolerance=tolerance, exhaustive=exhaustive,
+                   max_visits=max_visits)
+    budget = math.inf if max_visits is None or exhaustive else max_visits
     a = collapse(nodes_a, edges_a)
     root_a = central_key_node(a)
     b = collapse(nodes_b, edges_b)
     solutions, visited = _solve(a, root_a, b, **options)
+    complete = visited <= budget
     twins: dict[int, int] = {}
     while break_cycles:
         candidates = [(b, np.asarray(nodes_b, float), np.asarray(edges_b, int), None, solutions)]
@@ -489,6 +541,7 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
                 cut = collapse(nb, eb)
                 sols, seen = _solve(a, root_a, cut, set(twins) | {twin[0]}, **options)
                 visited += seen
+                complete &= seen <= budget
                 candidates.append((cut, nb, eb, twin, sols))
         if len(candidates) == 1:
             break
@@ -504,4 +557,4 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
     root_b = solutions[0].assignment[root_a]
     if root_b == UNMATCHED:
         root_b = central_key_node(b)
-    return Match(a, b, solutions, root_a, root_b, visited, twins)
+    return Match(a, b, solutions, root_a, root_b, visited, twins=twins, complete=complete)

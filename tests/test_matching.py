@@ -171,3 +171,43 @@ def test_geometry_prefers_no_solution_that_leaves_a_limb_out():
     pairs = dict(m.node_pairs())
     for limb in ("head", "l_hand", "r_hand", "l_foot", "r_foot"):
         assert pairs[ida[limb]] == idb[limb], limb
+
+
+def _fingered(joints, lengths_l, lengths_r):
+    """`joints` with fingers of the given lengths (mm) fanned out of each hand."""
+    out = dict(joints)
+    for side, sgn, lengths in (("l", 1, lengths_l), ("r", -1, lengths_r)):
+        hand = np.array(joints[f"{side}_hand"][0], float)
+        for k, length in enumerate(lengths):
+            ang = np.radians(-40 + 20 * k)
+            out[f"{side}_f{k}"] = (tuple(hand + length * np.array([sgn * np.cos(ang), 0.0, np.sin(ang)])),
+                                   f"{side}_hand")
+    return out
+
+
+FIVE = [14, 16, 17, 16, 13]
+
+
+def test_fingers_are_detail_left_out_of_the_match():
+    """Five fingers a hand against four on one hand: with them in, the backtracking took 74 s
+    (5.6 million partial assignments) and mapped neither hand; left out, 38."""
+    na, ea, ia = stick(_fingered(HUMANOID, FIVE, FIVE), step=5)
+    nb, eb, ib = stick(_fingered(posed(HUMANOID, "l_elbow", 0.5), [15, 17, 15, 12], [13, 17, 16, 15, 14]), step=5)
+    m = match_skeletons(na, ea, nb, eb)
+    pairs = dict(m.node_pairs())
+    assert m.complete and m.searched < 1000
+    for n in ("head", "l_hand", "r_hand", "l_foot", "r_foot"):
+        assert pairs[ia[n]] == ib[n], n
+    assert not {ia[f"l_f{k}"] for k in range(5)} & set(pairs)
+
+
+def test_a_search_past_its_budget_returns_the_best_found_and_says_so():
+    na, ea, _ = stick(_fingered(HUMANOID, FIVE, FIVE), step=5)
+    nb, eb, _ = stick(_fingered(posed(HUMANOID, "l_elbow", 0.5), [15, 17, 15, 12], [13, 17, 16, 15, 14]), step=5)
+    m = match_skeletons(na, ea, nb, eb, detail=None, max_visits=20_000)
+    assert not m.complete and m.solutions and np.isfinite(m.best.error)
+    assert m.to_json()["complete"] is False
+    # A pair the bound handles is untouched by the budget.
+    a, b = stick(), stick(posed(HUMANOID, "l_elbow", 0.5))
+    free, tight = match_skeletons(*a[:2], *b[:2], max_visits=None), match_skeletons(*a[:2], *b[:2], max_visits=10_000)
+    assert tight.complete and tight.node_pairs() == free.node_pairs()
