@@ -92,6 +92,10 @@ class SimplificationParams:
         A branch node is centred in its junction within this × its radius (step 3).
     junction_tolerance : float
         ... unless its depth is within this fraction of the deepest point's (step 3).
+    keep_open_rings : bool
+        `zip_spurious_cycles` keeps a cycle that goes round empty space (`ring_is_open`)
+        however narrow; for shapes with handles (genus > 0). Off by default: touching
+        parts make such rings too (docstring of `zip_spurious_cycles`).
     attach_factor : float
         A small piece of the cloud cut off by a hole is joined to an end of the main
         skeleton whose points come within this × the end's radius of it
@@ -111,6 +115,7 @@ class SimplificationParams:
     cycle_factor: float = 2.5
     junction_reach: float = 3.0
     junction_tolerance: float = 0.05
+    keep_open_rings: bool = False
     attach_factor: float = 3.5
 
 
@@ -487,8 +492,14 @@ def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     the body's surface, and the ring around it stays inside the body; a handle's ring goes
     round empty space. Measured (run_extraction with the points passed): fertility_4n
     cycles 3 → 4 (its genus), 9HandleTorus 2 → 5 of 9 (the other rings are lost earlier,
-    in `collapse_to_skeleton`); bench_skeleton's 21 cases (seed 1) unchanged to the last
-    digit, the three rings it zips (walk, 10 % missing) still zipped.
+    in `collapse_to_skeleton`); bench_skeleton's 21 cases (seeds 1 and 2) unchanged to the
+    last digit, the three rings it zips (walk, 10 % missing, seed 1) still zipped. But parts
+    that touch close real rings of the sampled surface, as narrow (radius 1.8–2.4 of their
+    nodes') and as open as those handles: the thighs of TOSCA's standing victoria0, the
+    sitting cat2, the arms on the body of david12 and victoria1/21/25, the knees of Cao's
+    camels; with the rule the 16 TOSCA poses have 8 cycles more (0 → 1 on victoria0) and
+    the 2 camels 2 more. A cloud alone does not tell these from a handle, so the rule is taken only
+    where the shape is known to have handles (`SimplificationParams.keep_open_rings`).
 
     Parameters
     ----------

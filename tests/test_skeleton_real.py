@@ -5,8 +5,8 @@ whole set): dog0 (TOSCA, 20k of its vertices, limb tips carried from bench_real_
 `landmarks`) needs `prune_short_branches`' length rule (8 ends without it) and
 `merge_close_branch_nodes` (4 branch nodes without it); Cao et al.'s horse1 needs the
 length rule (8 ends); their fertility statue (genus 4) needs `ring_is_open` in
-`zip_spurious_cycles` (3 cycles without it: one arm's ring, whose radius is 1.8 of its
-nodes', was zipped).
+`zip_spurious_cycles`, taken with ``keep_open_rings`` (3 cycles without it: one arm's ring,
+whose radius is 1.8 of its nodes', was zipped).
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_real_shapes import DATA, landmarks, read_points, read_vertices, tip_ends, topology  # noqa: E402
 from skeleton.extract import run_extraction  # noqa: E402
+from skeleton.simplification import SimplificationParams  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not (DATA / "tosca" / "dog0.ply").exists() or
                                 not (DATA / "cloudcontr" / "fertility_4n.ply").exists(),
@@ -44,8 +45,8 @@ def test_horse_point_set_has_four_legs_a_head_and_a_tail():
 
 
 @pytest.mark.xfail(strict=True, reason="needs skeleton/extract.py _component to pass the points to "
-                                       "zip_spurious_cycles (owned by another helper until 14:45)")
+                                       "zip_spurious_cycles when keep_open_rings (owned by another helper until 14:45)")
 def test_fertility_statue_keeps_its_four_handles():
-    sk = run_extraction(read_points("fertility_4n")).skeleton
+    sk = run_extraction(read_points("fertility_4n"), simplification=SimplificationParams(keep_open_rings=True)).skeleton
     topo = topology(sk.nodes, sk.edges)
     assert (topo["cycles"], topo["components"]) == (4, 1)
