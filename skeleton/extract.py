@@ -19,9 +19,10 @@ Input rules
   copy, so each input id appears in exactly one node.
 - A cloud whose graph D falls apart into several connected components is handled by
   `components`: ``"largest"`` (default) skeletonises the largest and reports the others
-  (their ids belong to no node), except the small pieces that continue one of its ends
-  across a hole (a foot's toes cut off by a gap in the scan), whose skeletons are joined
-  to that end (`attach_piece`), ``"all"`` skeletonises each component of at least
+  (their ids belong to no node), except the pieces that continue one of its ends across
+  a hole (a foot's toes cut off by a gap in the scan), whose skeletons are joined to that
+  end (`attach_piece`), and the limbs that a hole cut off at their root (an arm at the
+  shoulder), joined to the body's skeleton as a branch (`join_limb`), ``"all"`` skeletonises each component of at least
   `MIN_POINTS` points into one skeleton with several connected parts, ``"error"`` raises
   `ComponentsError`. Components of fewer than `MIN_POINTS` points (outliers) are always
   left out and reported.
@@ -52,13 +53,19 @@ from skeleton.simplification import (SimplificationParams, cluster_contracted, c
 #: Smallest cloud (or component) that is skeletonised.
 MIN_POINTS = 50
 
-#: A component of at most this fraction of the largest one's points may be the tip of a
-#: limb cut off by a hole (`attach_piece`); larger ones are parts of their own.
-PIECE_FRACTION = 0.1
+#: A component of at most this fraction of the largest one's points may be a limb or the
+#: tip of a limb cut off by a hole (`attach_piece`, `join_limb`); larger ones are parts of
+#: their own. At 10 % missing (seed 3) a whole arm cut off at the shoulder is 10.1–11.9 %
+#: of the rest, a leg cut at the knee 10.2 % (0.1 left them out).
+PIECE_FRACTION = 0.25
 
 #: Largest angle between an end's branch and the way to a piece of the cloud beyond a long
 #: gap, for the piece to be joined to it as its continuation (`attach_piece`).
 ATTACH_CONE = np.radians(30.0)
+
+#: Largest angle between a piece's axis at its end and the way from that end to the body's
+#: points facing it across the gap, for a limb cut off at its root (`join_limb`).
+LIMB_CONE = np.radians(60.0)
 
 #: Passes of `centre_branch_nodes`.
 BRANCH_PASSES = 2
@@ -228,15 +235,25 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
     edges = np.vstack(all_edges)
     radii = np.concatenate(all_radii)
     if components == "largest":
-        pieces = [c for c in big[1:] if sizes[c] <= PIECE_FRACTION * sizes[big[0]]]
-        for c in pieces:
-            ids = np.nonzero(comp == c)[0]
-            sub = _component(upts, rings, ids, contraction, simplification, timings, counts)
-            pn, pe, pr, pl, cres = sub
-            link = attach_piece(upts, node_of, nodes, edges, radii, upts[ids], pl, pn, pe,
-                                simplification.attach_factor)
-            if link is None:
-                continue
+        pieces = {}
+        for c in big[1:]:
+            if sizes[c] <= PIECE_FRACTION * sizes[big[0]]:
+                ids = np.nonzero(comp == c)[0]
+                pieces[c] = (ids, _component(upts, rings, ids, contraction, simplification, timings, counts))
+        # A piece joined can carry the end that the next one continues (an arm cut off at
+        # the shoulder and its hand cut off at the wrist), so the others are tried again.
+        while pieces:
+            for c, (ids, (pn, pe, pr, pl, cres)) in pieces.items():
+                link = attach_piece(upts, node_of, nodes, edges, radii, upts[ids], pl, pn, pe,
+                                    simplification.attach_factor)
+                if link is None:
+                    link = join_limb(upts, node_of, nodes, edges, radii, upts[ids], pl, pn, pe, pr,
+                                     simplification.attach_factor)
+                if link is not None:
+                    break
+            else:
+                break
+            del pieces[c]
             results.append(cres)
             contracted[ids] = cres.positions
             node_of[ids] = pl + len(nodes)
@@ -362,10 +379,9 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     (main end node, piece node) to join, or None when the piece continues no end.
     """
     m = len(piece_nodes)
-    pdeg = np.bincount(piece_edges.ravel(), minlength=m) if len(piece_edges) else np.zeros(m, int)
-    g = sp.csr_matrix((np.ones(len(piece_edges)), (piece_edges[:, 0], piece_edges[:, 1])), shape=(m, m))
-    if connected_components(g, directed=False)[0] != 1 or pdeg.max() > 2 or len(piece_edges) != m - 1:
+    if not _is_path(m, piece_edges):
         return None
+    pdeg = np.bincount(piece_edges.ravel(), minlength=m) if len(piece_edges) else np.zeros(m, int)
     piece_ends = np.nonzero(pdeg <= 1)[0]
     adj = adjacency_sets(len(nodes), edges)
     tree = cKDTree(piece_points)
@@ -392,6 +408,102 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
             tip = piece_ends[np.argmin(np.linalg.norm(piece_nodes[piece_ends] - nodes[e], axis=1))]
             best = (gap / r, e, int(tip))
     return None if best is None else (best[1], best[2])
+
+
+def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
+              radii: np.ndarray, piece_points: np.ndarray, piece_labels: np.ndarray,
+              piece_nodes: np.ndarray, piece_edges: np.ndarray, piece_radii: np.ndarray,
+              attach_factor: float) -> tuple[int, int] | None:
+    """Where a limb cut off at its root by a hole joins the main skeleton, as a new branch.
+
+    A hole in the scan can cut a whole limb off where it leaves the body (an arm at the
+    shoulder, a forearm at the elbow) with no stub of the main skeleton pointing at it: D
+    falls apart, the limb is a component of its own, and the main skeleton has no end
+    that it continues (`attach_piece` finds none). The piece is taken for such a limb when
+    its own skeleton is a path (joining it adds one branch and one end, no cycle) and, at
+    one of its two ends, with r the larger radius of that end node and its neighbour, the
+    gap between the points of those two nodes and the main skeleton's points
+
+    - is below `attach_factor` × r, and the main skeleton's points facing the end (those
+      within gap + r of the end's points) lie in front of it: their centroid within
+      `LIMB_CONE` of the piece's axis (from the node ≈ 2 r back to the end), or
+    - is shorter than the piece (its path's length), with that centroid within
+      `ATTACH_CONE` of the axis: a wide hole across the root of a straight limb, as in
+      `attach_piece`.
+
+    A piece beside the body and parallel to it sees the body at ≈ 90 degrees from its
+    axis; one off the end of a limb's axis farther than its own length and `attach_factor`
+    r is out too: both stay separate components. The end with the smallest gap / r is
+    joined to the main node that owns the body point nearest the gap or, when a branch node
+    lies within twice that node's radius (a diameter of the body there), to that branch
+    node: the limb's root is then the junction where the body's other limbs meet (an arm
+    at the chest), and joining the node beside it would make a second branch node.
+
+    Measured (bench figures, 20k points, 10 % missing, seed 3: arms cut off at the
+    shoulder and a forearm at the elbow, 863–2003 points): the joining ends lie 0.68–2.47 r
+    from the body and see it 18–56 degrees off their axis (the hanging arms of walk and
+    hand on hip face the chest's side rather than the shoulder), wave's upper arm 4.06 r
+    = 24 mm away at 11 degrees, 0.28 of its length; the far ends of the same pieces see
+    the body 118–176 degrees off. The branch node chosen lay 0.65–1.83 radii of the nearest
+    node from it. Topology of the 7 seed-3 missing cases 1 → 6 of 7.
+
+    Parameters
+    ----------
+    points : (n, 3) mm, all points ; node_of : (n,) main skeleton node of each point (−1 none)
+    nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm, the main skeleton
+    piece_points : (m, 3) mm ; piece_labels : (m,) node of each point in the piece's skeleton
+    piece_nodes : (M, 3) mm ; piece_edges : (F, 2) ; piece_radii : (M,) mm, the piece's skeleton
+    attach_factor : float, largest gap of the first case, in units of the end's radius
+
+    Returns
+    -------
+    (main node, piece end node) to join, or None when the piece is not a limb of the body.
+    """
+    m = len(piece_nodes)
+    if not _is_path(m, piece_edges):
+        return None
+    padj = adjacency_sets(m, piece_edges)
+    main = np.nonzero(node_of >= 0)[0]
+    tree = cKDTree(points[main])
+    length = float(np.linalg.norm(piece_nodes[piece_edges[:, 0]] - piece_nodes[piece_edges[:, 1]], axis=1).sum())
+    best = None
+    for p in [v for v in range(m) if len(padj[v]) == 1]:
+        nb = next(iter(padj[p]))
+        r = float(max(piece_radii[p], piece_radii[nb]))
+        own = np.nonzero((piece_labels == p) | (piece_labels == nb))[0]
+        if len(own) == 0 or not r > 0:
+            continue
+        gaps, near = tree.query(piece_points[own])
+        gap = float(gaps.min())
+        back, _ = _branch_back(piece_nodes, padj, p, 2 * r)
+        axis = piece_nodes[p] - piece_nodes[back]
+        rim = points[main[np.unique(near[gaps <= gap + r])]]
+        to_body = rim.mean(0) - piece_nodes[p]
+        cos = float(axis @ to_body) / max(float(np.linalg.norm(axis) * np.linalg.norm(to_body)), 1e-12)
+        b0 = int(node_of[main[near[int(np.argmin(gaps))]]])
+        close = gap < attach_factor * r and cos >= np.cos(LIMB_CONE)
+        in_line = gap < length and cos >= np.cos(ATTACH_CONE)
+        if not (close or in_line):
+            continue
+        if best is None or gap / r < best[0]:
+            best = (gap / r, b0, p)
+    if best is None:
+        return None
+    _, b0, p = best
+    deg = np.bincount(edges.ravel(), minlength=len(nodes))
+    branch = np.nonzero(deg > 2)[0]
+    if len(branch):
+        d = np.linalg.norm(nodes[branch] - nodes[b0], axis=1)
+        if d.min() <= 2 * radii[b0]:
+            b0 = int(branch[np.argmin(d)])
+    return b0, p
+
+
+def _is_path(count: int, edges: np.ndarray) -> bool:
+    """Whether a graph of `count` nodes is one simple path (a single node counts)."""
+    deg = np.bincount(edges.ravel(), minlength=count) if len(edges) else np.zeros(count, int)
+    g = sp.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(count, count))
+    return connected_components(g, directed=False)[0] == 1 and deg.max() <= 2 and len(edges) == count - 1
 
 
 def _branch_back(nodes: np.ndarray, adj: list[set[int]], end: int, reach: float) -> tuple[int, float]:

@@ -1,0 +1,76 @@
+"""Pieces of a cloud cut off by holes: limbs joined to the body at their root (`join_limb`),
+separate objects left out."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim.figures import make_figure, sample_cloud
+from skeleton.extract import run_extraction
+
+from skeleton_shapes import capsule_union
+
+OFFSET = np.array([-250.0, 400.0, 30.0])   # nothing may depend on where the origin is
+
+#: A trunk with a neck and two arms meeting at a chest (0, 0, 300): the chest stays a
+#: junction (trunk, neck, left arm) when the right arm is cut off.
+BODY = [((0, 0, 0), (0, 0, 300), 30.0), ((0, 0, 300), (0, 0, 400), 15.0),
+        ((0, 0, 300), (250, 0, 300), 12.0), ((0, 0, 300), (-250, 0, 300), 12.0)]
+
+
+@pytest.fixture(scope="module")
+def body_points():
+    return capsule_union(BODY, 9000, seed=11)
+
+
+def test_an_arm_cut_off_at_the_shoulder_joins_the_chest(body_points):
+    # A 25 mm slab missing across the right arm where it leaves the trunk (x from −60 to
+    # −35, the trunk's surface at −30): the whole arm is a component with no end of the
+    # body's skeleton pointing at it. It is joined to the chest junction, which gets its
+    # fourth branch, and the arm's far end is its tip.
+    pts = body_points
+    pts = pts[~((pts[:, 0] > -60) & (pts[:, 0] < -35) & (np.abs(pts[:, 2] - 300) < 20))] + OFFSET
+    res = run_extraction(pts)
+    s = res.skeleton
+    assert len(res.component_sizes) == 2 and res.component_sizes[1] > 0.1 * res.component_sizes[0]
+    assert len(res.skipped_points) == 0
+    assert s.component_count() == 1 and s.cycle_count() == 0
+    assert len(s.ends()) == 4 and len(s.branch_nodes()) == 1
+    deg = np.bincount(s.edges.ravel(), minlength=len(s.nodes))
+    assert deg[s.branch_nodes()[0]] == 4
+    assert np.linalg.norm(s.nodes[s.branch_nodes()[0]] - (np.array([0, 0, 300]) + OFFSET)) < 30.0
+    tip = np.array([-250.0, 0, 300]) + OFFSET
+    assert np.linalg.norm(s.nodes[s.ends()] - tip, axis=1).min() < 0.02 * np.ptp(pts[:, 2])
+
+
+@pytest.mark.parametrize("capsule, why", [
+    # parallel to the trunk, 24 mm (2 radii) beside it: the body is 90° off its axis
+    (((66, 0, 60), (66, 0, 200), 12.0), "beside"),
+    # pointing at the trunk along its axis, but 160 mm away: farther than its length
+    # (100 mm) and than `attach_factor` radii
+    (((-290, 0, 150), (-190, 0, 150), 12.0), "in line, far"),
+])
+def test_a_separate_object_stays_a_component_of_its_own(body_points, capsule, why):
+    other = capsule_union([capsule], 1200, seed=12)
+    pts = np.vstack([body_points, other]) + OFFSET
+    res = run_extraction(pts)
+    s = res.skeleton
+    assert res.component_sizes == [len(body_points), len(other)], why
+    assert np.array_equal(res.skipped_points, np.arange(len(body_points), len(pts))), why
+    assert s.component_count() == 1 and len(s.ends()) == 4 and len(s.branch_nodes()) == 1, why
+
+
+def test_a_figure_whose_arm_a_hole_cut_off_has_its_five_ends():
+    # Simulator humanoid in T pose, 10 % of the surface missing (seed 3): a hole at the
+    # right shoulder cuts the whole arm off (1747 points, 10.1 % of the rest) and another
+    # the shin below the knee. Both are joined: 5 ends and 2 branch nodes as the figure
+    # has, the right hand's end at its tip, only outliers skipped.
+    fig = make_figure("humanoid", "tpose")
+    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=3)
+    res = run_extraction(pts)
+    s = res.skeleton
+    assert len(res.component_sizes) >= 3 and res.component_sizes[1] > 0.1 * res.component_sizes[0]
+    assert len(res.skipped_points) < 50
+    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
+    hand = fig.joints[fig.joint_names.index("r_hand_end")]
+    assert np.linalg.norm(s.nodes[s.ends()] - hand, axis=1).min() < 0.02 * fig.height_mm
