@@ -16,7 +16,9 @@ here on two public data sets (see ../shared/data/README.md):
 - Point sets of Cao et al. 2010 (cloudcontr): ends and cycles where the shape fixes them (a
   horse, camel and dinosaur have four legs, a head and a tail; the running man five limbs;
   the fertility statue has genus 4, the plate with nine handles genus 9); the others
-  (woman, eagle, simple joint, ...) are reported without a target.
+  (woman, eagle, simple joint, ...) are reported without a target. The shapes known to
+  have handles are extracted with ``SimplificationParams(keep_open_rings=True)`` (narrow
+  handles kept; off elsewhere, since touching parts close such rings too).
 
 Peer: pc-skeletor (bench_skeleton.run_peer, cached) on the same clouds: ends, cycles, tips.
 Prints one JSON object per line; ``--quick`` runs one pose per TOSCA class and four point sets.
@@ -39,6 +41,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from bench_skeleton import emit, run_peer  # noqa: E402
 from skeleton.extract import run_extraction  # noqa: E402
 from skeleton.matching import match_skeletons  # noqa: E402
+from skeleton.simplification import SimplificationParams  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 TOSCA = {"cat": ["cat0", "cat1", "cat2", "cat9"], "dog": ["dog0", "dog2", "dog7", "dog10"],
@@ -48,6 +51,7 @@ TOSCA = {"cat": ["cat0", "cat1", "cat2", "cat9"], "dog": ["dog0", "dog2", "dog7"
 CLOUDCONTR = {"horse_v1987": (6, 0), "noise/horse1": (6, 0), "noise/horse1_0.5": (6, 0),
               "noise/horse1_1": (6, 0), "camel3n": (6, 0), "camel5n": (6, 0),
               "noise/Dinopet_0.5": (6, 0), "runman1s1": (5, 0), "fertility_4n": (None, 4),
+              "fertility_2n": (None, 4), "noise/distribution/fertility_nonuniform_8862": (None, 4),
               "9HandleTorus": (None, 9), "woman": (None, None), "eagle_v9928": (None, None),
               "simplejoint_v4770": (None, None)}
 TIP_REACH = 0.06
@@ -175,12 +179,13 @@ def cloudcontr(args: argparse.Namespace) -> None:
         pts = read_points(name)
         size = float(np.ptp(pts, axis=0).max())
         t = time.perf_counter()
-        sk = run_extraction(pts, components="largest").skeleton
+        want_ends, want_cycles = CLOUDCONTR[name]
+        handles = SimplificationParams(keep_open_rings=bool(want_cycles))
+        sk = run_extraction(pts, components="largest", simplification=handles).skeleton
         seconds = time.perf_counter() - t
         topo = topology(sk.nodes, sk.edges)
         peer = run_peer(pts, size) if args.peer else None
         ptopo = topology(*peer[:2]) if peer else None
-        want_ends, want_cycles = CLOUDCONTR[name]
         for key in ("ends", "branch_nodes", "cycles", "components"):
             emit(f"real/cloudcontr/{name}/{key}", topo[key], "count", ptopo[key] if ptopo else None)
         emit(f"real/cloudcontr/{name}/seconds", seconds, "s", peer[2] if peer else None)

@@ -490,9 +490,15 @@ def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     Given the input `points`, a cycle is zipped only if no wall of the shape lies between
     the ring's centre and its nodes (`ring_is_open`): a hole in the sampling is a hole in
     the body's surface, and the ring around it stays inside the body; a handle's ring goes
-    round empty space. Measured (run_extraction with the points passed): fertility_4n
-    cycles 3 → 4 (its genus), 9HandleTorus 2 → 5 of 9 (the other rings are lost earlier,
-    in `collapse_to_skeleton`); bench_skeleton's 21 cases (seeds 1 and 2) unchanged to the
+    round empty space. Measured (run_extraction with the points passed): the fertility
+    statue (genus 4) has 4 cycles instead of 3 (fertility_4n), 2 (fertility_2n), 0 (its
+    non-uniform sampling of 8862 points, a path before), and 3 as before on fertility_6n
+    and 2 on fertility_1n (4018 points; the rings are lost earlier, in the collapse);
+    9HandleTorus 2 → 5 of 9 (the other 4 are lost in `collapse_to_skeleton`, whose
+    triangles are any three mutually connected nodes, so a ring shortened to three nodes
+    collapses like a face: collapsing only the one-ring triangles, as Au et al. collapse
+    faces, keeps 8, but leaves the rings round holes in the sampling too, and zipping the
+    nine that the quadruped with 10 % missing then has loses its chest junction); bench_skeleton's 21 cases (seeds 1 and 2) unchanged to the
     last digit, the three rings it zips (walk, 10 % missing, seed 1) still zipped. But parts
     that touch close real rings of the sampled surface, as narrow (radius 1.8–2.4 of their
     nodes') and as open as those handles: the thighs of TOSCA's standing victoria0, the
