@@ -14,7 +14,8 @@ here on two public data sets (see ../shared/data/README.md):
   ``tips_mapped``: of the tips reached in both poses, the share whose end is matched to the
   other pose's end of the same tip (a left hand onto the left hand).
 - Point sets of Cao et al. 2010 (cloudcontr): ends and cycles where the shape fixes them (a
-  horse, camel and dinosaur have four legs, a head and a tail; the running man five limbs;
+  horse, camel and dinosaur have four legs, a head and a tail, except horse_v1987, which has
+  no tail; the running man five limbs;
   the fertility statue has genus 4, the plate with nine handles genus 9); the others
   (woman, eagle, simple joint, ...) are reported without a target. The shapes known to
   have handles are extracted with ``SimplificationParams(keep_open_rings=True)`` (narrow
@@ -48,7 +49,8 @@ TOSCA = {"cat": ["cat0", "cat1", "cat2", "cat9"], "dog": ["dog0", "dog2", "dog7"
          "david": ["david0", "david6", "david11", "david12"],
          "victoria": ["victoria0", "victoria1", "victoria21", "victoria25"]}
 #: Cao et al.'s point sets with the topology their shape fixes: (ends or None, cycles or None).
-CLOUDCONTR = {"horse_v1987": (6, 0), "noise/horse1": (6, 0), "noise/horse1_0.5": (6, 0),
+#: horse_v1987 is a horse without a tail (its rump is closed; seen on the cloud), so 5 ends.
+CLOUDCONTR = {"horse_v1987": (5, 0), "noise/horse1": (6, 0), "noise/horse1_0.5": (6, 0),
               "noise/horse1_1": (6, 0), "camel3n": (6, 0), "camel5n": (6, 0),
               "noise/Dinopet_0.5": (6, 0), "runman1s1": (5, 0), "fertility_4n": (None, 4),
               "fertility_2n": (None, 4), "noise/distribution/fertility_nonuniform_8862": (None, 4),
