@@ -93,9 +93,10 @@ class SimplificationParams:
     junction_tolerance : float
         ... unless its depth is within this fraction of the deepest point's (step 3).
     keep_open_rings : bool
-        `zip_spurious_cycles` keeps a cycle that goes round empty space (`ring_is_open`)
-        however narrow; for shapes with handles (genus > 0). Off by default: touching
-        parts make such rings too (docstring of `zip_spurious_cycles`).
+        For shapes with handles (genus > 0): `collapse_to_skeleton` collapses only the
+        one-ring faces of D, and `zip_spurious_cycles` keeps a cycle that goes round empty
+        space (`ring_is_open`) however narrow. Off by default: holes in the sampling and
+        touching parts make such rings too (docstrings of those two functions).
     attach_factor : float
         A small piece of the cloud cut off by a hole is joined to an end of the main
         skeleton whose points come within this × the end's radius of it
@@ -169,14 +170,28 @@ def _edge_quadric(pi: np.ndarray, pj: np.ndarray) -> np.ndarray:
 
 
 def collapse_to_skeleton(positions: np.ndarray, edges: np.ndarray,
-                         params: SimplificationParams = SimplificationParams()
+                         params: SimplificationParams = SimplificationParams(),
+                         faces: np.ndarray | None = None
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Collapse edges of a graph until it has no triangle left.
+
+    Without `faces`, every three mutually connected nodes are a triangle, so a ring round
+    a hole in the shape that has been shortened to three nodes collapses like a face: the
+    plate with nine holes of Cao et al. (9HandleTorus, 9392 points) comes out of the
+    collapse with 5 cycles. With `faces` (the one-ring triangles of D over the nodes), the
+    triangles are those faces, as in Au et al.'s surgery on a mesh: an edge may collapse
+    while a face holds it, a face is gone once two of its corners merge, and collapsing
+    stops when no face is left; the plate keeps 8 of its 9 rings. Rings round holes in the
+    sampling are then kept too (9 on the quadruped with 10 % missing, where zipping them
+    loses its chest junction), so faces are for shapes known to have handles
+    (`SimplificationParams.keep_open_rings`).
 
     Parameters
     ----------
     positions : (m, 3) float64, mm, node positions (clustered contracted points)
     edges : (E, 2) int64, undirected
+    faces : (F, 3) int64, optional, triangles over the nodes, each edge of which is in
+        `edges` (rows with a repeated node are ignored)
 
     Returns
     -------
@@ -208,9 +223,33 @@ def collapse_to_skeleton(positions: np.ndarray, edges: np.ndarray,
     wa, wb = params.w_shape, params.w_sampling
     heap: list[tuple[float, int, int, int, int]] = []
 
+    on: list[set[int]] | None = None           # live faces at each node
+    if faces is not None:
+        f = np.asarray(faces, np.int64).reshape(-1, 3)
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+        corners = np.unique(np.sort(f, 1), axis=0).tolist()
+        on = [set() for _ in range(m)]
+        for fid, tri in enumerate(corners):
+            for v in tri:
+                on[v].add(fid)
+
     def in_triangle(i: int, j: int) -> bool:
-        small, large = (nbrs[i], nbrs[j]) if len(nbrs[i]) < len(nbrs[j]) else (nbrs[j], nbrs[i])
+        a, b = (on[i], on[j]) if on is not None else (nbrs[i], nbrs[j])
+        small, large = (a, b) if len(a) < len(b) else (b, a)
         return any(x in large for x in small)
+
+    def move_faces(i: int, j: int) -> None:
+        """The faces at i get their corner at j; those that had j as well are gone."""
+        for fid in on[i]:
+            tri = corners[fid]
+            if j in tri:
+                for v in tri:
+                    if v != i:
+                        on[v].discard(fid)
+            else:
+                tri[tri.index(i)] = j
+                on[j].add(fid)
+        on[i] = set()
 
     def refresh_spread(nodes: list[int]) -> None:
         src = [t for t in nodes for _ in nbrs[t]]
@@ -243,6 +282,8 @@ def collapse_to_skeleton(positions: np.ndarray, edges: np.ndarray,
             continue
         alive[i] = False
         owner[i] = j
+        if on is not None:
+            move_faces(i, j)
         for k in nbrs[i]:
             nbrs[k].discard(i)
             if k != j:
@@ -494,11 +535,8 @@ def zip_spurious_cycles(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     statue (genus 4) has 4 cycles instead of 3 (fertility_4n), 2 (fertility_2n), 0 (its
     non-uniform sampling of 8862 points, a path before), and 3 as before on fertility_6n
     and 2 on fertility_1n (4018 points; the rings are lost earlier, in the collapse);
-    9HandleTorus 2 → 5 of 9 (the other 4 are lost in `collapse_to_skeleton`, whose
-    triangles are any three mutually connected nodes, so a ring shortened to three nodes
-    collapses like a face: collapsing only the one-ring triangles, as Au et al. collapse
-    faces, keeps 8, but leaves the rings round holes in the sampling too, and zipping the
-    nine that the quadruped with 10 % missing then has loses its chest junction); bench_skeleton's 21 cases (seeds 1 and 2) unchanged to the
+    9HandleTorus 2 → 5 of 9, and 8 of 9 when the collapse is given its faces as well
+    (`collapse_to_skeleton`; fertility unchanged by that); bench_skeleton's 21 cases (seeds 1 and 2) unchanged to the
     last digit, the three rings it zips (walk, 10 % missing, seed 1) still zipped. But parts
     that touch close real rings of the sampled surface, as narrow (radius 1.8–2.4 of their
     nodes') and as open as those handles: the thighs of TOSCA's standing victoria0, the

@@ -6,7 +6,8 @@ whole set): dog0 (TOSCA, 20k of its vertices, limb tips carried from bench_real_
 `merge_close_branch_nodes` (4 branch nodes without it); Cao et al.'s horse1 needs the
 length rule (8 ends); their fertility statue (genus 4) needs `ring_is_open` in
 `zip_spurious_cycles`, taken with ``keep_open_rings`` (3 cycles without it: one arm's ring,
-whose radius is 1.8 of its nodes', was zipped).
+whose radius is 1.8 of its nodes', was zipped); Cao's plate with nine holes needs the
+collapse over one-ring faces with it (5 cycles with the ring rule alone, 2 with neither).
 """
 from __future__ import annotations
 
@@ -50,3 +51,11 @@ def test_fertility_statue_keeps_its_four_handles():
     sk = run_extraction(read_points("fertility_4n"), simplification=SimplificationParams(keep_open_rings=True)).skeleton
     topo = topology(sk.nodes, sk.edges)
     assert (topo["cycles"], topo["components"]) == (4, 1)
+
+
+@pytest.mark.xfail(strict=True, reason="needs skeleton/extract.py _component to pass the one-ring faces to "
+                                       "collapse_to_skeleton when keep_open_rings (owned by another helper until 14:45)")
+def test_plate_with_nine_holes_keeps_eight_of_its_rings():
+    sk = run_extraction(read_points("9HandleTorus"), simplification=SimplificationParams(keep_open_rings=True)).skeleton
+    topo = topology(sk.nodes, sk.edges)
+    assert topo["cycles"] >= 8 and topo["components"] == 1

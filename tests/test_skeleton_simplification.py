@@ -188,6 +188,29 @@ def test_collapse_of_a_triangle_strip_leaves_a_path():
     assert set(owner.tolist()) == set(kept.tolist())
 
 
+def _annulus_round_a_triangular_hole():
+    # inner ring: 3 nodes round the hole (a 3-cycle that is no face); outer ring: 6 nodes;
+    # the band between them triangulated
+    inner = [[10 * np.cos(a), 10 * np.sin(a), 0.0] for a in np.radians([0, 120, 240])]
+    outer = [[25 * np.cos(a), 25 * np.sin(a), 0.0] for a in np.radians(np.arange(0, 360, 60))]
+    faces = []
+    for k in range(3):
+        o0, o1, o2 = 3 + 2 * k, 3 + 2 * k + 1, 3 + (2 * k + 2) % 6
+        faces += [[k, o0, o1], [k, o1, o2], [k, (k + 1) % 3, o2]]
+    faces = np.array(faces)
+    edges = np.unique(np.sort(np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [0, 2]]]), 1), axis=0)
+    return np.array(inner + outer), edges, faces
+
+
+def test_collapse_over_faces_keeps_a_ring_round_a_hole_that_has_three_nodes():
+    pos, edges, faces = _annulus_round_a_triangular_hole()
+    _, kept_edges, kept = collapse_to_skeleton(pos, edges, faces=faces)
+    assert len(kept_edges) == len(kept)              # one cycle: the ring round the hole
+    # any three mutually connected nodes taken for a triangle: the hole's 3-cycle collapses
+    _, tree_edges, tree = collapse_to_skeleton(pos, edges)
+    assert len(tree_edges) == len(tree) - 1
+
+
 def _fused_junction(arms_above: bool):
     """A valence-4 node at the origin (radius 14 mm) with a spine up and two legs down
     (x = ±17 mm); the fourth branch is either a hand's, coming down at 45° onto the left
