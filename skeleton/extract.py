@@ -435,9 +435,12 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     axis; one off the end of a limb's axis farther than its own length and `attach_factor`
     r is out too: both stay separate components. The end with the smallest gap / r is
     joined to the main node that owns the body point nearest the gap or, when a branch node
-    lies within twice that node's radius (a diameter of the body there), to that branch
-    node: the limb's root is then the junction where the body's other limbs meet (an arm
-    at the chest), and joining the node beside it would make a second branch node.
+    or an end lies within twice that node's radius (a diameter of the body there), to the
+    nearest such node: a branch node is then the junction where the body's other limbs
+    meet (an arm at the chest), an end the stump of the limb the piece continues at an
+    angle (toes cut off in front of an ankle, where `attach_piece` looks only straight
+    on); joining the node beside either would add a branch node and, for the end, a
+    short spurious branch.
 
     Measured (bench figures, 20k points, 10 % missing, seed 3: arms cut off at the
     shoulder and a forearm at the elbow, 863–2003 points): the joining ends lie 0.68–2.47 r
@@ -445,7 +448,10 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     hand on hip face the chest's side rather than the shoulder), wave's upper arm 4.06 r
     = 24 mm away at 11 degrees, 0.28 of its length; the far ends of the same pieces see
     the body 118–176 degrees off. The branch node chosen lay 0.65–1.83 radii of the nearest
-    node from it. Topology of the 7 seed-3 missing cases 1 → 6 of 7.
+    node from it. Topology of the 7 seed-3 missing cases 1 → 6 of 7. Held-out seeds 4–6
+    (21 missing cases): topology 13 → 15 (rest and walk at seed 6, whole arms); crouch at
+    seed 5 joined its toes (82 points) to an ankle node 1.7 r from the leg's end, which
+    made a branch node and a stub end until ends were snapped to as well (6 ends → 5).
 
     Parameters
     ----------
@@ -491,11 +497,11 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         return None
     _, b0, p = best
     deg = np.bincount(edges.ravel(), minlength=len(nodes))
-    branch = np.nonzero(deg > 2)[0]
-    if len(branch):
-        d = np.linalg.norm(nodes[branch] - nodes[b0], axis=1)
+    snap = np.nonzero(deg != 2)[0]
+    if len(snap):
+        d = np.linalg.norm(nodes[snap] - nodes[b0], axis=1)
         if d.min() <= 2 * radii[b0]:
-            b0 = int(branch[np.argmin(d)])
+            b0 = int(snap[np.argmin(d)])
     return b0, p
 
 

@@ -74,3 +74,18 @@ def test_a_figure_whose_arm_a_hole_cut_off_has_its_five_ends():
     assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
     hand = fig.joints[fig.joint_names.index("r_hand_end")]
     assert np.linalg.norm(s.nodes[s.ends()] - hand, axis=1).min() < 0.02 * fig.height_mm
+
+
+def test_toes_cut_off_in_front_of_an_ankle_continue_the_leg_s_end():
+    # Crouched humanoid, 10 % missing (seed 5): the right foot's toes (82 points) are cut
+    # off in front of the ankle, where the leg's skeleton ends; they lie at right angles
+    # to the shin, so `attach_piece` does not take them. The body point nearest them
+    # belongs to a node 1.7 radii above that end: joining there would leave the end as a
+    # stub and make a third branch node, so they are joined to the end itself.
+    fig = make_figure("humanoid", "crouch")
+    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=5)
+    res = run_extraction(pts)
+    s = res.skeleton
+    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
+    toe = fig.joints[fig.joint_names.index("r_foot_end")]
+    assert np.linalg.norm(s.nodes[s.ends()] - toe, axis=1).min() < 0.02 * fig.height_mm
