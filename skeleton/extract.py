@@ -449,9 +449,9 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     = 24 mm away at 11 degrees, 0.28 of its length; the far ends of the same pieces see
     the body 118–176 degrees off. The branch node chosen lay 0.65–1.83 radii of the nearest
     node from it. Topology of the 7 seed-3 missing cases 1 → 6 of 7. Held-out seeds 4–6
-    (21 missing cases): topology 13 → 15 (rest and walk at seed 6, whole arms); crouch at
-    seed 5 joined its toes (82 points) to an ankle node 1.7 r from the leg's end, which
-    made a branch node and a stub end until ends were snapped to as well (6 ends → 5).
+    (21 missing cases): topology 15 → 17 (rest and walk at seed 6, whole arms), end error
+    of crouch at seed 5 13.2 → 1.7 %: its toes (82 points) joined an ankle node 1.7 r from
+    the leg's end, a branch node and a stub end until ends were snapped to as well.
 
     Parameters
     ----------
