@@ -10,6 +10,12 @@ here on two public data sets (see ../shared/data/README.md):
   ends, branch nodes, independent cycles and components of the skeleton (the shapes have
   genus 0: every cycle is spurious); ``tips_reached``: the share of limb tips with a skeleton
   end within 6 % of the shape's height (an end sits about a limb radius inside its tip);
+  ``contact_bridges``: the share of the edges of the global triangulation D that join
+  points at least 3 times farther apart in pose 0 than in this one (no surface edge, which
+  the near-isometric poses keep at its length: parts that touch in this pose), and ``bridges_within_sampling``: the share of those no longer,
+  against the mean length of the edges at their ends, than the 95th percentile of the
+  surface edges (a gap below the sampling, which no rule on the cloud alone can tell from
+  the surface; `contact_bridges`);
   per pose pair (pose 0 onto each other pose, `skeleton.matching.match_skeletons`):
   ``tips_mapped``: of the tips reached in both poses, the share whose end is matched to the
   other pose's end of the same tip (a left hand onto the left hand).
@@ -125,6 +131,30 @@ def tip_ends(nodes: np.ndarray, edges: np.ndarray, tips: dict[str, np.ndarray], 
     return {name: e for e, (_, name) in best.items()}
 
 
+def contact_bridges(pts: np.ndarray, pts0: np.ndarray) -> tuple[float, float]:
+    """Edges of D that join parts touching in this pose (module docstring).
+
+    Parameters
+    ----------
+    pts : (n, 3) the cloud in this pose ; pts0 : (n, 3) the same points in pose 0
+
+    Returns
+    -------
+    (share of D's edges that are bridges, share of the bridges within the sampling)
+    """
+    from skeleton.neighbourhood import default_k, local_delaunay_one_rings
+    e = local_delaunay_one_rings(pts, default_k(len(pts))).edges
+    length = np.linalg.norm(pts[e[:, 0]] - pts[e[:, 1]], axis=1)
+    length0 = np.linalg.norm(pts0[e[:, 0]] - pts0[e[:, 1]], axis=1)
+    bridge = length0 > 3 * length
+    if not bridge.any():
+        return 0.0, 0.0
+    deg = np.bincount(e.ravel(), minlength=len(pts))
+    mean_at = np.bincount(e.ravel(), np.repeat(length, 2), minlength=len(pts)) / np.maximum(deg, 1)
+    rel = length / np.minimum(mean_at[e[:, 0]], mean_at[e[:, 1]])
+    return float(bridge.mean()), float((rel[bridge] <= np.quantile(rel[~bridge], 0.95)).mean())
+
+
 def tosca(args: argparse.Namespace) -> None:
     reached_all, mapped_all, peer_reached = [], [], []
     for cls, poses in TOSCA.items():
@@ -151,6 +181,10 @@ def tosca(args: argparse.Namespace) -> None:
             emit(f"real/tosca/{pose}/tips_reached", len(reached) / len(tips), "fraction",
                  len(preached) / len(tips) if peer else None)
             emit(f"real/tosca/{pose}/seconds", seconds, "s", peer[2] if peer else None)
+            if pose != poses[0]:
+                share, within = contact_bridges(pts, V0[ids])
+                emit(f"real/tosca/{pose}/contact_bridges", share, "fraction of D's edges")
+                emit(f"real/tosca/{pose}/bridges_within_sampling", within, "fraction of the bridges")
             reached_all.append(len(reached) / len(tips))
             if peer:
                 peer_reached.append(len(preached) / len(tips))
