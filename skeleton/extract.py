@@ -447,11 +447,15 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     from the body and see it 18–56 degrees off their axis (the hanging arms of walk and
     hand on hip face the chest's side rather than the shoulder), wave's upper arm 4.06 r
     = 24 mm away at 11 degrees, 0.28 of its length; the far ends of the same pieces see
-    the body 118–176 degrees off. The branch node chosen lay 0.65–1.83 radii of the nearest
-    node from it. Topology of the 7 seed-3 missing cases 1 → 6 of 7. Held-out seeds 4–6
+    the body 118–176 degrees off. The branch node snapped to lay 0.65–1.83 of the nearest
+    node's radii from it. Topology of the 7 seed-3 missing cases 1 → 6 of 7. Held-out seeds 4–6
     (21 missing cases): topology 15 → 17 (rest and walk at seed 6, whole arms), end error
     of crouch at seed 5 13.2 → 1.7 %: its toes (82 points) joined an ankle node 1.7 r from
-    the leg's end, a branch node and a stub end until ends were snapped to as well.
+    the leg's end, a branch node and a stub end until ends were snapped to as well. Over
+    seeds 1–6 every end joined lay 0.68–4.06 r from the body at 11–56 degrees; the pieces
+    refused were a wrist 6 r beyond a gap as long as itself (wave, seed 2) and shins whose
+    thigh the main skeleton had lost, 3.0–4.1 r away with the body 87–106 degrees off
+    (wave, seeds 4 and 6).
 
     Parameters
     ----------
