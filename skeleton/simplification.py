@@ -26,8 +26,11 @@ are not connected on the surface stay apart. The steps:
    `refine_junctions` puts each branch node
    where the axes of its branches meet, then `centre_junctions` at the centre of the
    largest ball inscribed in the junction (found along the skeleton near it) where that is
-   clearly deeper, and `refine_ends` puts each end node one cap radius below the tip of
-   its branch.
+   clearly deeper, and `refine_ends` puts each end node at the centre of its tip's cap,
+   where the normal lines of the cap's points meet. Last, `extract.centre_branch_nodes`
+   gives the nodes inside branches (valence 2) further embedding passes, each anchored at
+   the last result rather than at the contracted mean (the contraction's last iterations
+   can carry a whole torso off its axis).
 4. Clean-up rules, all scale free (lengths compared with the local radius):
    `prune_short_branches` removes a leaf branch (leaf to the first node of valence ≠ 2)
    shorter than `prune_factor` × the local radius at its junction, or holding fewer than
