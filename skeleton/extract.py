@@ -22,8 +22,9 @@ Input rules
   (their ids belong to no node), except the pieces that continue one of its ends across
   a hole (a foot's toes cut off by a gap in the scan), whose skeletons are joined to that
   end (`attach_piece`), and the limbs that a hole cut off at their root (an arm at the
-  shoulder), joined to the body's skeleton as a branch (`join_limb`), ``"all"`` skeletonises each component of at least
-  `MIN_POINTS` points into one skeleton with several connected parts, ``"error"`` raises
+  shoulder), joined to the body's skeleton as a branch (`join_limb`); ``"all"``
+  skeletonises each component of at least `MIN_POINTS` points into one skeleton with
+  several connected parts, ``"error"`` raises
   `ComponentsError`. Components of fewer than `MIN_POINTS` points (outliers) are always
   left out and reported.
 
@@ -448,14 +449,14 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     hand on hip face the chest's side rather than the shoulder), wave's upper arm 4.06 r
     = 24 mm away at 11 degrees, 0.28 of its length; the far ends of the same pieces see
     the body 118–176 degrees off. The branch node snapped to lay 0.65–1.83 of the nearest
-    node's radii from it. Topology of the 7 seed-3 missing cases 1 → 6 of 7. Held-out seeds 4–6
-    (21 missing cases): topology 15 → 17 (rest and walk at seed 6, whole arms), end error
-    of crouch at seed 5 13.2 → 1.7 %: its toes (82 points) joined an ankle node 1.7 r from
-    the leg's end, a branch node and a stub end until ends were snapped to as well. Over
-    seeds 1–6 every end joined lay 0.68–4.06 r from the body at 11–56 degrees; the pieces
-    refused were a wrist 6 r beyond a gap as long as itself (wave, seed 2) and shins whose
-    thigh the main skeleton had lost, 3.0–4.1 r away with the body 87–106 degrees off
-    (wave, seeds 4 and 6).
+    node's radii from it. Topology of the 7 seed-3 missing cases 1 → 6 of 7. Held-out
+    seeds 4–6 (21 missing cases): topology 15 → 17 (rest and walk at seed 6, whole arms);
+    end error of crouch at seed 5 13.2 → 1.7 %: its toes (82 points) joined an ankle node
+    1.7 r from the leg's end, a branch node and a stub end until ends were snapped to as
+    well. Over seeds 1–6 every end joined lay 0.68–4.06 r from the body at 11–56 degrees;
+    the pieces refused were a wrist 6 r beyond a gap as long as itself (wave, seed 2) and
+    shins whose thigh the main skeleton had lost, 3.0–4.1 r away with the body 87–106
+    degrees off (wave, seeds 4 and 6).
 
     Parameters
     ----------
@@ -475,7 +476,7 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     padj = adjacency_sets(m, piece_edges)
     main = np.nonzero(node_of >= 0)[0]
     tree = cKDTree(points[main])
-    length = float(np.linalg.norm(piece_nodes[piece_edges[:, 0]] - piece_nodes[piece_edges[:, 1]], axis=1).sum())
+    length = float(np.linalg.norm(np.diff(piece_nodes[piece_edges], axis=1), axis=2).sum())
     best = None
     for p in [v for v in range(m) if len(padj[v]) == 1]:
         nb = next(iter(padj[p]))
