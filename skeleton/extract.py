@@ -305,7 +305,9 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     ce = labels[edges]
     ce = ce[ce[:, 0] != ce[:, 1]]
     ce = np.unique(np.sort(ce, 1), axis=0)
-    owner, kedges, kept = collapse_to_skeleton(cpos, ce, sparams)
+    # With keep_open_rings, only the one-ring faces of D collapse (a ring round a handle
+    # shortened to three nodes is no face) and a ring round open space is not zipped.
+    owner, kedges, kept = collapse_to_skeleton(cpos, ce, sparams, labels[tri] if sparams.keep_open_rings else None)
     remap = np.full(m, -1, np.int64)
     remap[kept] = np.arange(len(kept))
     labels = remap[owner[labels]]
@@ -320,7 +322,8 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     labels, kedges, count = _prune(P, normals, C, labels, kedges, count, sparams)
     nodes = refine_embedding(P, normals, labels, node_means(C, labels, count), sparams.anchor_weight)
     radii = _radii(P, labels, nodes, kedges, count)
-    zipped, closed = zip_spurious_cycles(nodes, kedges, radii, labels, sparams.cycle_factor)
+    zipped, closed = zip_spurious_cycles(nodes, kedges, radii, labels, sparams.cycle_factor,
+                                         P if sparams.keep_open_rings else None)
     if len(closed) != len(kedges) or not np.array_equal(zipped, labels):
         labels, kedges, count = _compact(zipped, closed)
         labels, kedges, count = _prune(P, normals, C, labels, kedges, count, sparams)

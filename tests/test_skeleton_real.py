@@ -15,18 +15,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_real_shapes import DATA, landmarks, read_points, read_vertices, tip_ends, topology  # noqa: E402
+from bench_real_shapes import landmarks, read_points, read_vertices, tip_ends, topology  # noqa: E402
 from skeleton.extract import run_extraction  # noqa: E402
 from skeleton.simplification import SimplificationParams  # noqa: E402
-
-pytestmark = pytest.mark.skipif(not (DATA / "tosca" / "dog0.ply").exists() or
-                                not (DATA / "cloudcontr" / "fertility_4n.ply").exists(),
-                                reason="shared/data is not present")
 
 
 def test_dog_standing_has_six_ends_no_cycle_and_reaches_every_tip():
@@ -45,16 +40,12 @@ def test_horse_point_set_has_four_legs_a_head_and_a_tail():
     assert (topo["ends"], topo["cycles"], topo["components"]) == (6, 0, 1)
 
 
-@pytest.mark.xfail(strict=True, reason="needs skeleton/extract.py _component to pass the points to "
-                                       "zip_spurious_cycles when keep_open_rings (owned by another helper until 14:45)")
 def test_fertility_statue_keeps_its_four_handles():
     sk = run_extraction(read_points("fertility_4n"), simplification=SimplificationParams(keep_open_rings=True)).skeleton
     topo = topology(sk.nodes, sk.edges)
     assert (topo["cycles"], topo["components"]) == (4, 1)
 
 
-@pytest.mark.xfail(strict=True, reason="needs skeleton/extract.py _component to pass the one-ring faces to "
-                                       "collapse_to_skeleton when keep_open_rings (owned by another helper until 14:45)")
 def test_plate_with_nine_holes_keeps_eight_of_its_rings():
     sk = run_extraction(read_points("9HandleTorus"), simplification=SimplificationParams(keep_open_rings=True)).skeleton
     topo = topology(sk.nodes, sk.edges)
