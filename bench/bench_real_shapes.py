@@ -17,8 +17,9 @@ here on two public data sets (see ../shared/data/README.md):
   surface edges (a gap below the sampling, which no rule on the cloud alone can tell from
   the surface; `contact_bridges`);
   per pose pair (pose 0 onto each other pose, `skeleton.matching.match_skeletons`):
-  ``tips_mapped``: of the tips reached in both poses, the share whose end is matched to the
-  other pose's end of the same tip (a left hand onto the left hand).
+  ``tips_mapped``: of the tips reached in both poses by an end the match takes part in (it
+  leaves fingers out as detail), the share whose end is matched to the other pose's end of
+  the same tip (a left hand onto the left hand).
 - Point sets of Cao et al. 2010 (cloudcontr): ends and cycles where the shape fixes them (a
   horse, camel and dinosaur have four legs, a head and a tail, except horse_v1987, which has
   no tail; the running man five limbs;
@@ -155,6 +156,21 @@ def contact_bridges(pts: np.ndarray, pts0: np.ndarray) -> tuple[float, float]:
     return float(bridge.mean()), float((rel[bridge] <= np.quantile(rel[~bridge], 0.95)).mean())
 
 
+def tip_leaves(graph, tips: dict[str, np.ndarray], height: float) -> dict[str, int]:
+    """Tip name → index of the leaf key node of a matched graph (`skeleton.branches.CollapsedGraph`)
+    nearest it, within TIP_REACH × height (a leaf claimed by two tips goes to the nearer)."""
+    leaves = np.flatnonzero(graph.valence == 1)
+    best: dict[int, tuple[float, str]] = {}
+    for name, xyz in tips.items():
+        if len(leaves) == 0:
+            break
+        d = np.linalg.norm(graph.xyz[leaves] - xyz, axis=1)
+        k = int(d.argmin())
+        if d[k] <= TIP_REACH * height and (leaves[k] not in best or d[k] < best[leaves[k]][0]):
+            best[int(leaves[k])] = (float(d[k]), name)
+    return {name: i for i, (_, name) in best.items()}
+
+
 def tosca(args: argparse.Namespace) -> None:
     reached_all, mapped_all, peer_reached = [], [], []
     for cls, poses in TOSCA.items():
@@ -191,14 +207,14 @@ def tosca(args: argparse.Namespace) -> None:
         if args.quick:
             continue
         sk0, tips0 = skeletons[poses[0]]
-        end0 = tip_ends(sk0.nodes, sk0.edges, tips0, height)
         for pose in poses[1:]:
             sk, tips = skeletons[pose]
-            end1 = tip_ends(sk.nodes, sk.edges, tips, height)
             m = match_skeletons(sk0.nodes, sk0.edges, sk.nodes, sk.edges)
-            image = dict(m.node_pairs())
+            # The ends the match saw (fingers are detail it leaves out: a hand's end is then
+            # its junction), each claimed by the nearest tip.
+            end0, end1 = tip_leaves(m.a, tips0, height), tip_leaves(m.b, tips, height)
             both = [t for t in end0 if t in end1]
-            ok = sum(image.get(end0[t]) == end1[t] for t in both)
+            ok = sum(m.best.assignment[end0[t]] == end1[t] for t in both)
             frac = ok / len(both) if both else 0.0
             emit(f"real/tosca/{poses[0]}->{pose}/tips_mapped", frac, f"fraction of {len(both)} tips")
             mapped_all.append(frac)
