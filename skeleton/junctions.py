@@ -193,7 +193,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
 
 def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
                      radii: np.ndarray, reach: float = 3.0, tolerance: float = 0.05, rank: int = 4,
-                     samples: int = 10, gap: float = 0.25, waist: float = 0.1
+                     samples: int = 10, gap: float = 0.25, waist: float = 0.1,
+                     ball: float = 0.75
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Move each branch node to the centre of the largest ball inscribed in its junction.
 
@@ -228,10 +229,24 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     from its mesh) with waists of 16.9 and 17.8 mm between them; on its noisy and holed
     clouds at seeds 2 and 3 (20k points) the hips node jumped 30–38 mm across the first
     waist into the spine's ball, 22–25 % of the height from the hips joint, 2.2–2.3 % with
-    the rule; no other junction of the 63 cases of seeds 1–3 moves. The node moves only when
-    its own depth is below (1 − `tolerance`) × that maximum, and then to the nearest point
-    whose depth is above it: a tube or a trunk of even thickness has a flat depth along it,
-    and there the node stays where `refine_junctions` (the branches' axes) put it.
+    the rule; no other junction of the 63 cases of seeds 1–3 moves. A node in no ball (the
+    deepest point within r/2 of it less than r/2 deep) moves only into a ball at least
+    `ball` × r deep: the junction's ball holds its branches' cross-sections and is about r
+    deep, the tube of one branch about half that, and a node that the contraction left off
+    the medial axis at the edge of its junction can find a tube deeper than itself within
+    the reach. Over 103 moves (the bench's clean and 0.3 % noise cases, seeds 1–3, and nod,
+    walk, wave, crouch with 0.5 mm noise, seeds 0–7, 20k points), six nodes in no ball
+    moved: five 0.95–1.04 r deep (chests of rest, tpose and wave with noise, nod's neck,
+    4.7–6.5 mm deep before, 1.1–2.0 r away), and the crouch's pelvis node at seed 4 (0.5 mm
+    noise; 7.0 mm deep, r 17.2 mm, 11.6 mm from the pelvis joint) 36 mm down the right
+    thigh to a point 8.6 mm = 0.50 r deep, 36 mm from the joint; it now stays. One case
+    loses by it: crouch with 10 % missing, seed 3, whose chest node (3.7 mm deep, r 21.9 mm)
+    had moved to a point 0.35 r deep that happened to lie nearer the chest joint (junction
+    error 5.06 → 8.49 %, both beyond the 2 % target). The node
+    moves only when its own depth is below (1 − `tolerance`) × that maximum, and then to
+    the nearest point whose depth is above it: a tube or a trunk of even thickness has a
+    flat depth along it, and there the node stays where `refine_junctions` (the branches'
+    axes) put it.
 
     The node moves along the skeleton, so it can land on a node of one of its branches
     (the samples include the nodes themselves) or pass over some: on the bench's humanoid
@@ -265,6 +280,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     samples : int, points per edge at which the distance is evaluated
     gap : float, a neighbour nearer than `gap` × r to the moved node is merged into it
     waist : float, relative narrowing on the way to a deeper ball that makes it another part
+    ball : float, least depth, in units of r, of the ball that a node in no ball moves into
 
     Returns
     -------
@@ -324,6 +340,10 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
         # another part of the body, not this junction's
         level = (low >= (1.0 - waist) * np.minimum(there, depth)) | (there < window)
         inside = own & level & (np.linalg.norm(cand - nodes[b], axis=1) <= limit - window)
+        if there < window:
+            # a node in no ball moves only into the junction's ball, not along the tube of
+            # one of its branches
+            inside &= depth >= ball * float(radii[b])
         ok = np.nonzero(peak & inside)[0]
         if not (len(ok) and depth[0] < (1.0 - tolerance) * depth[ok].max()):
             continue

@@ -95,6 +95,22 @@ def test_crouching_humanoid_ends_at_its_toes():
     _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.03, end=0.02)
 
 
+@pytest.mark.parametrize("seed", [4])
+def test_crouched_humanoid_with_noise_keeps_its_legs_and_pelvis(seed):
+    # crouch, 0.5 mm noise, 20k points. Seed 3: the contraction's seventh iteration (area
+    # shrunk by a factor 0.86 only, the cross-sections already gone) drew both legs into the
+    # torso's sheet: one branch node, four ends. Seed 4: the pelvis node, 7 mm deep (r 17 mm),
+    # moved 36 mm down the right thigh, whose tube is 8.6 mm deep, 36 mm from the pelvis.
+    fig = make_figure("humanoid", "crouch")
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.5, seed=seed)
+    skel = run_extraction(pts).skeleton
+    deg = skel.degrees()
+    assert (deg == 1).sum() == 5 and (deg > 2).sum() == 2 and len(skel.edges) == len(skel.nodes) - 1
+    pelvis = fig.joints[fig.joint_names.index("pelvis")]
+    branch = skel.nodes[deg > 2]
+    assert np.linalg.norm(branch - pelvis, axis=1).min() < 15.0, branch
+
+
 def test_hand_on_hip_keeps_its_loop():
     fig = make_figure("humanoid", "hand_on_hip")
     pts, _ = sample_cloud(fig, 5000, seed=1)

@@ -107,3 +107,31 @@ def test_junction_does_not_move_into_a_deeper_ball_beyond_a_waist():
     deg = np.bincount(out_edges.ravel(), minlength=len(out))
     (b,) = np.nonzero(deg > 2)[0]
     assert np.linalg.norm(out[b]) < 5.0, out[b]
+
+
+
+def test_junction_in_no_ball_does_not_move_into_a_branchs_tube():
+    # a ball of radius 18 mm (a pelvis) with a leg (radius 9) along +x, and the skeleton of
+    # a junction that the contraction left off the medial axis, 5 mm under the ball's
+    # surface: two thin branches (radius 5) up and down from there, and the leg's branch
+    # reaching the leg's axis 20 mm on. Along the leg the depth grows to the leg's 9 mm,
+    # deeper than the node but a tube of half the node's radius (17 mm), not the junction's
+    # ball (before: the node moved 24 mm onto the leg's axis).
+    c = np.array([0.0, -13.0, 0.0])
+    shape = [((0, 0, -0.1), (0, 0, 0.1), 18.0), ((0, 0, 0), (150, 0, 0), 9.0),
+             (tuple(c), tuple(c + [0, 0, 150]), 5.0), (tuple(c), tuple(c - [0, 0, 150]), 5.0)]
+    pts = capsule_union(shape, 20000, seed=9)
+    nodes = [c, np.array([10.0, -6.5, 0.0]), *_chain((20, 0, 0), (140, 0, 0), 11)]
+    edges = [[0, 1]] + [[i, i + 1] for i in range(1, 12)]
+    for d in ((0, 0, 1), (0, 0, -1)):
+        start = len(nodes)
+        nodes += _chain(c + 8 * np.array(d), c + 140 * np.array(d), 12)
+        edges += [[0, start]] + [[start + i, start + i + 1] for i in range(11)]
+    nodes, edges = np.array(nodes), np.array(edges)
+    radii = np.full(len(nodes), 7.0)
+    radii[0] = 17.0
+    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
+    _, out, out_edges, _ = centre_junctions(pts, labels, nodes, edges, radii)
+    deg = np.bincount(out_edges.ravel(), minlength=len(out))
+    (b,) = np.nonzero(deg > 2)[0]
+    assert np.linalg.norm(out[b] - c) < 3.0, out[b]
