@@ -325,8 +325,8 @@ def prune_detail(nodes: np.ndarray, edges: np.ndarray, max_length: float) -> np.
     drop: set[tuple[int, int]] = set()
     for br in g.branches:
         u, v = br.ends
-        if br.length < max_length and sorted((g.valence[u], g.valence[v]))[0] == 1 \
-                and max(g.valence[u], g.valence[v]) > 2:
+        valences = (g.valence[u], g.valence[v])
+        if br.length < max_length and min(valences) == 1 and max(valences) > 2:
             drop.update((min(p, q), max(p, q)) for p, q in zip(br.path[:-1], br.path[1:]))
     if not drop:
         return edges

@@ -318,10 +318,11 @@ def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None
         still[k] = still[k + 1] + sum(floor[i] for group in decided_at[k].values() for i in group)
 
     greedy = [False]
+    budget = math.inf if exhaustive or max_visits is None else max_visits
 
     def recurse(k: int, error: float) -> None:
         visited[0] += 1
-        if not greedy[0] and not exhaustive and max_visits is not None and visited[0] > max_visits:
+        if visited[0] > budget and not greedy[0]:
             raise _Exhausted
         if k == len(order):
             found.append((error, tuple(assignment), tuple(pairs)))

@@ -89,28 +89,26 @@ async def events(session_id: str = _SESSION_ID, poll_s: float = Query(0.2, ge=0.
     return sse_response(poll_events(snapshot, ended, "session", poll_s, ignore=("updated",)))
 
 
-@router.get("/{session_id}/cloud", summary="The merged cloud (PLY, world frame, mm), once done",
-            response_class=FileResponse, responses={200: {"content": {"application/octet-stream": {}}}})
-def cloud(session_id: str = _SESSION_ID, sessions: SessionManager = Depends(get_sessions),
-          caller: Caller = Depends(get_caller)) -> FileResponse:
-    return FileResponse(sessions.merged_file(session_id, "cloud"), media_type="application/octet-stream",
-                        filename=f"session-{session_id}.ply")
+#: The merged files of a done session: (route and `SessionManager.merged_file` name, media type,
+#: download name suffix, summary).
+_MERGED = (("cloud", "application/octet-stream", ".ply", "The merged cloud (PLY, world frame, mm), once done"),
+           ("preview", "image/png", ".png", "A PNG rendering of the merged cloud, once done"),
+           ("mesh", "application/octet-stream", "-mesh.ply",
+            "The Poisson mesh of the merge (PLY, mm), if the merge options asked for one"))
 
 
-@router.get("/{session_id}/preview", summary="A PNG rendering of the merged cloud, once done",
-            response_class=FileResponse, responses={200: {"content": {"image/png": {}}}})
-def preview(session_id: str = _SESSION_ID, sessions: SessionManager = Depends(get_sessions),
-            caller: Caller = Depends(get_caller)) -> FileResponse:
-    return FileResponse(sessions.merged_file(session_id, "preview"), media_type="image/png",
-                        filename=f"session-{session_id}.png")
+def _merged_route(what: str, media_type: str, suffix: str, summary: str) -> None:
+    def download(session_id: str = _SESSION_ID, sessions: SessionManager = Depends(get_sessions),
+                 caller: Caller = Depends(get_caller)) -> FileResponse:
+        return FileResponse(sessions.merged_file(session_id, what), media_type=media_type,
+                            filename=f"session-{session_id}{suffix}")
+
+    router.add_api_route(f"/{{session_id}}/{what}", download, methods=["GET"], name=what, summary=summary,
+                         response_class=FileResponse, responses={200: {"content": {media_type: {}}}})
 
 
-@router.get("/{session_id}/mesh", summary="The Poisson mesh of the merge (PLY, mm), if the merge options asked for one",
-            response_class=FileResponse, responses={200: {"content": {"application/octet-stream": {}}}})
-def mesh(session_id: str = _SESSION_ID, sessions: SessionManager = Depends(get_sessions),
-         caller: Caller = Depends(get_caller)) -> FileResponse:
-    return FileResponse(sessions.merged_file(session_id, "mesh"), media_type="application/octet-stream",
-                        filename=f"session-{session_id}-mesh.ply")
+for _route in _MERGED:
+    _merged_route(*_route)
 
 
 @router.get("/{session_id}/views/{index}/cloud", summary="One view's cloud (PLY, camera frame, mm)",
