@@ -46,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_skeleton import emit, run_peer  # noqa: E402
+from bench_skeleton import emit, run_peer, topology  # noqa: E402
 from skeleton.extract import run_extraction  # noqa: E402
 from skeleton.matching import match_skeletons  # noqa: E402
 from skeleton.simplification import SimplificationParams  # noqa: E402
@@ -101,35 +101,31 @@ def landmarks(cls: str, V: np.ndarray) -> dict[str, int]:
     return out
 
 
-def topology(nodes: np.ndarray, edges: np.ndarray) -> dict[str, int]:
-    """Ends, branch nodes, independent cycles and components of a skeleton graph."""
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
-    edges = np.asarray(edges, np.int64).reshape(-1, 2)
-    deg = np.bincount(edges.ravel(), minlength=len(nodes))
-    used = deg > 0
-    g = csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(nodes),) * 2)
-    comp = connected_components(g, directed=False)[1]
-    n_comp = len(np.unique(comp[used]))
-    return {"ends": int((deg == 1).sum()), "branch_nodes": int((deg > 2).sum()),
-            "cycles": int(len(edges) - used.sum() + n_comp), "components": n_comp}
+def _claim(xyz: np.ndarray, ids: np.ndarray, tips: dict[str, np.ndarray], height: float) -> dict[str, int]:
+    """Tip name → the id (of `ids`, at positions `xyz`) nearest it, for tips with one within
+    TIP_REACH × height (an id claimed by two tips goes to the nearer)."""
+    best: dict[int, tuple[float, str]] = {}
+    if len(ids):
+        for name, at in tips.items():
+            d = np.linalg.norm(xyz - at, axis=1)
+            k = int(d.argmin())
+            if d[k] <= TIP_REACH * height and (ids[k] not in best or d[k] < best[ids[k]][0]):
+                best[int(ids[k])] = (float(d[k]), name)
+    return {name: i for i, (_, name) in best.items()}
 
 
 def tip_ends(nodes: np.ndarray, edges: np.ndarray, tips: dict[str, np.ndarray], height: float
              ) -> dict[str, int]:
-    """Tip name → the skeleton end nearest it, for tips with an end within TIP_REACH × height
-    (an end claimed by two tips goes to the nearer)."""
-    deg = np.bincount(np.asarray(edges).ravel(), minlength=len(nodes))
-    ends = np.flatnonzero(deg == 1)
-    if len(ends) == 0:
-        return {}
-    best: dict[int, tuple[float, str]] = {}
-    for name, xyz in tips.items():
-        d = np.linalg.norm(nodes[ends] - xyz, axis=1)
-        k = int(d.argmin())
-        if d[k] <= TIP_REACH * height and (ends[k] not in best or d[k] < best[ends[k]][0]):
-            best[int(ends[k])] = (float(d[k]), name)
-    return {name: e for e, (_, name) in best.items()}
+    """Tip name → the skeleton end node nearest it (`_claim`)."""
+    ends = np.flatnonzero(np.bincount(np.asarray(edges).ravel(), minlength=len(nodes)) == 1)
+    return _claim(nodes[ends], ends, tips, height)
+
+
+def tip_leaves(graph, tips: dict[str, np.ndarray], height: float) -> dict[str, int]:
+    """Tip name → index of the leaf key node of a matched graph (`skeleton.branches.CollapsedGraph`)
+    nearest it (`_claim`)."""
+    leaves = np.flatnonzero(graph.valence == 1)
+    return _claim(graph.xyz[leaves], leaves, tips, height)
 
 
 def contact_bridges(pts: np.ndarray, pts0: np.ndarray) -> tuple[float, float]:
@@ -154,21 +150,6 @@ def contact_bridges(pts: np.ndarray, pts0: np.ndarray) -> tuple[float, float]:
     mean_at = np.bincount(e.ravel(), np.repeat(length, 2), minlength=len(pts)) / np.maximum(deg, 1)
     rel = length / np.minimum(mean_at[e[:, 0]], mean_at[e[:, 1]])
     return float(bridge.mean()), float((rel[bridge] <= np.quantile(rel[~bridge], 0.95)).mean())
-
-
-def tip_leaves(graph, tips: dict[str, np.ndarray], height: float) -> dict[str, int]:
-    """Tip name → index of the leaf key node of a matched graph (`skeleton.branches.CollapsedGraph`)
-    nearest it, within TIP_REACH × height (a leaf claimed by two tips goes to the nearer)."""
-    leaves = np.flatnonzero(graph.valence == 1)
-    best: dict[int, tuple[float, str]] = {}
-    for name, xyz in tips.items():
-        if len(leaves) == 0:
-            break
-        d = np.linalg.norm(graph.xyz[leaves] - xyz, axis=1)
-        k = int(d.argmin())
-        if d[k] <= TIP_REACH * height and (leaves[k] not in best or d[k] < best[leaves[k]][0]):
-            best[int(leaves[k])] = (float(d[k]), name)
-    return {name: i for i, (_, name) in best.items()}
 
 
 def tosca(args: argparse.Namespace) -> None:

@@ -114,24 +114,31 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray
     return np.linalg.norm(p[:, None] - foot, axis=2).min(1)
 
 
+def topology(nodes: np.ndarray, edges: np.ndarray) -> dict[str, int]:
+    """Ends, branch nodes, independent cycles and components of a skeleton graph (nodes
+    without edges are in none)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
+    deg = np.bincount(edges.ravel(), minlength=len(nodes))
+    used = deg > 0
+    g = csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(nodes),) * 2)
+    comp = connected_components(g, directed=False)[1]
+    n_comp = len(np.unique(comp[used]))
+    return {"ends": int((deg == 1).sum()), "branch_nodes": int((deg > 2).sum()),
+            "cycles": int(len(edges) - used.sum() + n_comp), "components": n_comp}
+
+
 def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
     """Quality figures of a skeleton graph against the figure's ground truth (module doc)."""
     gt_edges = np.array(list(fig.bones) + list(fig.extra_edges))
     gdeg = np.bincount(gt_edges.ravel(), minlength=len(fig.joints))
     height = fig.height_mm
     edges = np.asarray(edges, np.int64).reshape(-1, 2)
-    deg = np.bincount(edges.ravel(), minlength=len(nodes)) if len(nodes) else np.zeros(0, int)
+    deg = np.bincount(edges.ravel(), minlength=len(nodes))
     used = deg > 0
-    if len(nodes):
-        from scipy.sparse import csr_matrix
-        from scipy.sparse.csgraph import connected_components
-        n = len(nodes)
-        g = csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
-        comps = connected_components(g, directed=False)[1]
-        n_comp = len(np.unique(comps[used])) if used.any() else 0
-    else:
-        n_comp = 0
-    cycles = len(edges) - int(used.sum()) + n_comp
+    topo = topology(nodes, edges)
+    n_comp, cycles = topo["components"], topo["cycles"]
     ends, branches = np.nonzero(deg == 1)[0], np.nonzero(deg > 2)[0]
     d = _segment_distance(nodes[used], fig.joints[gt_edges[:, 0]], fig.joints[gt_edges[:, 1]])
 
