@@ -34,6 +34,7 @@ if there is no branch node), a neutral choice that the matching stage may overri
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -390,13 +391,7 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     adj = adjacency_sets(len(nodes), edges)
     tree = cKDTree(piece_points)
     best = None
-    for e in [v for v in range(len(nodes)) if len(adj[v]) == 1]:
-        nb = next(iter(adj[e]))
-        r = float(max(radii[e], radii[nb]))
-        own = np.nonzero((node_of == e) | (node_of == nb))[0]
-        if len(own) == 0 or not r > 0:
-            continue
-        gaps, near = tree.query(points[own])
+    for e, nb, r, gaps, near in _end_gaps(adj, radii, node_of, points, tree):
         gap = float(gaps.min())
         outward = nodes[e] - nodes[nb]
         if (piece_points[near].mean(0) - nodes[e]) @ outward <= 0:
@@ -481,13 +476,7 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     tree = cKDTree(points[main])
     length = float(np.linalg.norm(np.diff(piece_nodes[piece_edges], axis=1), axis=2).sum())
     best = None
-    for p in [v for v in range(m) if len(padj[v]) == 1]:
-        nb = next(iter(padj[p]))
-        r = float(max(piece_radii[p], piece_radii[nb]))
-        own = np.nonzero((piece_labels == p) | (piece_labels == nb))[0]
-        if len(own) == 0 or not r > 0:
-            continue
-        gaps, near = tree.query(piece_points[own])
+    for p, nb, r, gaps, near in _end_gaps(padj, piece_radii, piece_labels, piece_points, tree):
         gap = float(gaps.min())
         back, _ = _branch_back(piece_nodes, padj, p, 2 * r)
         axis = piece_nodes[p] - piece_nodes[back]
@@ -511,6 +500,22 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         if d.min() <= 2 * radii[b0]:
             b0 = int(snap[np.argmin(d)])
     return b0, p
+
+
+def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points: np.ndarray,
+              tree: cKDTree) -> Iterator[tuple[int, int, float, np.ndarray, np.ndarray]]:
+    """Per end node e of a skeleton (`adj`, `radii`; `labels` the node of each of its
+    `points`): its neighbour nb, r the larger radius of the two, and the distance from each
+    point of e and nb to the nearest point of the other part (`tree`) with that point's index.
+    Ends without points or radius are skipped."""
+    for e in [v for v in range(len(adj)) if len(adj[v]) == 1]:
+        nb = next(iter(adj[e]))
+        r = float(max(radii[e], radii[nb]))
+        own = np.nonzero((labels == e) | (labels == nb))[0]
+        if len(own) == 0 or not r > 0:
+            continue
+        gaps, near = tree.query(points[own])
+        yield e, nb, r, gaps, near
 
 
 def _is_path(count: int, edges: np.ndarray) -> bool:
