@@ -275,11 +275,14 @@ def test_an_axis_that_will_not_stop_is_reported_and_the_others_are_still_made_sa
 def test_time_scale_runs_motion_faster_than_real_time(box_ply):
     with Rig.from_description(describe(box_ply)) as rig:
         rig.turntable.world.time_scale = 10.0
+        # three half turns, 1.8 s simulated: 0.18 s at ten times real time, so the bound
+        # leaves over a second for a loaded machine's scheduling
         t0 = time.monotonic()
-        rig.move_to(turntable_deg=180.0)
+        for target in (180.0, 0.0, 180.0):
+            rig.move_to(turntable_deg=target)
         took = time.monotonic() - t0
-        full = TrapezoidProfile(0.0, 180.0, 360.0, 3600.0).duration_s     # 0.6 s simulated
-        assert full / 10 - 0.005 <= took < 0.8 * full
+        full = 3 * TrapezoidProfile(0.0, 180.0, 360.0, 3600.0).duration_s
+        assert full / 10 - 0.015 <= took < 0.8 * full
         assert rig.turntable.position == 180.0
 
 
