@@ -24,7 +24,15 @@ the surface missing in patches. Both systems get the same points. Figures, per c
   ellipsoid (8 mm behind it in the quadruped); a curve skeleton of the surface sees the
   arms join somewhere in the chest volume between the two, so 1–3 % of the error at a
   chest is geometric rather than the extraction's. The metric is kept as it is (stricter);
-  read the per-joint figures with that in mind;
+  read the per-joint figures with that in mind, next to the floor below;
+- junction floor, once per figure pose (``skeleton/<body>/<pose>/junction_floor/<joint>``):
+  how far each true branch joint is from the medial junction of the figure's own mesh,
+  % of height: the estimator that places our branch nodes (`skeleton.junctions.ball_centre`,
+  the centroid of the top of the depth field) run on a dense noiseless sample of the mesh
+  (200k points) from the true joint, with the joint's depth as the window. A branch node
+  at the medial junction is that far from the joint however well it is extracted. A joint
+  whose depth grows out of the window (the hand-on-hip's left hip, beside the pelvis) has
+  no junction ball of its own and no floor line;
 - end error: the same for the true end joints and the skeleton's ends;
 - junction / end Hausdorff error: the larger of that and the distance from each skeleton
   branch node (end) to the nearest true one, so that spurious branch nodes and ends count
@@ -176,6 +184,25 @@ def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
     }
 
 
+def junction_floor(fig, n: int = 200000, seed: int = 0) -> dict[str, float]:
+    """Distance of each true branch joint from the medial junction of the figure's mesh, %
+    of height (module doc): `ball_centre` on n noiseless points sampled from the mesh,
+    started at the joint with its depth (distance to the rank-th nearest point) as the
+    window. Joints without a junction ball of their own are left out."""
+    from scipy.spatial import cKDTree
+    from skeleton.junctions import ball_centre
+    tree = cKDTree(sample_cloud(fig, n, seed=seed)[0])
+    gt_edges = np.array(list(fig.bones) + list(fig.extra_edges))
+    gdeg = np.bincount(gt_edges.ravel(), minlength=len(fig.joints))
+    out = {}
+    for j in np.nonzero(gdeg > 2)[0]:
+        joint = fig.joints[j]
+        centre = ball_centre(tree, joint, float(tree.query(joint, 4)[0][-1]))
+        if centre is not None:
+            out[fig.joint_names[j]] = float(100 * np.linalg.norm(centre - joint) / fig.height_mm)
+    return out
+
+
 def run_peer(pts_mm: np.ndarray, height_mm: float) -> tuple[np.ndarray, np.ndarray, float] | None:
     """pc-skeletor's skeleton graph of a cloud: nodes (mm), edges and its own run time (s).
 
@@ -225,6 +252,10 @@ def quality(args: argparse.Namespace) -> None:
     meets: dict[str, list[bool]] = {name: [] for name in TARGETS}
     cases = [(body, pose, c, seed) for body, pose in poses for c in conditions for seed in args.seeds]
     figures = {bp: make_figure(*bp) for bp in poses}
+    if not args.peer_only:
+        for (body, pose), fig in figures.items():
+            for name, value in junction_floor(fig).items():
+                emit(f"skeleton/{body}/{pose}/junction_floor/{name}", value, "% height")
     for body, pose, (cname, noise, missing), seed in cases:
         fig = figures[(body, pose)]
         pts, _ = sample_cloud(fig, args.n, noise_mm=noise * fig.height_mm, missing_fraction=missing, seed=seed)

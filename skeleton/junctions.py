@@ -3,8 +3,9 @@
 Step 3 and part of step 4 of `skeleton.simplification` (its docstring tells the whole
 pipeline): `split_junctions` gives two branches of a fused junction (a hand resting on the
 hip, run into the pelvis) their own node; `refine_junctions` puts each branch node where the
-axes of its branches meet; `centre_junctions` moves it to the centre of the largest ball
-inscribed in the junction where that is clearly deeper; `merge_close_branch_nodes` merges
+axes of its branches meet; `centre_junctions` moves it into the largest ball inscribed in
+the junction where that is clearly deeper, then to the centre of that ball's top
+(`ball_centre`); `merge_close_branch_nodes` merges
 branch nodes closer than a few radii along the skeleton (one junction split in two).
 All lengths are compared with the local radius, so every rule is scale free.
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from scipy import ndimage
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
@@ -248,6 +250,24 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     flat depth along it, and there the node stays where `refine_junctions` (the branches'
     axes) put it.
 
+    Then, in its ball, the node goes to the centre of the ball's top (`ball_centre`: the
+    centroid of the grid cells within `tolerance` of the depth's peak, in a window of r
+    round the node), off the skeleton's edges. Along the skeleton the node stops at the
+    first sample on the plateau of the depth, wherever the collapse left it on the sheet:
+    on the bench's 63 cases of seeds 1–3 the humanoid's pelvis nodes lay 0.4–2.8 % of the
+    height from the joint, its chest nodes 0.3–8.5 %, where the centres of the tops are
+    0.1–1.4 % and 1.4–3.3 % (the chest's floor, the centre of the top on the mesh itself,
+    is 1.6–2.0 %: bench_skeleton's junction_floor). The branches' axes do not place a
+    junction better: where two of them meet (within 0.25 r, at more than 30°) inside the
+    top, within r of the node, the meeting point is 2.3–3.3 % from the chest joint; the
+    humanoid's arms leave the chest along the shoulders' line, 18 mm above the joint, and
+    a quadruped's legs pass a leg's breadth beside its trunk's axis. A node whose depth
+    grows out of the window (a hip beside a pelvis) or whose top is not enclosed (a
+    junction of tubes of even thickness) stays. The quadruped's joints are not at its
+    medial junctions (floor 2.4 % at the hips, 4.4 % at the chest): there the rule puts
+    the nodes 2.0–2.6 and 4.1–4.7 % off, where the collapse had left them 0.3–3.3 and
+    0.7–8.0 %.
+
     The node moves along the skeleton, so it can land on a node of one of its branches
     (the samples include the nodes themselves) or pass over some: on the bench's humanoid
     poses with noise of 0.5 mm at 20k points, two of 32 clouds (nod seed 1, crouch seed 2)
@@ -263,12 +283,11 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
 
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
-    off; a chest stays 2–3 % above its joint (module docstring of the bench). That is
-    geometric: from the figures' meshes, the largest ball inscribed in the humanoid's chest
-    is centred 6 mm above the chest joint (2.0 % of the height at rest, 1.7–2.8 % over the
-    six poses), the quadruped's 8 mm behind it (4.5 %), and the depth between joint and
-    centre is flat (15.3 and 16.0 mm on the humanoid, within `tolerance`), so a node on that
-    plateau stays wherever it reached it.
+    off. A chest cannot come much nearer than 2 %: from the figures' meshes, the largest
+    ball inscribed in the humanoid's chest is centred 6 mm above the chest joint, the
+    quadruped's 8 mm behind it, and the depth between joint and centre is flat (15.3 and
+    16.0 mm on the humanoid, within `tolerance`); the centre of the top is 1.6–2.0 % of the
+    height from the humanoid's chest joint over the six poses, 4.4 % from the quadruped's.
 
     Parameters
     ----------
@@ -345,18 +364,24 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             # one of its branches
             inside &= depth >= ball * float(radii[b])
         ok = np.nonzero(peak & inside)[0]
-        if not (len(ok) and depth[0] < (1.0 - tolerance) * depth[ok].max()):
+        if len(ok) and depth[0] < (1.0 - tolerance) * depth[ok].max():
+            good = np.nonzero(inside & (depth >= (1.0 - tolerance) * depth[ok].max()))[0]
+            best = good[np.argmin(np.linalg.norm(cand[good] - nodes[b], axis=1))]
+            out[b] = cand[best]
+            # the nodes passed over, from the new place back to b
+            passed, v = [], int(entry[best])
+            while v != b and v >= 0:
+                passed.append(v)
+                v = int(pred[row, v])
+            for v in passed[::-1]:
+                _absorb(b, v, adj, deg, owner)
+        # now in the junction's ball: to the centre of its top, off the skeleton's edges
+        centre = ball_centre(tree, out[b], float(radii[b]), tolerance, rank)
+        if centre is not None:
+            out[b] = centre
+        if np.array_equal(out[b], nodes[b]):
             continue
-        good = np.nonzero(inside & (depth >= (1.0 - tolerance) * depth[ok].max()))[0]
-        best = good[np.argmin(np.linalg.norm(cand[good] - nodes[b], axis=1))]
-        out[b] = cand[best]
-        # the nodes passed over, from the new place back to b, then neighbours left beside it
-        passed, v = [], int(entry[best])
-        while v != b and v >= 0:
-            passed.append(v)
-            v = int(pred[row, v])
-        for v in passed[::-1]:
-            _absorb(b, v, adj, deg, owner)
+        # neighbours left beside the moved node
         for v in list(adj[b]):
             if np.linalg.norm(nodes[v] - out[b]) < gap * float(radii[b]):
                 _absorb(b, v, adj, deg, owner)
@@ -369,6 +394,76 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
     return remap[owner[labels]], out[kept], remap[e], radii[kept]
 
+
+def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.05, rank: int = 4,
+                steps: int = 6, grow: float = 2.0) -> np.ndarray | None:
+    """Centre of the largest ball inscribed in the shape near `x`: the centroid of the top of
+    the depth field around it.
+
+    The depth of a point is its distance to the `rank`-th nearest input point (as in
+    `centre_junctions`). It is evaluated on a cubic grid of half-size `r` centred on `x`,
+    with spacing r / `steps`; from the grid's centre a steepest ascent over the 26
+    neighbours of each cell climbs to a peak. If the peak lies on the grid's boundary, the
+    depth keeps growing out of the window (a hip beside a pelvis, whose ball is the
+    pelvis's): there is no ball of this junction and None is returned. Otherwise the top is
+    the connected (26-neighbour) set of cells {depth ≥ (1 − `tolerance`) × peak} that holds
+    the peak, and the answer its centroid. The top of a junction's depth field is a short
+    ridge (on the medial sheet of a flattened torso; on the bench's clouds it spans a
+    standard deviation of 0.2–0.3 r along the ridge and one cell across) along which the
+    depth varies by less than the sampling: the peak alone wanders along the ridge, the
+    centroid does not. The tolerance of 5 % of a 15–25 mm peak (0.8–1.2 mm) is 3–6
+    standard deviations of the depth at 0.3 % noise (0.14–0.27 mm on the humanoid's chest
+    and pelvis and the quadruped's chest, 20k points against 400k; 0.01–0.03 mm clean).
+    A top must be enclosed: where it reaches the window's boundary the search is made again
+    in a window `grow` times as large, and if the top reaches that one's boundary too (or
+    its peak lies on it) there is no ball either. In a tube of even thickness the top runs
+    along the axis out of any window, and its centroid would pull a junction of tubes into
+    the inner angle of its branches (a hip where a leg and a hand's tube meet at right
+    angles: 4.5 mm towards the pelvis, of a tube radius of 10 mm); on the bench's junctions
+    the top reaches the first window's boundary in 11 of 131 (seeds 4–6, along the long
+    axis of a humanoid's chest or pelvis) and none the doubled one's.
+
+    Measured on the bench's 63 cases of seeds 1–3 (20k points, cases meeting the junction
+    target; the step alone, applied to the finished skeletons' branch nodes): a tolerance
+    of 2 %, 3 %, 5 %, 7 %, 10 % gave 31, 35, 37, 35, 37; a window of 0.75, 1, 1.25, 1.5 r:
+    34, 37, 34, 37 (at 1.5 r the left hip of the hand-on-hip pose, whose depth grows into
+    the pelvis, finds a peak inside the window: 3.9 % off, from 2.1 %); 4, 6, 8 steps: 39,
+    37, 35; rank 8: 39; the peak itself 26, a depth-weighted centroid 33, the point of the
+    top nearest the node 17.
+
+    Parameters
+    ----------
+    tree : kd-tree of the input points (n, 3) mm
+    x : (3,) mm, where to start ; r : float, mm, half-size of the window (the node's radius)
+    tolerance : float, relative depth below the peak that still counts as its top
+    rank : int ; steps : int, cells from the centre to a face of the first grid
+    grow : float, size of the second window relative to the first
+
+    Returns
+    -------
+    (3,) float64 mm, or None when there is no enclosed top within the windows
+    """
+    for half, count in ((r, steps), (grow * r, int(round(grow * steps)))):
+        n = 2 * count + 1
+        ax = np.arange(-count, count + 1) * (half / count)
+        grid = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3) + x
+        depth = tree.query(grid, rank)[0][:, -1].reshape(n, n, n)
+        at = (count, count, count)
+        while True:
+            box = tuple(slice(max(i - 1, 0), i + 2) for i in at)
+            step = np.unravel_index(np.argmax(depth[box]), depth[box].shape)
+            up = tuple(int(s.start + k) for s, k in zip(box, step))
+            if depth[up] <= depth[at]:
+                break
+            at = up
+        if min(at) == 0 or max(at) == n - 1:
+            return None
+        labels, _ = ndimage.label(depth >= (1.0 - tolerance) * depth[at], structure=np.ones((3, 3, 3)))
+        top = labels == labels[at]
+        if not (top[0].any() or top[-1].any() or top[:, 0].any() or top[:, -1].any()
+                or top[:, :, 0].any() or top[:, :, -1].any()):
+            return grid[top.ravel()].mean(0)
+    return None
 
 def _lowest_on_the_way(b: int, along: np.ndarray, pred: np.ndarray, sel: np.ndarray,
                        on_edge: np.ndarray, depth0: float) -> np.ndarray:

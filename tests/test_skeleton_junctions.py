@@ -3,8 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
-from skeleton.junctions import centre_junctions
+from skeleton.junctions import ball_centre, centre_junctions
 
 from skeleton_shapes import capsule_union
 
@@ -116,7 +117,9 @@ def test_junction_in_no_ball_does_not_move_into_a_branchs_tube():
     # surface: two thin branches (radius 5) up and down from there, and the leg's branch
     # reaching the leg's axis 20 mm on. Along the leg the depth grows to the leg's 9 mm,
     # deeper than the node but a tube of half the node's radius (17 mm), not the junction's
-    # ball (before: the node moved 24 mm onto the leg's axis).
+    # ball (before: the node moved 24 mm onto the leg's axis, and stays there: from the leg,
+    # the depth grows out of its window into the ball). It stays off the leg, and its window
+    # holds the ball's centre 13 mm away, so `ball_centre` takes it there.
     c = np.array([0.0, -13.0, 0.0])
     shape = [((0, 0, -0.1), (0, 0, 0.1), 18.0), ((0, 0, 0), (150, 0, 0), 9.0),
              (tuple(c), tuple(c + [0, 0, 150]), 5.0), (tuple(c), tuple(c - [0, 0, 150]), 5.0)]
@@ -134,4 +137,40 @@ def test_junction_in_no_ball_does_not_move_into_a_branchs_tube():
     _, out, out_edges, _ = centre_junctions(pts, labels, nodes, edges, radii)
     deg = np.bincount(out_edges.ravel(), minlength=len(out))
     (b,) = np.nonzero(deg > 2)[0]
-    assert np.linalg.norm(out[b] - c) < 3.0, out[b]
+    assert np.linalg.norm(out[b]) < 3.0, out[b]
+
+
+def test_junction_on_a_flat_ridge_goes_to_the_centre_of_its_top():
+    # a flattened pelvis (a capsule along x from -6 to 6 mm, radius 16) with a spine
+    # (radius 10) up from the origin and two legs (radius 8) down from x = ±8. The depth is
+    # flat (16 mm) along the capsule's segment and falls off past its ends, so the largest
+    # inscribed balls are centred on the segment and, by the shape's symmetry, the centre of
+    # that ridge is the origin. The branch node sits on the ridge 5 mm off at (5, 0, 0), as
+    # deep as any point near it (before: `centre_junctions` left it there).
+    shape = [((-6, 0, 0), (6, 0, 0), 16.0), ((0, 0, 0), (0, 0, 200), 10.0),
+             ((8, 0, 0), (8, 0, -200), 8.0), ((-8, 0, 0), (-8, 0, -200), 8.0)]
+    pts = capsule_union(shape, 20000, seed=10)
+    nodes = [np.array([5.0, 0, 0])]
+    edges = []
+    for a, b in (((0, 0, 25), (0, 0, 190)), ((8, 0, -25), (8, 0, -190)), ((-8, 0, -25), (-8, 0, -190))):
+        start = len(nodes)
+        nodes += _chain(a, b, 8)
+        edges += [[0, start]] + [[start + i, start + i + 1] for i in range(7)]
+    nodes, edges = np.array(nodes), np.array(edges)
+    radii = np.full(len(nodes), 9.0)
+    radii[0] = 16.0
+    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
+    _, out, out_edges, _ = centre_junctions(pts, labels, nodes, edges, radii)
+    deg = np.bincount(out_edges.ravel(), minlength=len(out))
+    (b,) = np.nonzero(deg > 2)[0]
+    assert np.linalg.norm(out[b]) < 1.5, out[b]
+
+
+def test_ball_centre_of_a_tube_is_none_and_of_a_ball_its_centre():
+    # in a straight tube of even thickness the top of the depth runs along the axis out of
+    # any window: no ball; in a ball joined by a thinner tube, its centre
+    tree = cKDTree(capsule_union([((0, 0, -100), (0, 0, 100), 10.0)], 20000, seed=11))
+    assert ball_centre(tree, np.array([0.0, 2.0, 0.0]), 10.0) is None
+    pts = capsule_union([((0, 0, -0.1), (0, 0, 0.1), 20.0), ((0, 0, 0), (0, 0, 150), 8.0)], 20000, seed=12)
+    centre = ball_centre(cKDTree(pts), np.array([4.0, -3.0, 5.0]), 16.0)
+    assert centre is not None and np.linalg.norm(centre) < 1.0, centre
