@@ -17,22 +17,25 @@ the surface missing in patches. Both systems get the same points. Figures, per c
   joints of degree > 2 in the bones plus the loop-closing edges: the humanoid's pelvis
   (spine, two legs) and chest (spine, neck, two clavicles), in hand_on_hip also the left
   hip (where the hand closes the loop); the quadruped's hips (spine, tail, two legs) and
-  chest (spine, neck, two legs). Whether a curve skeleton can have them: the pelvis and
-  hips joints are at the centres of their ellipsoids, where the branches' cross-sections
-  merge, which is where a curve skeleton's junction is expected. The chest joint is where
+  chest (spine, neck, two legs). Whether a curve skeleton can have them: the humanoid's
+  pelvis joint is at the centre of its ellipsoid, where the branches' cross-sections
+  merge, which is where a curve skeleton's junction is expected; the quadruped's hips joint
+  is 4.5 mm below its ellipsoid's centre (2.4 % of its height). The chest joint is where
   the axes of the buried clavicle cones meet, 6 mm below the centre of the humanoid's chest
   ellipsoid (8 mm behind it in the quadruped); a curve skeleton of the surface sees the
   arms join somewhere in the chest volume between the two, so 1–3 % of the error at a
   chest is geometric rather than the extraction's. The metric is kept as it is (stricter);
   read the per-joint figures with that in mind, next to the floor below;
-- junction floor, once per figure pose (``skeleton/<body>/<pose>/junction_floor/<joint>``):
-  how far each true branch joint is from the medial junction of the figure's own mesh,
-  % of height: the estimator that places our branch nodes (`skeleton.junctions.ball_centre`,
-  the centroid of the top of the depth field) run on a dense noiseless sample of the mesh
-  (200k points) from the true joint, with the joint's depth as the window. A branch node
-  at the medial junction is that far from the joint however well it is extracted. A joint
-  whose depth grows out of the window (the hand-on-hip's left hip, beside the pelvis) has
-  no junction ball of its own and no floor line;
+- junction floor (``junction_floor/<joint>``, computed once per figure pose and printed
+  with each of its cases): how far each true branch joint is from the medial junction of
+  the figure's own mesh, % of height: the estimator that places our branch nodes
+  (`skeleton.junctions.ball_centre`, the centroid of the top of the depth field) run on a
+  dense noiseless sample of the mesh (200k points) from the true joint, with the joint's
+  depth as the window. A branch node at the medial junction is that far from the joint
+  however well it is extracted: pelvis 0.13–0.19 %, humanoid chest 1.6–2.0 % (crouch
+  2.03 %), quadruped hips 2.4 %, chest 4.4 %. A joint whose depth grows out of the window
+  (the hand-on-hip's left hip, beside the pelvis) has no junction ball of its own and no
+  floor line;
 - end error: the same for the true end joints and the skeleton's ends;
 - junction / end Hausdorff error: the larger of that and the distance from each skeleton
   branch node (end) to the nearest true one, so that spurious branch nodes and ends count
@@ -252,10 +255,7 @@ def quality(args: argparse.Namespace) -> None:
     meets: dict[str, list[bool]] = {name: [] for name in TARGETS}
     cases = [(body, pose, c, seed) for body, pose in poses for c in conditions for seed in args.seeds]
     figures = {bp: make_figure(*bp) for bp in poses}
-    if not args.peer_only:
-        for (body, pose), fig in figures.items():
-            for name, value in junction_floor(fig).items():
-                emit(f"skeleton/{body}/{pose}/junction_floor/{name}", value, "% height")
+    floors = {} if args.peer_only else {bp: junction_floor(fig) for bp, fig in figures.items()}
     for body, pose, (cname, noise, missing), seed in cases:
         fig = figures[(body, pose)]
         pts, _ = sample_cloud(fig, args.n, noise_mm=noise * fig.height_mm, missing_fraction=missing, seed=seed)
@@ -286,6 +286,8 @@ def quality(args: argparse.Namespace) -> None:
         for name, value in ours["junction_by_joint"].items():
             emit(f"skeleton/{case}/junction/{name}", value, "% height",
                  None if peer is None else peer["junction_by_joint"][name])
+        for name, value in floors[(body, pose)].items():
+            emit(f"skeleton/{case}/junction_floor/{name}", value, "% height")
         emit(f"skeleton/{case}/true_ends_branch_cycles",
              100 * ours["true_ends"] + 10 * ours["true_branch_nodes"] + ours["true_cycles"], "code")
     for name, oks in meets.items():

@@ -253,20 +253,23 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     Then, in its ball, the node goes to the centre of the ball's top (`ball_centre`: the
     centroid of the grid cells within `tolerance` of the depth's peak, in a window of r
     round the node), off the skeleton's edges. Along the skeleton the node stops at the
-    first sample on the plateau of the depth, wherever the collapse left it on the sheet:
-    on the bench's 63 cases of seeds 1–3 the humanoid's pelvis nodes lay 0.4–2.8 % of the
-    height from the joint, its chest nodes 0.3–8.5 %, where the centres of the tops are
-    0.1–1.4 % and 1.4–3.3 % (the chest's floor, the centre of the top on the mesh itself,
-    is 1.6–2.0 %: bench_skeleton's junction_floor). The branches' axes do not place a
-    junction better: where two of them meet (within 0.25 r, at more than 30°) inside the
-    top, within r of the node, the meeting point is 2.3–3.3 % from the chest joint; the
-    humanoid's arms leave the chest along the shoulders' line, 18 mm above the joint, and
-    a quadruped's legs pass a leg's breadth beside its trunk's axis. A node whose depth
-    grows out of the window (a hip beside a pelvis) or whose top is not enclosed (a
-    junction of tubes of even thickness) stays. The quadruped's joints are not at its
-    medial junctions (floor 2.4 % at the hips, 4.4 % at the chest): there the rule puts
-    the nodes 2.0–2.6 and 4.1–4.7 % off, where the collapse had left them 0.3–3.3 and
-    0.7–8.0 %.
+    first sample on the plateau of the depth, wherever the collapse left it on the sheet.
+    Bench, 63 cases of seeds 1–3 (20k points): the humanoid's pelvis nodes lay 0.4–2.8 %
+    of the height from the joint (45 of 54 within 2 %), now 0.1–1.9 % (54); its chest
+    nodes 0.3–8.5 % (13; 18 % on the wave with holes at seed 2, which loses its head), now
+    1.4–3.2 % (39; the floor, the centre of the top on the mesh
+    itself, is 1.6–2.0 %: bench_skeleton's junction_floor); cases meeting the junction
+    target 14 → 37, the node p95 target 56 → 59. Held-out seeds 4–6: 14 → 32, pelvis 40 →
+    51 of 54, chest 16 → 37. The branches' axes do not place a junction better: where two
+    of them meet (within 0.25 r, at more than 30°) inside the top, within r of the node,
+    the meeting point is 2.3–3.3 % from the chest joint; the humanoid's arms leave the
+    chest along the shoulders' line, 18 mm above the joint, and a quadruped's legs pass a
+    leg's breadth beside its trunk's axis. A node whose depth grows out of the window (a
+    hip beside a pelvis) or whose top is not enclosed (a junction of tubes of even
+    thickness) stays. The quadruped's joints are not at its medial junctions (floor 2.4 %
+    at the hips, 4.4 % at the chest): there the nodes, which the collapse had left 0.3–3.3
+    and 0.7–8.0 % off (11 and 7 of 18 within 2 %, seeds 1–6), are now 1.7–2.6 and 4.0–4.7 %
+    off (5 and 0).
 
     The node moves along the skeleton, so it can land on a node of one of its branches
     (the samples include the nodes themselves) or pass over some: on the bench's humanoid
@@ -419,17 +422,19 @@ def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.05,
     its peak lies on it) there is no ball either. In a tube of even thickness the top runs
     along the axis out of any window, and its centroid would pull a junction of tubes into
     the inner angle of its branches (a hip where a leg and a hand's tube meet at right
-    angles: 4.5 mm towards the pelvis, of a tube radius of 10 mm); on the bench's junctions
-    the top reaches the first window's boundary in 11 of 131 (seeds 4–6, along the long
-    axis of a humanoid's chest or pelvis) and none the doubled one's.
+    angles: 4.5 mm towards the pelvis, of a tube radius of 10 mm). Of the 270 branch nodes
+    of the bench's skeletons (seeds 1–6, before this rule), 19 have their peak on the first
+    window's boundary, 20 a top that reaches it (mostly along the long axis of a humanoid's
+    chest or pelvis), and of these 1 a top that reaches the doubled window's boundary.
 
     Measured on the bench's 63 cases of seeds 1–3 (20k points, cases meeting the junction
-    target; the step alone, applied to the finished skeletons' branch nodes): a tolerance
-    of 2 %, 3 %, 5 %, 7 %, 10 % gave 31, 35, 37, 35, 37; a window of 0.75, 1, 1.25, 1.5 r:
-    34, 37, 34, 37 (at 1.5 r the left hip of the hand-on-hip pose, whose depth grows into
-    the pelvis, finds a peak inside the window: 3.9 % off, from 2.1 %); 4, 6, 8 steps: 39,
-    37, 35; rank 8: 39; the peak itself 26, a depth-weighted centroid 33, the point of the
-    top nearest the node 17.
+    target, 14 before; the step applied to the finished skeletons' branch nodes, without
+    the enclosure test, which changes none of these counts): a tolerance of 2 %, 3 %, 5 %,
+    7 %, 10 % gave 31, 35, 37, 35, 37; a window of 0.75, 1, 1.25, 1.5 r: 34, 37, 34, 37
+    (at 1.5 r the hand-on-hip's left hips, whose depth grows into the pelvis, find peaks
+    inside the window: their mean error 2.1 → 3.9 %); 4, 6, 8 steps: 39, 37, 35; rank 8:
+    39; the peak itself 26, a depth-weighted centroid 33, the point of the top nearest the
+    node 17.
 
     Parameters
     ----------
