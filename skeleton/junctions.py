@@ -196,7 +196,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
 def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
                      radii: np.ndarray, reach: float = 3.0, tolerance: float = 0.05, rank: int = 4,
                      samples: int = 10, gap: float = 0.25, waist: float = 0.1,
-                     ball: float = 0.75
+                     ball: float = 0.75, top: float = 0.1
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Move each branch node to the centre of the largest ball inscribed in its junction.
 
@@ -251,7 +251,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     axes) put it.
 
     Then, in its ball, the node goes to the centre of the ball's top (`ball_centre`: the
-    centroid of the grid cells within `tolerance` of the depth's peak, in a window of r
+    centroid of the grid cells within `top` of the depth's peak, in a window of r
     round the node), off the skeleton's edges. Along the skeleton the node stops at the
     first sample on the plateau of the depth, wherever the collapse left it on the sheet.
     Bench, 63 cases of seeds 1–3 (20k points): the humanoid's pelvis nodes lay 0.4–2.8 %
@@ -303,6 +303,8 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     gap : float, a neighbour nearer than `gap` × r to the moved node is merged into it
     waist : float, relative narrowing on the way to a deeper ball that makes it another part
     ball : float, least depth, in units of r, of the ball that a node in no ball moves into
+    top : float, relative depth below the peak that still counts as the top of the ball
+        (`ball_centre`'s tolerance)
 
     Returns
     -------
@@ -379,7 +381,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             for v in passed[::-1]:
                 _absorb(b, v, adj, deg, owner)
         # now in the junction's ball: to the centre of its top, off the skeleton's edges
-        centre = ball_centre(tree, out[b], float(radii[b]), tolerance, rank)
+        centre = ball_centre(tree, out[b], float(radii[b]), top, rank)
         if centre is not None:
             out[b] = centre
         if np.array_equal(out[b], nodes[b]):
@@ -398,7 +400,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     return remap[owner[labels]], out[kept], remap[e], radii[kept]
 
 
-def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.05, rank: int = 4,
+def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.1, rank: int = 4,
                 steps: int = 6, grow: float = 2.0) -> np.ndarray | None:
     """Centre of the largest ball inscribed in the shape near `x`: the centroid of the top of
     the depth field around it.
@@ -411,30 +413,33 @@ def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.05,
     pelvis's): there is no ball of this junction and None is returned. Otherwise the top is
     the connected (26-neighbour) set of cells {depth ≥ (1 − `tolerance`) × peak} that holds
     the peak, and the answer its centroid. The top of a junction's depth field is a short
-    ridge (on the medial sheet of a flattened torso; on the bench's clouds it spans a
-    standard deviation of 0.2–0.3 r along the ridge and one cell across) along which the
-    depth varies by less than the sampling: the peak alone wanders along the ridge, the
-    centroid does not. The tolerance of 5 % of a 15–25 mm peak (0.8–1.2 mm) is 3–6
-    standard deviations of the depth at 0.3 % noise (0.14–0.27 mm on the humanoid's chest
-    and pelvis and the quadruped's chest, 20k points against 400k; 0.01–0.03 mm clean).
+    ridge (on the medial sheet of a flattened torso; at 5 % on the bench's clouds it spans
+    a standard deviation of 0.2–0.3 r along the ridge and one cell across) along which the
+    depth varies by little more than the sampling: the peak alone wanders along the ridge,
+    the centroid less so, and the more cells the top holds, the less. With 0.3 % noise the
+    depth is 0.7–1.4 mm short of the distance to the surface, with a standard deviation of
+    0.14–0.27 mm over the top (humanoid's chest and pelvis, quadruped's chest, 20k points
+    against 400k; 0.01–0.03 mm clean): a tolerance of 10 % of a 15–25 mm peak (1.5–2.5 mm)
+    is well above both.
     A top must be enclosed: where it reaches the window's boundary the search is made again
     in a window `grow` times as large, and if the top reaches that one's boundary too (or
     its peak lies on it) there is no ball either. In a tube of even thickness the top runs
     along the axis out of any window, and its centroid would pull a junction of tubes into
     the inner angle of its branches (a hip where a leg and a hand's tube meet at right
-    angles: 4.5 mm towards the pelvis, of a tube radius of 10 mm). Of the 270 branch nodes
-    of the bench's skeletons (seeds 1–6, before this rule), 19 have their peak on the first
-    window's boundary, 20 a top that reaches it (mostly along the long axis of a humanoid's
-    chest or pelvis), and of these 1 a top that reaches the doubled window's boundary.
+    angles: 4.5 mm towards the pelvis at 5 %, of a tube radius of 10 mm). Of the 270 branch
+    nodes of the bench's skeletons (seeds 1–6, before this rule), 19 have their peak on the
+    first window's boundary, 65 a top that reaches it (mostly along the long axis of a
+    humanoid's chest or pelvis), and of these 7 a top that reaches the doubled window's.
 
-    Measured on the bench's 63 cases of seeds 1–3 (20k points, cases meeting the junction
-    target, 14 before; the step applied to the finished skeletons' branch nodes, without
-    the enclosure test, which changes none of these counts): a tolerance of 2 %, 3 %, 5 %,
-    7 %, 10 % gave 31, 35, 37, 35, 37; a window of 0.75, 1, 1.25, 1.5 r: 34, 37, 34, 37
-    (at 1.5 r the hand-on-hip's left hips, whose depth grows into the pelvis, find peaks
-    inside the window: their mean error 2.1 → 3.9 %); 4, 6, 8 steps: 39, 37, 35; rank 8:
-    39; the peak itself 26, a depth-weighted centroid 33, the point of the top nearest the
-    node 17.
+    Measured on the bench's cases (20k points; cases meeting the junction target, of 63,
+    14 before on seeds 1–3 and 14 on held-out seeds 4–6; the step applied to the finished
+    skeletons' branch nodes): a tolerance of 4, 5, 6, 8, 10, 12 % gave 36, 37, 37, 39, 39,
+    38 on seeds 1–3 and 33, 32, 34, 34, 37, 37 on seeds 4–6 (2 and 3 %: 31 and 35 on
+    seeds 1–3); at 5 % and without the enclosure test, which changes none of these counts,
+    a window of 0.75, 1, 1.25, 1.5 r gave 34, 37, 34, 37 on seeds 1–3 (at 1.5 r the
+    hand-on-hip's left hips, whose depth grows into the pelvis, find peaks inside the
+    window: their mean error 2.1 → 3.9 %); 4, 6, 8 steps: 39, 37, 35; rank 8: 39; the peak
+    itself 26, a depth-weighted centroid 33, the point of the top nearest the node 17.
 
     Parameters
     ----------
