@@ -32,8 +32,8 @@ the surface missing in patches. Both systems get the same points. Figures, per c
   (`skeleton.junctions.ball_centre`, the centroid of the top of the depth field) run on a
   dense noiseless sample of the mesh (200k points) from the true joint, with the joint's
   depth as the window. A branch node at the medial junction is that far from the joint
-  however well it is extracted: pelvis 0.13–0.19 %, humanoid chest 1.6–2.0 % (crouch
-  2.03 %), quadruped hips 2.4 %, chest 4.4 %. A joint whose depth grows out of the window
+  however well it is extracted: pelvis 0.07–0.20 %, humanoid chest 1.5–1.8 % (crouch
+  2.2 %), quadruped hips 2.6 %, chest 4.3 %. A joint whose depth grows out of the window
   (the hand-on-hip's left hip, beside the pelvis) has no junction ball of its own and no
   floor line;
 - end error: the same for the true end joints and the skeleton's ends;

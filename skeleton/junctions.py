@@ -257,19 +257,19 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     Bench, 63 cases of seeds 1–3 (20k points): the humanoid's pelvis nodes lay 0.4–2.8 %
     of the height from the joint (45 of 54 within 2 %), now 0.1–1.9 % (54); its chest
     nodes 0.3–8.5 % (13; 18 % on the wave with holes at seed 2, which loses its head), now
-    1.4–3.2 % (39; the floor, the centre of the top on the mesh
-    itself, is 1.6–2.0 %: bench_skeleton's junction_floor); cases meeting the junction
-    target 14 → 37, the node p95 target 56 → 59. Held-out seeds 4–6: 14 → 32, pelvis 40 →
-    51 of 54, chest 16 → 37. The branches' axes do not place a junction better: where two
-    of them meet (within 0.25 r, at more than 30°) inside the top, within r of the node,
-    the meeting point is 2.3–3.3 % from the chest joint; the humanoid's arms leave the
-    chest along the shoulders' line, 18 mm above the joint, and a quadruped's legs pass a
-    leg's breadth beside its trunk's axis. A node whose depth grows out of the window (a
-    hip beside a pelvis) or whose top is not enclosed (a junction of tubes of even
-    thickness) stays. The quadruped's joints are not at its medial junctions (floor 2.4 %
-    at the hips, 4.4 % at the chest): there the nodes, which the collapse had left 0.3–3.3
-    and 0.7–8.0 % off (11 and 7 of 18 within 2 %, seeds 1–6), are now 1.7–2.6 and 4.0–4.7 %
-    off (5 and 0).
+    1.4–3.0 % (41; the floor, the centre of the top on the mesh itself, is 1.5–2.2 %:
+    bench_skeleton's junction_floor); cases meeting the junction target 14 → 39, the node
+    p95 target 56 → 59, the others unchanged. Held-out seeds 4–6: 14 → 37, pelvis 40 → 51
+    of 54, chest 16 → 42; node p95 52 → 54. The branches' axes do not place a junction
+    better: where two of them meet (within 0.25 r, at more than 30°) inside the top, within
+    r of the node, the meeting point is 2.3–3.3 % from the chest joint; the humanoid's arms
+    leave the chest along the shoulders' line, 18 mm above the joint, and a quadruped's
+    legs pass a leg's breadth beside its trunk's axis. A node whose depth grows out of the
+    window (a hip beside a pelvis) or whose top is not enclosed (a junction of tubes of
+    even thickness) stays. The quadruped's joints are not at its medial junctions (floor
+    2.6 % at the hips, 4.3 % at the chest): there the nodes, which the collapse had left
+    0.3–3.3 and 0.7–8.0 % off (11 and 7 of 18 within 2 %, seeds 1–6), are now 2.0–2.7 and
+    4.1–4.6 % off (1 and 0).
 
     The node moves along the skeleton, so it can land on a node of one of its branches
     (the samples include the nodes themselves) or pass over some: on the bench's humanoid
@@ -289,8 +289,8 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     off. A chest cannot come much nearer than 2 %: from the figures' meshes, the largest
     ball inscribed in the humanoid's chest is centred 6 mm above the chest joint, the
     quadruped's 8 mm behind it, and the depth between joint and centre is flat (15.3 and
-    16.0 mm on the humanoid, within `tolerance`); the centre of the top is 1.6–2.0 % of the
-    height from the humanoid's chest joint over the six poses, 4.4 % from the quadruped's.
+    16.0 mm on the humanoid, within `tolerance`); the centre of the top is 1.5–2.2 % of the
+    height from the humanoid's chest joint over the six poses, 4.3 % from the quadruped's.
 
     Parameters
     ----------
