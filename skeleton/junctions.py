@@ -475,6 +475,7 @@ def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.1, 
             return grid[top.ravel()].mean(0)
     return None
 
+
 def _lowest_on_the_way(b: int, along: np.ndarray, pred: np.ndarray, sel: np.ndarray,
                        on_edge: np.ndarray, depth0: float) -> np.ndarray:
     """Lowest depth on the skeleton path from node `b` to each sample of the edges `sel`.
