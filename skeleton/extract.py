@@ -48,9 +48,10 @@ from skeleton.model import Skeleton
 from skeleton.neighbourhood import default_k, local_delaunay_one_rings
 from skeleton.ends import refine_ends
 from skeleton.junctions import centre_junctions, merge_close_branch_nodes, refine_junctions, split_junctions
-from skeleton.simplification import (SimplificationParams, cluster_contracted, collapse_to_skeleton, node_means,
-                                     adjacency_sets, point_to_skeleton_distances, prune_short_branches,
-                                     refine_embedding, zip_spurious_cycles)
+from skeleton.simplification import (RING_MARGIN, SimplificationParams, adjacency_sets, cluster_contracted,
+                                     collapse_to_skeleton, narrow_cycle_nodes, node_means,
+                                     point_to_skeleton_distances, prune_short_branches, refine_embedding,
+                                     zip_spurious_cycles)
 
 #: Smallest cloud (or component) that is skeletonised.
 MIN_POINTS = 50
@@ -542,12 +543,18 @@ def _prune(P: np.ndarray, normals: np.ndarray, C: np.ndarray, labels: np.ndarray
            count: int, sparams: SimplificationParams) -> tuple[np.ndarray, np.ndarray, int]:
     """Remove spurious short branches (`prune_short_branches`) and renumber. Pruning sees the
     nodes where the contraction put them (means of the contracted positions `C`); the
-    radii come from the refined embedding, which is computed again after pruning."""
+    radii, and the cycles that `zip_spurious_cycles` may close, come from the refined
+    embedding (the zip's own view), which is computed again after pruning. A ring's score
+    moves with the radii that pruning leaves (the sitting cat2 of TOSCA: 2.76 before,
+    2.38 after pruning, 2.58 with a leg kept, across `cycle_factor` 2.5), so the rings
+    taken are those below `RING_MARGIN` × `cycle_factor`."""
     anchors = node_means(C, labels, count)
-    radii = _radii(P, labels, refine_embedding(P, normals, labels, anchors, sparams.anchor_weight),
-                   edges, count)
+    refined = refine_embedding(P, normals, labels, anchors, sparams.anchor_weight)
+    radii = _radii(P, labels, refined, edges, count)
+    rings = narrow_cycle_nodes(refined, edges, radii, RING_MARGIN * sparams.cycle_factor)
     labels, edges = prune_short_branches(anchors, edges, radii, labels, sparams.prune_factor,
-                                         sparams.support_fraction)
+                                         sparams.support_fraction, sparams.keep_factor,
+                                         sparams.keep_share, rings)
     return _compact(labels, edges)
 
 

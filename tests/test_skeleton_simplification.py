@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 
 from skeleton.junctions import centre_junctions, merge_close_branch_nodes, split_junctions
-from skeleton.simplification import collapse_to_skeleton, prune_short_branches, zip_spurious_cycles
+from skeleton.simplification import (collapse_to_skeleton, narrow_cycle_nodes, prune_short_branches,
+                                     zip_spurious_cycles)
 
 from skeleton_shapes import capsule_union, torus
 
@@ -40,6 +41,51 @@ def test_short_spur_is_pruned_and_its_points_go_to_the_junction():
     thin[np.isin(labels, [11, 12, 13, 14, 15])] = 1
     _, e2 = prune_short_branches(nodes, edges, radii, thin, prune_factor=0.5, support_fraction=0.1)
     assert not np.isin(e2, [11, 12, 13, 14, 15]).any()
+
+
+def _star_with_head(head_length: float, head_points: int):
+    """`_star` whose spur is a one-node "head" `head_length` mm above the junction holding
+    `head_points` points (the other 16 nodes 10 each)."""
+    nodes, edges = _star()
+    nodes[-1] = [0.0, 0.0, head_length]
+    counts = np.full(len(nodes), 10)
+    counts[-1] = head_points
+    return nodes, edges, np.repeat(np.arange(len(nodes)), counts)
+
+
+def test_a_short_leaf_holding_many_points_is_kept_unless_it_hangs_from_a_narrow_ring():
+    # a head 1.5 radii from its junction (the collapse drew the chest up to it) holding 30
+    # of the 190 points (16 %): kept with keep_factor 1.4, keep_share 5 %, where the length
+    # rule alone (keep_share 0) removes it
+    nodes, edges, labels = _star_with_head(15.0, 30)
+    radii = np.full(len(nodes), 10.0)
+    head = len(nodes) - 1
+    _, kept = prune_short_branches(nodes, edges, radii, labels, 2.0, 0.1, keep_factor=1.4, keep_share=0.05)
+    assert (kept == head).any(1).sum() == 1
+    _, gone = prune_short_branches(nodes, edges, radii, labels, 2.0, 0.1, keep_factor=1.4, keep_share=0.0)
+    assert not (gone == head).any()
+    # ... not when it holds few points (5 of 165, 3 %), nor when it is shorter than
+    # keep_factor radii (12 mm), nor when its junction is on a ring that
+    # zip_spurious_cycles may close (the ring's tip becomes the end instead)
+    for length, held, rings in ((15.0, 5, None), (12.0, 30, None), (15.0, 30, np.arange(len(nodes)) == 0)):
+        nodes, edges, labels = _star_with_head(length, held)
+        _, out = prune_short_branches(nodes, edges, radii, labels, 2.0, 0.1, keep_factor=1.4, keep_share=0.05,
+                                      rings=rings)
+        assert not (out == head).any(), (length, held)
+
+
+def test_narrow_cycle_nodes_are_those_the_zip_closes():
+    # the head loop of the zip test below (6 mm wide on a body of radius 10) and a ring of
+    # radius 40 through the same junction (node 0, at the origin)
+    left = _chain([0, -3, 0], [0, -3, 60], 4)
+    right = _chain([0, 3, 60], [0, 3, 0], 4)
+    a = np.linspace(0, 2 * np.pi, 12, endpoint=False)[1:]
+    wide = np.column_stack([40 * np.cos(a) - 40, np.zeros(11), 40 * np.sin(a)])
+    nodes = np.array([np.zeros(3), *left, np.array([0, 0, 66.0]), *right, *wide])
+    ring = [0, *range(10, 21)]
+    edges = [[i, i + 1] for i in range(9)] + [[9, 0]] + [[ring[i], ring[(i + 1) % 12]] for i in range(12)]
+    narrow = narrow_cycle_nodes(nodes, np.array(edges), np.full(len(nodes), 10.0), cycle_factor=2.5)
+    assert narrow[:10].all() and not narrow[10:].any()
 
 
 def test_narrow_loop_is_zipped_from_its_tip_and_a_wide_one_kept():
