@@ -38,6 +38,16 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
        26.7 mm = 11.4 % of the height from the true end; from 2 r back it goes to the toe
        stub, 12.2 mm = 5.2 % with step 3; the hole took the foot's last 13 mm, the nearest
        point left is 9.6 mm = 4.1 % from the true end, so no end inside the cloud is nearer).
+       When the end node already lies within r of that tip point, the direction from it to
+       the tip is its offset across the limb rather than the limb's, and the axis is taken
+       from the node 2 r back instead (hand_on_hip with noise, seed 3: a 67-point end node on
+       the back of the head 7 mm below its top, its neighbour the whole head, r = 15 mm; the
+       axis from the end node leaned 65 degrees off the head's, the cap of step 3 took the
+       head's side and the end went 6.6 mm below the true one, 2.26 % of the height; with the
+       axis from 2 r back it is 0.75 %). Bench, worst end per case: seeds 1-3 within 2 %
+       58 -> 59 of 63, held-out seeds 4-6 51 -> 52 (wave/noise seed 5 6.14 -> 0.99 %,
+       quadruped/noise seed 6 6.58 % from 13.49); the largest losses hand_on_hip/noise
+       seed 1 1.33 -> 1.73 % and hand_on_hip/missing seed 4 4.46 -> 4.97 % (off either way).
     2. A first estimate. The tip is found among the points of the end node and its neighbour
        that lie within r/2 of the axis (the 90th percentile of their distance along the axis,
        robust to noise), ρ is fitted to the points of the cap (lateral² = 2ρδ − δ² at depth
@@ -111,6 +121,9 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         else:
             far = points[ids[np.argmax(np.linalg.norm(points[ids] - nodes[cur], axis=1))]]
         axis = far - nodes[e]
+        if np.linalg.norm(axis) < r:
+            # the end node already sits at the tip: the way to it is its offset across the limb
+            axis = far - nodes[cur]
         if np.linalg.norm(axis) == 0:
             continue
         axis /= np.linalg.norm(axis)

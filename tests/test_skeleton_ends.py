@@ -45,3 +45,22 @@ def test_a_bent_foot_is_followed_to_its_toe_when_two_nodes_lie_side_by_side_over
     edges, radii, surface, normals = _path(pts, nodes, labels, 6.0)
     out = refine_ends(pts, labels, nodes, edges, radii, surface, normals)
     assert np.linalg.norm(out[0] - (0, -25, 10)) < 1.5
+
+
+def test_an_end_node_already_at_the_tip_takes_the_limbs_axis_from_further_back():
+    # A tube of radius 10 whose round tip is centred at (0, 0, 100); a small end node holds
+    # the points of the cap above z = 104 on one side (x > 3), its neighbour the rest of the
+    # top. The tip is then ~ 6 mm from the end node, across the limb: an axis from the end
+    # node to the tip leans ~ 45 degrees, its cap takes the tube's side and the end lands
+    # 2-3 mm below the cap's centre; taken from the node 2 r back, the axis is the tube's.
+    pts = capsule_union([((0, 0, 0), (0, 0, 100), 10.0)], 4000, seed=1)
+    labels = np.clip(np.round((pts[:, 2] - 10) / 20), 0, 4).astype(np.int64)
+    small = (pts[:, 2] > 104) & (pts[:, 0] > 3)
+    labels[small] = 5
+    nodes = np.vstack([np.column_stack([np.zeros(5), np.zeros(5), [10.0, 30.0, 50.0, 70.0, 90.0]]),
+                       pts[small].mean(0)])
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [4, 5]])
+    radii = np.array([10.0, 10.0, 10.0, 10.0, 10.0, 4.0])
+    rings = local_delaunay_one_rings(pts, 10)
+    out = refine_ends(pts, labels, nodes, edges, radii, rings.edges, rings.normals)
+    assert np.linalg.norm(out[5] - (0, 0, 100)) < 1.0
