@@ -284,6 +284,18 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     junction and end errors are unchanged and the node p95 drops where a node folded
     back is gone (humanoid rest with noise 0.48 → 0.42 %, crouch with holes 1.48 → 1.38 %).
 
+    Last, two neighbouring branch nodes left within `gap` × r of each other (the larger r)
+    are one node at their midpoint, unless they share a neighbour (the merge would close
+    a cycle of three into an edge): the collapse can leave a junction of four branches as
+    two nodes of three, `merge_close_branch_nodes` merges them only when the path between
+    them is short, and both halves then climb to the centre of the same ball. Bench, 20k
+    points: the humanoid's chest as two nodes 0.4–0.5 mm apart on rest with 0.3 % noise at
+    seed 6, hand on hip with noise at seed 2 and crouch with noise at seed 2 (topology
+    right now, 58 → 59 of 63 on seeds 1–3, 53 → 54 on seeds 4–6); hand on hip, clean, seed
+    2 had met the topology target only because its chest was two nodes where its left hip
+    had gone into the pelvis (three branch nodes, as expected, two of them wrong): now it
+    counts two. No other case changes.
+
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
     off. A chest cannot come much nearer than 2 %: from the figures' meshes, the largest
@@ -390,6 +402,20 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
         for v in list(adj[b]):
             if np.linalg.norm(nodes[v] - out[b]) < gap * float(radii[b]):
                 _absorb(b, v, adj, deg, owner)
+    # two halves of one junction that went to the same ball are one node
+    for b in branch.tolist():
+        for v in sorted(adj[b]):
+            if (v > b and deg[v] > 2 and not (adj[b] & adj[v])
+                    and np.linalg.norm(out[v] - out[b]) < gap * float(max(radii[b], radii[v]))):
+                out[b] = 0.5 * (out[b] + out[v])
+                for w in adj[v] - {b}:
+                    adj[w].discard(v)
+                    adj[w].add(b)
+                    adj[b].add(w)
+                adj[b].discard(v)
+                adj[v] = set()
+                deg[b] += deg[v] - 2
+                owner[owner == v] = b
     kept = np.nonzero(owner == np.arange(len(nodes)))[0]
     if len(kept) == len(nodes):
         return labels.copy(), out, edges.copy(), radii.copy()

@@ -174,3 +174,30 @@ def test_ball_centre_of_a_tube_is_none_and_of_a_ball_its_centre():
     pts = capsule_union([((0, 0, -0.1), (0, 0, 0.1), 20.0), ((0, 0, 0), (0, 0, 150), 8.0)], 20000, seed=12)
     centre = ball_centre(cKDTree(pts), np.array([4.0, -3.0, 5.0]), 16.0)
     assert centre is not None and np.linalg.norm(centre) < 1.0, centre
+
+
+def test_two_halves_of_a_junction_in_one_ball_become_one_node():
+    # a chest: a ball of radius 18 with four tubes (radius 6) up, down, left and right. The
+    # collapse left its junction as two valence-3 nodes 8 mm apart, each holding two tubes
+    # (humanoid rest, 0.3 % noise, seed 6: the chest as two nodes 0.4 mm apart after both
+    # went to the centre of the same ball). They are one junction of valence 4.
+    shape = [((0, 0, -0.1), (0, 0, 0.1), 18.0), ((0, 0, 0), (0, 0, 150), 6.0),
+             ((0, 0, 0), (0, 0, -150), 6.0), ((0, 0, 0), (150, 0, 0), 6.0), ((0, 0, 0), (-150, 0, 0), 6.0)]
+    pts = capsule_union(shape, 20000, seed=13)
+    nodes = [np.array([0.0, 0, 4]), np.array([0.0, 0, -4])]
+    edges = [[0, 1]]
+    for joint, (a, b) in ((0, ((0, 0, 25), (0, 0, 140))), (0, ((25, 0, 4), (140, 0, 0))),
+                          (1, ((0, 0, -25), (0, 0, -140))), (1, ((-25, 0, -4), (-140, 0, 0)))):
+        start = len(nodes)
+        nodes += _chain(a, b, 8)
+        edges += [[joint, start]] + [[start + i, start + i + 1] for i in range(7)]
+    nodes, edges = np.array(nodes), np.array(edges)
+    radii = np.full(len(nodes), 6.0)
+    radii[:2] = 18.0
+    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
+    out_labels, out, out_edges, out_radii = centre_junctions(pts, labels, nodes, edges, radii)
+    deg = np.bincount(out_edges.ravel(), minlength=len(out))
+    assert sorted(deg[deg > 2].tolist()) == [4], deg
+    (b,) = np.nonzero(deg > 2)[0]
+    assert np.linalg.norm(out[b]) < 1.5, out[b]
+    assert len(out) == len(nodes) - 1 and len(out_radii) == len(out) and out_labels.max() == len(out) - 1
