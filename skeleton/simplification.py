@@ -34,8 +34,8 @@ are not connected on the surface stay apart. The steps:
 4. Clean-up rules, all scale free (lengths compared with the local radius):
    `prune_short_branches` removes a leaf branch (leaf to the first node of valence ≠ 2)
    shorter than `prune_factor` × the local radius at its junction (`keep_factor` × it
-   when the branch holds `keep_share` of the points: a head that a hole or the noise
-   shortened), or holding fewer than `support_fraction` × the median points of the leaf
+   when the branch holds `keep_share` of the points but less than the median leaf branch:
+   a head that a hole or the noise shortened), or holding fewer than `support_fraction` × the median points of the leaf
    branches, and gives its points to the junction. Lengths are measured between the
    nodes' contracted positions (a strip of surface that the collapse left hanging sits on
    the axis there, but on the surface once refined); the local radius is the largest
@@ -87,9 +87,10 @@ class SimplificationParams:
         A leaf branch holding fewer than this × the median points of the leaf branches is
         removed (step 4).
     keep_factor, keep_share : float
-        A leaf branch holding at least `keep_share` of the component's points is removed only
-        when shorter than `keep_factor` × the junction's radius, if its junction is on no
-        cycle that `zip_spurious_cycles` may close (step 4, `prune_short_branches`).
+        A leaf branch holding at least `keep_share` of the component's points (and fewer than
+        the median leaf branch) is removed only when shorter than `keep_factor` × the
+        junction's radius, if its junction is on no cycle that `zip_spurious_cycles` may
+        close (step 4, `prune_short_branches`).
     merge_factor : float
         Branch nodes closer than this × their larger radius along the skeleton are merged.
         On the bench's figures the two halves of a split chest or hip junction lie 1.0–2.4
@@ -441,32 +442,37 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     holding fewer than `support_fraction` × the median number of points of the leaf branches
     (a strip of surface left hanging, not a limb; counted when there are ≥ 3 leaf branches).
 
-    A leaf branch holding at least `keep_share` of all the points is a part of the shape,
-    not a bump of its surface, and is removed only when shorter than `keep_factor` (instead
-    of `prune_factor`) radii, unless its junction is on one of the `rings`. A head on its
-    thin neck is such a leaf, but when the collapse draws the chest junction up towards it
-    (a shoulder and upper arm taken into the junction through a hole; the noise) it can
-    come out shorter than 2 radii. Measured on bench_skeleton's figures at 20k points: the
-    heads lost that way were 1.67–1.98 r long and held 4.4–9.4 % of the points (wave with
-    10 % missing, seeds 2, 4, 6; tpose with 10 % missing, seed 6; wave with noise, seed 4;
-    hand on hip with noise, seed 6), the other leaves removed by length over seeds 1–3 at
-    most 2.3 % (noise spurs, rims of holes, stubs of arms cut off at the shoulder, whose arm
-    `extract.join_limb` joins, 1.5–2.2 %) but for an upper arm cut at the elbow (crouch with
-    holes, seed 3; 1.88 r, 4.3 %; kept now, the case unchanged). Topology over seeds 1–3
-    58 → 58 of 63 (wave with holes, seed 2, has its head back, 3 → 4 ends, end error
-    77 → 24 %: its forearm stays a piece that `join_limb` refuses), held-out seeds 4–6
-    53 → 58, no case worse. On the real shapes (bench_real_shapes) the short leaves holding
-    many points are the ears of Cao's horse_v1987 (a 2000-point cloud: 3.3 and 4.6 % but
-    1.12–1.20 r long, hence `keep_factor` 1.4), fingers (< 0.9 %), dog ears (1.2–1.7 %) and
-    legs of TOSCA's lying dog7 (6.0–8.7 %, 1.21–1.48 r) and sitting victoria21 (10.7 %,
-    1.97 r, a leaf at its seat); with the rule dog7 has 5 ends instead of 3 (tips reached
-    0.33 → 0.67), victoria21 3 instead of 2 (its match from victoria0 maps 0 of its 2 tips
-    instead of 1), Cao's eagle 11 instead of 10, the rest unchanged. A head that a hole
-    also made into a narrow loop (up the neck and back: rest and tpose with holes, seed 1;
-    1.86 and 1.56 r) hangs from a ring that `zip_spurious_cycles` closes, which turns the
-    ring's tip into the head's end; the leaf kept as well makes a third junction, so a
-    leaf whose junction is on a ring that may be zipped (`rings`) is judged by
-    `prune_factor` alone.
+    A leaf branch holding at least `keep_share` of all the points, but fewer than the
+    median leaf branch, is a part of the shape, not a bump of its surface, and is removed
+    only when shorter than `keep_factor` (instead of `prune_factor`) radii, unless its
+    junction is on one of the `rings`. A head on its thin neck is such a leaf, but when
+    the collapse draws the chest junction up towards it (a shoulder and upper arm taken
+    into the junction through a hole; the noise) it can come out shorter than 2 radii.
+    Measured on bench_skeleton's figures at 20k points: the heads lost that way were
+    1.67–1.98 r long and held 4.4–9.4 % of the points, 0.33–0.89 of the median leaf (wave
+    with 10 % missing, seeds 2, 4, 6; tpose with 10 % missing, seed 6; wave with noise,
+    seed 4; hand on hip with noise, seed 6), the other leaves removed by length over seeds
+    1–3 at most 2.3 % (noise spurs, rims of holes, stubs of arms cut off at the shoulder,
+    whose arm `extract.join_limb` joins, 1.5–2.2 %) but for an upper arm cut at the elbow
+    (crouch with holes, seed 3; 1.88 r, 4.3 %; kept now, the case unchanged). Topology
+    over seeds 1–3 58 → 58 of 63 (wave with holes, seed 2, has its head back, 3 → 4 ends,
+    end error 77 → 24 %: its forearm stays a piece that `join_limb` refuses), held-out
+    seeds 4–6 53 → 58, no case worse. A leaf holding more than the median leaf yet this
+    short is a whole limb whose contracted points bunched up: the right leg of the crouch
+    at 0.5 mm noise, seed 3 (bench_joints: 1.90 r, 15 % of the points, 1.51 × the median,
+    in 3 nodes); kept, its pelvis node lay 17 mm off and the union of bench_joints' poses
+    found none of the hips and knees (found 1.0 → 0.44, 3 false joints), so it is judged by
+    `prune_factor` as before. On the real shapes (bench_real_shapes) the short leaves
+    holding many points are the ears of Cao's horse_v1987 (a 2000-point cloud: 3.3 and
+    4.6 % but 1.12–1.20 r long, hence `keep_factor` 1.4), fingers (< 0.9 %), dog ears
+    (1.2–1.7 %), the legs of TOSCA's lying dog7 (1.57–2.27 × the median) and a leaf at
+    the seat of the sitting victoria21 (10.7 %, 1.97 r, 1.72 × the median); of the 31
+    shapes only dog7 changes, 3 → 4 ends (tips reached 0.33 → 0.5; its match from dog0
+    maps 0 of 3 tips instead of 1 of 2). A head that a hole also made
+    into a narrow loop (up the neck and back: rest and tpose with holes, seed 1; 1.86 and
+    1.56 r) hangs from a ring that `zip_spurious_cycles` closes, which turns the ring's tip
+    into the head's end; the leaf kept as well makes a third junction, so a leaf whose
+    junction is on a ring that may be zipped (`rings`) is judged by `prune_factor` alone.
 
     Shortest first, one at a time, until none is left; the removed nodes' points go to the
     junction. A component that is a single path is never shortened.
@@ -502,8 +508,8 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
             # The junction's own radius can be tiny when it holds few points; its other
             # neighbours see the same cross-section.
             local = max(radii[junction], max(radii[x] for x in adj[junction] if x != path[-2]))
-            kept = (keep_share > 0 and held >= keep_share * len(labels) and length >= keep_factor * local
-                    and not (rings is not None and rings[junction]))
+            kept = (keep_share > 0 and keep_share * len(labels) <= held < typical
+                    and length >= keep_factor * local and not (rings is not None and rings[junction]))
             spurious = (length < prune_factor * local and not kept) or held < support_fraction * typical
             if spurious and (best is None or length < best[0]):
                 best = (length, path)

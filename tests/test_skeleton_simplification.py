@@ -64,10 +64,12 @@ def test_a_short_leaf_holding_many_points_is_kept_unless_it_hangs_from_a_narrow_
     assert (kept == head).any(1).sum() == 1
     _, gone = prune_short_branches(nodes, edges, radii, labels, 2.0, 0.1, keep_factor=1.4, keep_share=0.0)
     assert not (gone == head).any()
-    # ... not when it holds few points (5 of 165, 3 %), nor when it is shorter than
-    # keep_factor radii (12 mm), nor when its junction is on a ring that
-    # zip_spurious_cycles may close (the ring's tip becomes the end instead)
-    for length, held, rings in ((15.0, 5, None), (12.0, 30, None), (15.0, 30, np.arange(len(nodes)) == 0)):
+    # ... not when it holds few points (5 of 165, 3 %), nor more than the median leaf (60:
+    # a whole limb bunched up by the contraction), nor when it is shorter than keep_factor
+    # radii (12 mm), nor when its junction is on a ring that zip_spurious_cycles may close
+    # (the ring's tip becomes the end instead)
+    for length, held, rings in ((15.0, 5, None), (15.0, 60, None), (12.0, 30, None),
+                                (15.0, 30, np.arange(len(nodes)) == 0)):
         nodes, edges, labels = _star_with_head(length, held)
         _, out = prune_short_branches(nodes, edges, radii, labels, 2.0, 0.1, keep_factor=1.4, keep_share=0.05,
                                       rings=rings)
