@@ -13,7 +13,8 @@ its one-ring, W_H,i = W_H0 √(A_i,0 / A_i,t), so points that have already colla
 in place (Au et al., section 4.1). L_t is the cotangent Laplacian at the current positions
 with the input's connectivity. The process stops when the total one-ring area has shrunk
 below `area_ratio_stop` of its start, or, once below `collapsed_ratio`, when an iteration
-shrinks it by less than `slowdown` (the cross-sections are gone), or after `max_iter`.
+shrinks it by less than `slowdown` (the cross-sections are gone), or after `max_iter`; an
+iteration that shrinks it by less than `stall` is discarded (`ContractionParams`).
 
 Scale: the cotangent Laplacian is dimensionless, so W_L / W_H balances two lengths and the
 result does not depend on the unit. It is not area-normalised, though: on a tube of radius r
@@ -81,6 +82,25 @@ class ContractionParams:
         Stop once Σ A_t / Σ A_0 < collapsed_ratio and an iteration shrank it by less than a
         factor slowdown: the cross-sections have collapsed and further steps would only
         shorten the curves.
+    stall : float
+        Once Σ A_t / Σ A_0 < collapsed_ratio, an iteration that shrinks it by less than this
+        factor (less than 5 %) is discarded and ends the contraction: it collapses nothing
+        and only carries the contracted cloud along: on the crouched humanoid with noise
+        (seed 3) the seventh iteration shrinks the area by 1.7 % (0.0589 -> 0.0579) while moving
+        the points by a median 5.8 % of the bounding diagonal, 2.8 times the step before,
+        all the same way (the mean move is 0.98 of the mean move length: the torso, held by
+        small attraction weights, sags 28 mm towards the feet, whose collapsed rings hold
+        them); the contracted cloud's centroid is carried 21.7 mm off the input's, 6.2 mm
+        when the iteration is discarded. Bench, 20k points (cases meeting topology / node
+        p95 / junctions / ends): seeds 1-3 59 / 59 / 40 / 59 -> 62 / 59 / 42 / 59 of 63
+        (hand_on_hip clean and missing seed 2 right, the left hip no longer fused into the
+        pelvis; wave missing seed 2 keeps its head), held-out 4-6 59 / 54 / 40 / 57 -> 62 /
+        57 / 41 / 57 (crouch noise seed 6 p95 1.42 -> 0.68 %, junction 8.58 -> 2.08 %;
+        quadruped clean seed 4 p95 1.99 -> 0.50 %); node mean unchanged. Worse: crouch noise
+        seed 3 p95 0.82 -> 0.92 %, tpose noise seed 5 end 0.45 -> 1.64 %, quadruped missing
+        seed 4 end 2.18 -> 3.88 % (off target before). Discarding every iteration that stops
+        on `slowdown` (shrinking the area by 5-20 %) instead lost the quadruped's tail with
+        10 % missing (seed 3) and fused hand_on_hip missing seed 3's left hip into the pelvis.
     """
 
     wl0_scale: float = 5.0e-4
@@ -93,6 +113,7 @@ class ContractionParams:
     min_spread: float = 0.95
     collapsed_ratio: float = 0.5
     slowdown: float = 0.8
+    stall: float = 0.95
 
 
 @dataclass
@@ -172,6 +193,10 @@ def contract(points: np.ndarray, triangles: np.ndarray,
         spreads.append(spread / prev_spread)
         if ratio < params.collapsed_ratio and spread < params.min_spread * prev_spread:
             reason = "shrank_lengthwise"
+            it -= 1
+            break
+        if ratio < params.collapsed_ratio and ratio > params.stall * prev:
+            reason = "stalled"
             it -= 1
             break
         prev_spread = spread

@@ -32,3 +32,17 @@ def test_contraction_does_not_depend_on_the_unit():
     m = contract(pts / 1000.0, rings.triangles)
     assert m.iterations == mm.iterations
     np.testing.assert_allclose(m.positions * 1000.0, mm.positions, atol=1e-3)
+
+
+def test_an_iteration_that_shrinks_the_area_by_under_5_percent_is_discarded():
+    # The crouched humanoid with noise (seed 3): its seventh iteration shrinks the total
+    # one-ring area by 1.7 % while the torso sags 28 mm towards the feet; kept, the contracted
+    # cloud's centroid ends 21.7 mm (9 % of the height) off the input's, discarded 6.2 mm.
+    from sim.figures import make_figure, sample_cloud
+
+    fig = make_figure("humanoid", "crouch")
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=3)
+    res = contract(pts, local_delaunay_one_rings(pts, 12).triangles)
+    assert res.stop_reason == "stalled"
+    drift = np.linalg.norm((res.positions - pts).mean(0))
+    assert drift < 0.04 * fig.height_mm
