@@ -14,6 +14,25 @@ def _chain(a, b, k: int) -> list[np.ndarray]:
     return [np.asarray(a, float) + t * np.subtract(b, a) for t in np.linspace(0, 1, k)]
 
 
+def _centred(pts, nodes: list, edges: list, branches, radii_of: dict[int, float], radius: float):
+    """`centre_junctions` on a skeleton: `nodes` and `edges` (lists) with `branches` added,
+    each (node it leaves, first point, last point, node count) a straight chain of nodes.
+    Nodes get `radius` but those in `radii_of` (index: mm); each point is labelled with its
+    nearest node. Returns the output nodes, edges, valences, labels and radii."""
+    nodes, edges = list(nodes), list(edges)
+    for joint, a, b, k in branches:
+        start = len(nodes)
+        nodes += _chain(a, b, k)
+        edges += [[joint, start]] + [[start + i, start + i + 1] for i in range(k - 1)]
+    nodes, edges = np.array(nodes), np.array(edges)
+    radii = np.full(len(nodes), radius)
+    for i, r in radii_of.items():
+        radii[i] = r
+    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
+    out_labels, out, out_edges, out_radii = centre_junctions(pts, labels, nodes, edges, radii)
+    return out, out_edges, np.bincount(out_edges.ravel(), minlength=len(out)), out_labels, out_radii
+
+
 def _y_over_a_ball(trunk_top: list[float]):
     """A Y: a trunk down the z axis and two arms up at 45°, meeting at the origin, with a
     ball of radius 25 mm (the deepest part of the shape) on the trunk 15 mm below the
@@ -110,7 +129,6 @@ def test_junction_does_not_move_into_a_deeper_ball_beyond_a_waist():
     assert np.linalg.norm(out[b]) < 5.0, out[b]
 
 
-
 def test_junction_in_no_ball_does_not_move_into_a_branchs_tube():
     # a ball of radius 18 mm (a pelvis) with a leg (radius 9) along +x, and the skeleton of
     # a junction that the contraction left off the medial axis, 5 mm under the ball's
@@ -126,16 +144,8 @@ def test_junction_in_no_ball_does_not_move_into_a_branchs_tube():
     pts = capsule_union(shape, 20000, seed=9)
     nodes = [c, np.array([10.0, -6.5, 0.0]), *_chain((20, 0, 0), (140, 0, 0), 11)]
     edges = [[0, 1]] + [[i, i + 1] for i in range(1, 12)]
-    for d in ((0, 0, 1), (0, 0, -1)):
-        start = len(nodes)
-        nodes += _chain(c + 8 * np.array(d), c + 140 * np.array(d), 12)
-        edges += [[0, start]] + [[start + i, start + i + 1] for i in range(11)]
-    nodes, edges = np.array(nodes), np.array(edges)
-    radii = np.full(len(nodes), 7.0)
-    radii[0] = 17.0
-    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
-    _, out, out_edges, _ = centre_junctions(pts, labels, nodes, edges, radii)
-    deg = np.bincount(out_edges.ravel(), minlength=len(out))
+    out, _, deg, _, _ = _centred(pts, nodes, edges, [(0, c + 8 * np.array(d), c + 140 * np.array(d), 12)
+                                                     for d in ((0, 0, 1), (0, 0, -1))], {0: 17.0}, 7.0)
     (b,) = np.nonzero(deg > 2)[0]
     assert np.linalg.norm(out[b]) < 3.0, out[b]
 
@@ -150,18 +160,9 @@ def test_junction_on_a_flat_ridge_goes_to_the_centre_of_its_top():
     shape = [((-6, 0, 0), (6, 0, 0), 16.0), ((0, 0, 0), (0, 0, 200), 10.0),
              ((8, 0, 0), (8, 0, -200), 8.0), ((-8, 0, 0), (-8, 0, -200), 8.0)]
     pts = capsule_union(shape, 20000, seed=10)
-    nodes = [np.array([5.0, 0, 0])]
-    edges = []
-    for a, b in (((0, 0, 25), (0, 0, 190)), ((8, 0, -25), (8, 0, -190)), ((-8, 0, -25), (-8, 0, -190))):
-        start = len(nodes)
-        nodes += _chain(a, b, 8)
-        edges += [[0, start]] + [[start + i, start + i + 1] for i in range(7)]
-    nodes, edges = np.array(nodes), np.array(edges)
-    radii = np.full(len(nodes), 9.0)
-    radii[0] = 16.0
-    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
-    _, out, out_edges, _ = centre_junctions(pts, labels, nodes, edges, radii)
-    deg = np.bincount(out_edges.ravel(), minlength=len(out))
+    out, _, deg, _, _ = _centred(pts, [np.array([5.0, 0, 0])], [],
+                                 [(0, a, b, 8) for a, b in (((0, 0, 25), (0, 0, 190)), ((8, 0, -25), (8, 0, -190)),
+                                                            ((-8, 0, -25), (-8, 0, -190)))], {0: 16.0}, 9.0)
     (b,) = np.nonzero(deg > 2)[0]
     assert np.linalg.norm(out[b]) < 1.5, out[b]
 
@@ -185,19 +186,10 @@ def test_two_halves_of_a_junction_in_one_ball_become_one_node():
              ((0, 0, 0), (0, 0, -150), 6.0), ((0, 0, 0), (150, 0, 0), 6.0), ((0, 0, 0), (-150, 0, 0), 6.0)]
     pts = capsule_union(shape, 20000, seed=13)
     nodes = [np.array([0.0, 0, 4]), np.array([0.0, 0, -4])]
-    edges = [[0, 1]]
-    for joint, (a, b) in ((0, ((0, 0, 25), (0, 0, 140))), (0, ((25, 0, 4), (140, 0, 0))),
-                          (1, ((0, 0, -25), (0, 0, -140))), (1, ((-25, 0, -4), (-140, 0, 0)))):
-        start = len(nodes)
-        nodes += _chain(a, b, 8)
-        edges += [[joint, start]] + [[start + i, start + i + 1] for i in range(7)]
-    nodes, edges = np.array(nodes), np.array(edges)
-    radii = np.full(len(nodes), 6.0)
-    radii[:2] = 18.0
-    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
-    out_labels, out, out_edges, out_radii = centre_junctions(pts, labels, nodes, edges, radii)
-    deg = np.bincount(out_edges.ravel(), minlength=len(out))
+    branches = [(0, (0, 0, 25), (0, 0, 140), 8), (0, (25, 0, 4), (140, 0, 0), 8),
+                (1, (0, 0, -25), (0, 0, -140), 8), (1, (-25, 0, -4), (-140, 0, 0), 8)]
+    out, _, deg, out_labels, out_radii = _centred(pts, nodes, [[0, 1]], branches, {0: 18.0, 1: 18.0}, 6.0)
     assert sorted(deg[deg > 2].tolist()) == [4], deg
     (b,) = np.nonzero(deg > 2)[0]
     assert np.linalg.norm(out[b]) < 1.5, out[b]
-    assert len(out) == len(nodes) - 1 and len(out_radii) == len(out) and out_labels.max() == len(out) - 1
+    assert len(out) == 2 + 4 * 8 - 1 and len(out_radii) == len(out) and out_labels.max() == len(out) - 1
