@@ -391,7 +391,8 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
                 passed.append(v)
                 v = int(pred[row, v])
             for v in passed[::-1]:
-                _absorb(b, v, adj, deg, owner)
+                if deg[v] == 2:
+                    _absorb(b, v, adj, deg, owner)
         # now in the junction's ball: to the centre of its top, off the skeleton's edges
         centre = ball_centre(tree, out[b], float(radii[b]), top, rank)
         if centre is not None:
@@ -400,22 +401,14 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             continue
         # neighbours left beside the moved node
         for v in list(adj[b]):
-            if np.linalg.norm(nodes[v] - out[b]) < gap * float(radii[b]):
+            if deg[v] == 2 and np.linalg.norm(nodes[v] - out[b]) < gap * float(radii[b]):
                 _absorb(b, v, adj, deg, owner)
     # two halves of one junction that went to the same ball are one node
     for b in branch.tolist():
         for v in sorted(adj[b]):
-            if (v > b and deg[v] > 2 and not (adj[b] & adj[v])
-                    and np.linalg.norm(out[v] - out[b]) < gap * float(max(radii[b], radii[v]))):
+            if (v > b and deg[v] > 2 and np.linalg.norm(out[v] - out[b]) < gap * float(max(radii[b], radii[v]))
+                    and _absorb(b, v, adj, deg, owner)):
                 out[b] = 0.5 * (out[b] + out[v])
-                for w in adj[v] - {b}:
-                    adj[w].discard(v)
-                    adj[w].add(b)
-                    adj[b].add(w)
-                adj[b].discard(v)
-                adj[v] = set()
-                deg[b] += deg[v] - 2
-                owner[owner == v] = b
     kept = np.nonzero(owner == np.arange(len(nodes)))[0]
     if len(kept) == len(nodes):
         return labels.copy(), out, edges.copy(), radii.copy()
@@ -528,21 +521,22 @@ def _lowest_on_the_way(b: int, along: np.ndarray, pred: np.ndarray, sel: np.ndar
     return np.maximum(from_0, from_1).ravel()
 
 
-def _absorb(b: int, v: int, adj: list[set[int]], deg: np.ndarray, owner: np.ndarray) -> None:
-    """Merge valence-2 node `v`, a neighbour of `b`, into `b` (in `adj` and `owner`), unless
-    its other neighbour is a neighbour of `b` already (the merge would lose a cycle)."""
-    if v not in adj[b] or deg[v] != 2 or owner[v] != v:
-        return
-    (other,) = adj[v] - {b}
-    if other in adj[b]:
-        return
-    owner[v] = b
+def _absorb(b: int, v: int, adj: list[set[int]], deg: np.ndarray, owner: np.ndarray) -> bool:
+    """Merge node `v`, a neighbour of `b`, into `b` (in `adj`, `deg` and `owner`), unless they
+    share a neighbour (the merge would lose a cycle). Returns whether it was merged."""
+    if v not in adj[b] or owner[v] != v:
+        return False
+    others = adj[v] - {b}
+    if others & adj[b]:
+        return False
     owner[owner == v] = b
-    adj[b].discard(v)
-    adj[b].add(other)
-    adj[other].discard(v)
-    adj[other].add(b)
+    for w in others:
+        adj[w].discard(v)
+        adj[w].add(b)
+    adj[b] = (adj[b] - {v}) | others
     adj[v] = set()
+    deg[b] += deg[v] - 2
+    return True
 
 
 def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
