@@ -360,7 +360,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
         # crotch, at the surface, is deep only a little way in)
         there = max(depth0, float(on_edge[start].max(initial=0.0)))
         low = np.where(start, np.inf, on_edge)
-        low = np.concatenate([[np.inf], _lowest_on_the_way(b, along[row], pred[row], sel, low, np.inf)[keep]])
+        low = np.concatenate([[np.inf], _lowest_on_the_way(b, along[row], pred[row], sel, low)[keep]])
         cand, entry = np.vstack([nodes[b], cand[keep]]), np.concatenate([[b], entry[keep]])
         depth = np.concatenate([[depth0], on_edge.ravel()[keep]])
         # only a maximum inside the search counts: along a trunk that thickens away from
@@ -496,21 +496,22 @@ def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.1, 
 
 
 def _lowest_on_the_way(b: int, along: np.ndarray, pred: np.ndarray, sel: np.ndarray,
-                       on_edge: np.ndarray, depth0: float) -> np.ndarray:
+                       on_edge: np.ndarray) -> np.ndarray:
     """Lowest depth on the skeleton path from node `b` to each sample of the edges `sel`.
 
     The path runs along the shortest-path tree from b to one end of the sample's edge, then
     along the edge; of its two ends, the one that keeps the path deeper. Nodes the tree
-    does not reach through `sel` block the path (−inf).
+    does not reach through `sel` block the path (−inf); b itself does not bound it (the
+    caller gives the samples round b an infinite depth where they should not either).
 
     `along`, `pred` : (N,) path length from b and predecessor of each node (dijkstra);
     `on_edge` : (S + 1, M) depth of the samples t = 0 … 1 of the M edges `sel` (M, 2);
-    `depth0` : the depth at b. Returns (S + 1) · M values, in the order of `on_edge.ravel()`.
+    Returns (S + 1) · M values, in the order of `on_edge.ravel()`.
     """
     edge_of = {(int(u), int(w)): i for i, (u, w) in enumerate(sel.tolist())}
     edge_of.update({(w, u): i for (u, w), i in list(edge_of.items())})
     low = np.full(len(along), -np.inf)
-    low[b] = depth0
+    low[b] = np.inf
     lowest = on_edge.min(0)
     for v in np.argsort(along).tolist():
         p = int(pred[v])
