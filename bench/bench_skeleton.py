@@ -140,10 +140,16 @@ def topology(nodes: np.ndarray, edges: np.ndarray) -> dict[str, int]:
             "cycles": int(len(edges) - used.sum() + n_comp), "components": n_comp}
 
 
+def true_graph(fig) -> tuple[np.ndarray, np.ndarray]:
+    """The ground truth's edges (the bones and the pose's loop-closing edges) and the
+    degree of each joint in them."""
+    gt_edges = np.array(list(fig.bones) + list(fig.extra_edges))
+    return gt_edges, np.bincount(gt_edges.ravel(), minlength=len(fig.joints))
+
+
 def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
     """Quality figures of a skeleton graph against the figure's ground truth (module doc)."""
-    gt_edges = np.array(list(fig.bones) + list(fig.extra_edges))
-    gdeg = np.bincount(gt_edges.ravel(), minlength=len(fig.joints))
+    gt_edges, gdeg = true_graph(fig)
     height = fig.height_mm
     edges = np.asarray(edges, np.int64).reshape(-1, 2)
     deg = np.bincount(edges.ravel(), minlength=len(nodes))
@@ -195,8 +201,7 @@ def junction_floor(fig, n: int = 200000, seed: int = 0) -> dict[str, float]:
     from scipy.spatial import cKDTree
     from skeleton.junctions import ball_centre
     tree = cKDTree(sample_cloud(fig, n, seed=seed)[0])
-    gt_edges = np.array(list(fig.bones) + list(fig.extra_edges))
-    gdeg = np.bincount(gt_edges.ravel(), minlength=len(fig.joints))
+    _, gdeg = true_graph(fig)
     out = {}
     for j in np.nonzero(gdeg > 2)[0]:
         joint = fig.joints[j]
