@@ -236,6 +236,11 @@ def _bfs_order(a: CollapsedGraph, root: int) -> list[int]:
 MAX_VISITS = 500_000
 
 
+def _budget(max_visits: int | None, exhaustive: bool) -> float:
+    """Partial assignments `match_graphs` may visit (no limit for an exhaustive search)."""
+    return math.inf if exhaustive or max_visits is None else max_visits
+
+
 class _Exhausted(Exception):
     """The search's budget is spent (or the greedy descent reached its solution)."""
 
@@ -318,7 +323,7 @@ def match_graphs(a: CollapsedGraph, b: CollapsedGraph, root_a: int | None = None
         still[k] = still[k + 1] + sum(floor[i] for group in decided_at[k].values() for i in group)
 
     greedy = [False]
-    budget = math.inf if exhaustive or max_visits is None else max_visits
+    budget = _budget(max_visits, exhaustive)
 
     def recurse(k: int, error: float) -> None:
         visited[0] += 1
@@ -527,7 +532,7 @@ def match_skeletons(nodes_a: np.ndarray, edges_a: np.ndarray, nodes_b: np.ndarra
         nodes_b, edges_b = merge_junctions(nodes_b, edges_b, junction_merge * extent)
     options = dict(length_weight=length_weight, tolerance=tolerance, exhaustive=exhaustive,
                    max_visits=max_visits)
-    budget = math.inf if max_visits is None or exhaustive else max_visits
+    budget = _budget(max_visits, exhaustive)
     a = collapse(nodes_a, edges_a)
     root_a = central_key_node(a)
     b = collapse(nodes_b, edges_b)
