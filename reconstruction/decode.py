@@ -178,9 +178,18 @@ def _wrapped_phase(stack: np.ndarray, indices: tuple[int, ...]) -> tuple[np.ndar
             if abs(weight) > 1e-9:  # 4-step: half the weights are exactly 0
                 cv2.scaleAdd(f, float(weight), acc, dst=acc)
     phi = cv2.phase(c, s)  # atan2(s, c) in [0, 2 pi)
-    modulation = cv2.magnitude(s, c)
-    modulation *= np.float32(2.0 / n)
-    return phi, modulation
+    return phi, _amplitude(s, c) * np.float32(2.0 / n)
+
+
+def _amplitude(s: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """sqrt(s² + c²), float32, the same to the bit wherever `s` and `c` lie in memory.
+
+    Not ``cv2.magnitude``: its vector loop fuses the multiply-add and its scalar loop does
+    not, and which pixels take which depends on the arrays' addresses. The same stack
+    decoded twice in one process gave qualities 1 ulp apart on 0.3-0.6 % of the pixels
+    (394-805 of 130k on a quick-demo view), and the merge weighs points by quality, so two
+    merges of one session differed by 1e-8 mm. numpy rounds each product and sum alike."""
+    return np.sqrt(s * s + c * c)
 
 
 def _decode_phase_axis(stack: np.ndarray, ax: AxisLayout, min_contrast: float

@@ -31,10 +31,12 @@ scenes", CVPR 2015 (pose graph with line processes, as in open3d's multiway regi
 """
 from __future__ import annotations
 
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -179,6 +181,37 @@ class MergeResult:
     timings_s: dict[str, float] = field(default_factory=dict)
 
 
+# -- reproducibility --------------------------------------------------------------------------
+
+_SERIAL_LOCK = threading.RLock()
+
+
+@contextmanager
+def serial_open3d() -> Iterator[None]:
+    """Run open3d on one thread inside the block, so that its results are the same to the bit.
+
+    open3d (0.20, TBB) sums its parallel reductions in the order its threads finish (ICP's
+    normal equations: the same pair registered 20 times on 2 cores gave transforms up to
+    6e-15 apart in 9 of them) and its RANSAC threads draw from one shared generator
+    (``segment_plane`` with a fixed seed found a view's table plane 0.03-0.1 mm off in 37
+    of 100 calls), so two merges of one session kept different table points and differed
+    by up to 0.03 mm in pose. On one thread both are the same every call.
+
+    The limit is process-wide (``o3d.utility.set_max_threads``): open3d calls of other
+    threads also run on one thread meanwhile; the lock keeps two merges from lifting each
+    other's limit. The previous limit is restored on exit. Also a decorator
+    (``@serial_open3d()``)."""
+    import open3d as o3d
+
+    with _SERIAL_LOCK:
+        before = o3d.utility.get_max_threads()
+        o3d.utility.set_max_threads(1)
+        try:
+            yield
+        finally:
+            o3d.utility.set_max_threads(before)
+
+
 # -- table ----------------------------------------------------------------------------------
 
 def remove_table(cloud: TriangulatedCloud, margin_mm: float, plane: np.ndarray | None = None
@@ -190,6 +223,7 @@ def remove_table(cloud: TriangulatedCloud, margin_mm: float, plane: np.ndarray |
     return _subset(cloud, height > margin_mm)
 
 
+@serial_open3d()
 def find_table_plane(points: np.ndarray, *, band_mm: float = 5.0, max_tilt_deg: float = 3.0,
                      distance_mm: float = 0.3, seed: int = 0) -> np.ndarray:
     """The table plane (a, b, c, d), normal up, from world points near z = 0 (RANSAC).
@@ -276,6 +310,7 @@ def _overlaps(pcds: list, voxel_mm: float, distance_mm: float) -> np.ndarray:
     return np.minimum(out, out.T)
 
 
+@serial_open3d()
 def refine_poses(clouds: list[TriangulatedCloud], priors: list[ViewPose], opt: MergeOptions
                  ) -> tuple[list[np.ndarray], list[dict[str, Any]]]:
     """World-frame corrections of each view by pairwise ICP and a pose graph anchored on the
@@ -472,7 +507,9 @@ def poisson_mesh(cloud: MergedCloud, depth: int, trim_quantile: float = 0.02):
     `trim_quantile` of vertices removed (where Poisson closes holes far from the points)."""
     import open3d as o3d
 
-    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud.to_open3d(), depth=depth)
+    # One thread: on more, two meshes of the same cloud differ (n_threads=1 makes them equal).
+    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud.to_open3d(), depth=depth,
+                                                                          n_threads=1)
     dens = np.asarray(dens)
     mesh.remove_vertices_by_mask(dens < np.quantile(dens, trim_quantile))
     return mesh

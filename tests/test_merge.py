@@ -184,3 +184,46 @@ def test_icp_corrects_encoder_errors(session, figure):
                          rms(merge_views(clouds, bad, MergeOptions())))
     assert off > 1.5 * truth
     assert fixed < truth + 0.25 * (off - truth), (truth, off, fixed)
+
+
+# -- reproducibility: the same views give the same cloud to the bit ----------------------------
+
+def _at_offset(a: np.ndarray, offset: int) -> np.ndarray:
+    """A copy of float32 `a` starting `offset` floats past a 64-byte boundary of a new buffer."""
+    buf = np.empty(a.size + 32, np.float32)
+    start = (-buf.ctypes.data // 4) % 16 + offset
+    out = buf[start:start + a.size].reshape(a.shape)
+    out[...] = a
+    return out
+
+
+def test_decoded_amplitude_does_not_depend_on_where_the_arrays_lie():
+    """cv2.magnitude gave 1-ulp different amplitudes for the same values at other addresses
+    (so the same stack decoded twice gave different qualities, hence merge weights)."""
+    from reconstruction.decode import _amplitude
+
+    rng = np.random.default_rng(1)
+    s, c = (rng.normal(0, 50, (270, 480)).astype(np.float32) for _ in range(2))
+    ref = _amplitude(_at_offset(s, 0), _at_offset(c, 0))
+    for offset_s, offset_c in ((0, 4), (1, 0), (3, 7), (8, 8), (5, 13)):
+        got = _amplitude(_at_offset(s, offset_s), _at_offset(c, offset_c))
+        assert np.array_equal(got, ref), (offset_s, offset_c, int((got != ref).sum()))
+    assert np.allclose(ref, np.hypot(s, c), rtol=1e-6, atol=0)
+
+
+def test_merging_the_same_views_again_gives_the_same_cloud_to_the_bit(session):
+    """On several threads open3d's ICP sums and RANSAC draws vary call to call: two merges of
+    one session kept different table points and poses 1e-15-0.03 mm apart."""
+    import open3d as o3d
+
+    clouds = [load_partial(session.directory / v["cloud"]) for v in session.views]
+    poses = [session.pose(v["index"]) for v in session.views]
+    threads = o3d.utility.get_max_threads()
+    first = merge_views(clouds, poses)
+    assert o3d.utility.get_max_threads() == threads, "the thread limit is restored"
+    assert len(first.pairs) >= 3 and len(first.cloud) > 5000
+    for _ in range(2):
+        again = merge_views(clouds, poses)
+        assert np.array_equal(np.array(again.world_from_camera), np.array(first.world_from_camera))
+        for name in ("points", "normals", "colours", "quality", "support"):
+            assert np.array_equal(getattr(again.cloud, name), getattr(first.cloud, name)), name
