@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from skeleton.ends import refine_ends
+from skeleton.ends import _geodesic_tip, refine_ends
 from skeleton.neighbourhood import local_delaunay_one_rings
 
 from skeleton_shapes import capsule_union
@@ -64,3 +64,32 @@ def test_an_end_node_already_at_the_tip_takes_the_limbs_axis_from_further_back()
     rings = local_delaunay_one_rings(pts, 10)
     out = refine_ends(pts, labels, nodes, edges, radii, rings.edges, rings.normals)
     assert np.linalg.norm(out[5] - (0, 0, 100)) < 1.0
+
+
+def _two_way_graph(length_b: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points on two paths from a source at the origin: a straight one 40 mm along +x in
+    0.5 mm steps, and one of 100 steps that zigzags in the y–z plane for `length_b` mm
+    along the path while getting only 25 mm away in space. Returns the points and D's edges."""
+    a = np.column_stack([np.arange(1, 81) * 0.5, np.zeros(80), np.zeros(80)])
+    step, rise = length_b / 100, 0.25                    # along the path, and along y
+    side = np.sqrt(step * step - rise * rise)            # zigzag across y, along z
+    k = np.arange(1, 101)
+    b = np.column_stack([np.zeros(100), rise * k, side * (k % 2)])
+    points = np.vstack([np.zeros((1, 3)), a, b])
+    ia, ib = 1 + np.arange(80), 81 + np.arange(100)
+    edges = np.vstack([np.column_stack([np.r_[0, ia[:-1]], ia]), np.column_stack([np.r_[0, ib[:-1]], ib])])
+    return points, edges
+
+
+def test_of_two_tips_equally_far_along_the_surface_the_one_farther_in_space_is_taken():
+    # A head's dome and its snout lie at the same surface distance from the neck (0.2 %
+    # apart on the noisy dog, seed 6); the snout sticks out farther. A tip clearly farther
+    # along the surface (5 %: a bent foot's toe beyond its heel) is still taken.
+    for length_b, tip in ((40.2, (40.0, 0.0, 0.0)), (42.0, None)):
+        points, edges = _two_way_graph(length_b)
+        everything = np.arange(len(points))
+        got = _geodesic_tip(points, edges, everything, np.array([0]), everything[1:], np.zeros(3))
+        if tip is None:
+            assert got == len(points) - 1                  # the zigzag's far end
+        else:
+            assert np.allclose(points[got], tip)
