@@ -31,8 +31,10 @@ scenes", CVPR 2015 (pose graph with line processes, as in open3d's multiway regi
 """
 from __future__ import annotations
 
+import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -310,6 +312,23 @@ def _overlaps(pcds: list, voxel_mm: float, distance_mm: float) -> np.ndarray:
     return np.minimum(out, out.T)
 
 
+def _register_pair(source, target, opt: MergeOptions) -> tuple[np.ndarray, np.ndarray, Any]:
+    """Coarse-to-fine point-to-plane ICP of `source` onto `target` (open3d clouds, world
+    frame under the priors) from the identity: (4, 4) transform, its (6, 6) information at
+    the finest distance, and the last pass's open3d result (fitness, inlier RMSE in mm)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    T = np.eye(4)
+    for dist in opt.icp_distances_mm:
+        res = reg.registration_icp(source, target, dist, T, reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(opt.icp_tolerance, opt.icp_tolerance,
+                                                              opt.icp_iterations))
+        T = res.transformation
+    info = reg.get_information_matrix_from_point_clouds(source, target, opt.icp_distances_mm[-1], T)
+    return T, info, res
+
+
 @serial_open3d()
 def refine_poses(clouds: list[TriangulatedCloud], priors: list[ViewPose], opt: MergeOptions
                  ) -> tuple[list[np.ndarray], list[dict[str, Any]]]:
@@ -350,15 +369,12 @@ def refine_poses(clouds: list[TriangulatedCloud], priors: list[ViewPose], opt: M
         graph.edges.append(reg.PoseGraphEdge(i, anchor, np.eye(4), _prior_information(prior, opt),
                                              uncertain=False))
     pairs = []
-    for i, j in sorted(chosen):
-        T = np.eye(4)
-        for dist in opt.icp_distances_mm:
-            res = reg.registration_icp(pcds[i], pcds[j], dist, T,
-                                       reg.TransformationEstimationPointToPlane(),
-                                       reg.ICPConvergenceCriteria(opt.icp_tolerance, opt.icp_tolerance,
-                                                                  opt.icp_iterations))
-            T = res.transformation
-        info = reg.get_information_matrix_from_point_clouds(pcds[i], pcds[j], fine, T)
+    order = sorted(chosen)
+    # open3d runs on one thread here (serial_open3d) but lets go of the GIL in ICP: the pairs
+    # go side by side, each one's result the same whichever thread registers it.
+    with ThreadPoolExecutor(max(1, min(len(order), os.cpu_count() or 1))) as pool:
+        registered = list(pool.map(lambda ij: _register_pair(pcds[ij[0]], pcds[ij[1]], opt), order))
+    for (i, j), (T, info, res) in zip(order, registered):
         graph.edges.append(reg.PoseGraphEdge(i, j, T, info, uncertain=True))
         pairs.append({"views": [i, j], "overlap": round(float(overlaps[i, j]), 4),
                       "fitness": round(float(res.fitness), 4),
