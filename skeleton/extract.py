@@ -22,7 +22,9 @@ Input rules
   (their ids belong to no node), except the pieces that continue one of its ends across
   a hole (a foot's toes cut off by a gap in the scan), whose skeletons are joined to that
   end (`attach_piece`), and the limbs that a hole cut off at their root (an arm at the
-  shoulder), joined to the body's skeleton as a branch (`join_limb`); ``"all"``
+  shoulder), joined to the body's skeleton as a branch (`join_limb`), and two ends
+  facing each other across a hole through a limb on a loop are joined (`join_facing_ends`,
+  after the pieces); ``"all"``
   skeletonises each component of at least `MIN_POINTS` points into one skeleton with
   several connected parts, ``"error"`` raises
   `ComponentsError`. Components of fewer than `MIN_POINTS` points (outliers) are always
@@ -263,6 +265,7 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
             edges = np.vstack([edges, pe + len(nodes), [[link[0], link[1] + len(nodes)]]])
             nodes = np.vstack([nodes, pn])
             radii = np.concatenate([radii, pr])
+        edges = join_facing_ends(upts, node_of, nodes, edges, radii)
     # back to input ids: every copy of a duplicate goes with its kept copy
     input_node = node_of[inverse]
     skipped = np.nonzero(input_node < 0)[0]
@@ -501,6 +504,67 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         if d.min() <= 2 * radii[b0]:
             b0 = int(snap[np.argmin(d)])
     return b0, p
+
+
+def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
+                     radii: np.ndarray) -> np.ndarray:
+    """Edges of a skeleton with each pair of ends that a hole cut apart joined again.
+
+    A hole across a limb that lies on a loop of the shape (the hand-on-hip's forearm, whose
+    hand closes the loop at the hip) leaves D in one piece, so no piece is joined
+    (`attach_piece`, `join_limb`): the skeleton has two ends facing each other across the
+    hole and the loop is lost. An end e is joined to another end b when the way from e to
+    the nearest of b's points (those of b and its neighbour) is within `ATTACH_CONE` of e's
+    axis (from the node ≈ 2 r back to e) and the gap, from e's points (e and its
+    neighbour) to b's, is shorter than e's branch (end to the first node of valence ≠ 2),
+    the second case of `attach_piece`. b's own axis is not asked for: a hole at an elbow
+    leaves the upper arm's end pointing along the upper arm, at right angles to the
+    forearm. Ends are taken in order, each at most once. Run on the skeleton with its
+    pieces joined (the end of a stump that a piece continues is no end any more: run before,
+    rest and hand_on_hip with 10 % missing, seeds 1 and 3, joined such a stump to another
+    end instead, end errors 1.2 -> 10-11 %). Bench: topology held-out seeds 4-6 62 -> 63
+    of 63 (that case alone changes), seeds 1-3 unchanged (62).
+
+    Measured (bench figures, 20k points): hand_on_hip with 10 % missing, seed 6, a hole took
+    the left forearm's 20 mm below the elbow: the forearm's end saw the elbow's 14 degrees
+    off its axis across a 21.7 mm gap (3.3 r) on a 56 mm branch; joined, the skeleton has the
+    figure's 4 ends, 3 branch nodes and 1 cycle (it had 6 ends, no cycle). Over seeds 1-3
+    (63 clouds) no other pair of ends comes within 54 degrees of an axis (the smallest: the
+    waving hand and the head, 72 mm apart at 54 degrees); the crouch's feet, 1.6-2.7 r
+    apart, and the dog's paws, 3.7-4.5 r, see each other 86-142 degrees off.
+
+    Parameters
+    ----------
+    points : (n, 3) mm ; labels : (n,) node of each point
+    nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm
+
+    Returns
+    -------
+    edges : (E', 2), with one edge per pair joined
+    """
+    adj = adjacency_sets(len(nodes), edges)
+    ends = [v for v in range(len(nodes)) if len(adj[v]) == 1]
+    own = {e: np.nonzero((labels == e) | (labels == next(iter(adj[e]))))[0] for e in ends}
+    joined: set[int] = set()
+    new = []
+    for e in ends:
+        r = float(max(radii[e], radii[next(iter(adj[e]))]))
+        if e in joined or len(own[e]) == 0 or not r > 0:
+            continue
+        back, length = _branch_back(nodes, adj, e, 2 * r)
+        axis = nodes[e] - nodes[back]
+        for b in ends:
+            if b == e or b in joined or len(own[b]) == 0:
+                continue
+            gaps, near = cKDTree(points[own[b]]).query(points[own[e]])
+            gap = float(gaps.min())
+            to_b = points[own[b][near[int(np.argmin(gaps))]]] - nodes[e]
+            cos = float(axis @ to_b) / max(float(np.linalg.norm(axis) * np.linalg.norm(to_b)), 1e-12)
+            if gap < length and cos >= np.cos(ATTACH_CONE):
+                new.append((e, b))
+                joined.update((e, b))
+                break
+    return np.vstack([edges, np.array(new, np.int64).reshape(-1, 2)]) if new else edges
 
 
 def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points: np.ndarray,

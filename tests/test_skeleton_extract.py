@@ -221,3 +221,25 @@ def test_a_thin_limb_cut_across_by_a_wide_hole_is_joined_to_its_end():
     assert len(res.component_sizes) == 2 and len(res.skipped_points) == 0
     assert len(s.ends()) == 3 and len(s.branch_nodes()) == 1 and s.component_count() == 1
     assert np.linalg.norm(s.nodes[s.ends()] - b, axis=1).min() < 0.02 * np.ptp(pts[:, 2])
+
+
+def test_a_ring_cut_across_by_a_hole_stays_a_ring():
+    # A 50 mm slab missing across a ring (core radius 200, tube 20): D stays in one piece,
+    # its skeleton is a path whose two ends face each other across the gap (about 10
+    # degrees off their axes). Joined, it is one cycle on the core circle again.
+    pts = torus(200.0, 20.0, 4000, seed=2)
+    pts = pts[~((pts[:, 0] > 0) & (np.abs(pts[:, 1]) < 25.0))] + OFFSET
+    res = run_extraction(pts)
+    s = res.skeleton
+    assert res.component_sizes == [len(pts)]
+    assert s.cycle_count() == 1 and len(s.ends()) == 0 and len(s.branch_nodes()) == 0
+    q = s.nodes - OFFSET
+    assert np.abs(np.hypot(q[:, 0], q[:, 1]) - 200.0).max() < 10.0
+
+
+def test_two_ends_side_by_side_are_not_joined():
+    # Legs of an arch, their surfaces 30 mm (2 radii) apart, like a crouch's feet: each
+    # end sees the other at right angles to its axis, so the arch keeps its two ends.
+    caps = [((0, 0, 0), (0, 0, 300), 15.0), ((60, 0, 0), (60, 0, 300), 15.0), ((0, 0, 300), (60, 0, 300), 15.0)]
+    s = extract_skeleton(capsule_union(caps, 5000, seed=3) + OFFSET)
+    assert len(s.ends()) == 2 and s.cycle_count() == 0
