@@ -544,7 +544,10 @@ def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     """
     adj = adjacency_sets(len(nodes), edges)
     ends = [v for v in range(len(nodes)) if len(adj[v]) == 1]
-    own = {e: np.nonzero((labels == e) | (labels == next(iter(adj[e]))))[0] for e in ends}
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(len(nodes) + 1))
+    own = {e: np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (e, next(iter(adj[e])))]) for e in ends}
+    trees = {e: cKDTree(points[own[e]]) for e in ends if len(own[e])}
     joined: set[int] = set()
     new = []
     for e in ends:
@@ -556,11 +559,13 @@ def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
         for b in ends:
             if b == e or b in joined or len(own[b]) == 0:
                 continue
-            gaps, near = cKDTree(points[own[b]]).query(points[own[e]])
+            gaps, near = trees[b].query(points[own[e]], distance_upper_bound=length)
             gap = float(gaps.min())
+            if not gap < length:
+                continue
             to_b = points[own[b][near[int(np.argmin(gaps))]]] - nodes[e]
             cos = float(axis @ to_b) / max(float(np.linalg.norm(axis) * np.linalg.norm(to_b)), 1e-12)
-            if gap < length and cos >= np.cos(ATTACH_CONE):
+            if cos >= np.cos(ATTACH_CONE):
                 new.append((e, b))
                 joined.update((e, b))
                 break
