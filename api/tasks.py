@@ -339,7 +339,9 @@ def _poisson_surface(ctx: JobContext, cloud: str, depth: int,
                         "the target skeleton was extracted from")
     pcd = o3d.io.read_point_cloud(str(ctx.store.path(cloud)), format="ply")
     if len(pcd.points) > 200_000:  # a depth-8 octree gains nothing from more
-        pcd = pcd.random_down_sample(200_000 / len(pcd.points))
+        # a seeded choice, not open3d's random_down_sample: the same cloud, the same mesh
+        pick = np.random.default_rng(0).choice(len(pcd.points), 200_000, replace=False)
+        pcd = pcd.select_by_index(np.sort(pick).tolist())
     estimated = not pcd.has_normals()
     if estimated:
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
@@ -347,7 +349,9 @@ def _poisson_surface(ctx: JobContext, cloud: str, depth: int,
         p, n = np.asarray(pcd.points), np.asarray(pcd.normals)
         if np.mean(np.einsum("ij,ij->i", n, p - p.mean(0)) > 0) < 0.5:
             pcd.normals = o3d.utility.Vector3dVector(-n)
-    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth)
+    # One thread: on more, two meshes of one cloud differ (79278 or 79279 triangles on the
+    # demo's walk), and so does every glb made from them.
+    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth, n_threads=1)
     density = np.asarray(density)
     # The least supported 2 % are the membrane Poisson stretches over open parts.
     mesh.remove_vertices_by_mask(density < np.quantile(density, 0.02))

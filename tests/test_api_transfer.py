@@ -324,6 +324,21 @@ def test_transfer_with_a_cloud_gives_a_skinned_glb_that_passes_the_khronos_valid
     assert np.allclose(np.array(pos.max)[[0, 2, 1]] * [1e3, -1e3, 1e3], [hi[0], lo[1], hi[2]], atol=8)
 
 
+def test_the_same_transfer_twice_gives_the_same_glb_to_the_byte(service, humanoid, bvh_id):
+    # open3d's Poisson on several threads gave two meshes of one cloud that differed (the
+    # demo's walk: 79278 or 79279 triangles); the job runs it on one.
+    c, _ = service
+    runs = [_run(c, animation=bvh_id, target=humanoid["skeleton"], cloud=humanoid["cloud"], format="glb",
+                 max_seconds=0.25, fps=12.0, poisson_depth=7) for _ in range(2)]
+    assert runs[0]["id"] != runs[1]["id"]
+    blobs = []
+    for job in runs:
+        assert job["state"] == "succeeded", job["error"]
+        art = c.get(f"/api/v1/artefacts/{job['result']}").json()
+        blobs.append(c.get(art["content_url"]).content)
+    assert len(blobs[0]) > 10000 and blobs[0] == blobs[1]
+
+
 def test_a_glb_clip_chosen_by_name_onto_the_target(service, humanoid):
     c, store = service
     r = _upload(c, FOX.read_bytes())  # its own upload: tests of a module may run in other workers
