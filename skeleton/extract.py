@@ -27,8 +27,10 @@ Input rules
   after the pieces); ``"all"``
   skeletonises each component of at least `MIN_POINTS` points into one skeleton with
   several connected parts, ``"error"`` raises
-  `ComponentsError`. Components of fewer than `MIN_POINTS` points (outliers) are always
-  left out and reported.
+  `ComponentsError`. Components of fewer than `MIN_POINTS` points (outliers) are left
+  out and reported, but for ``"largest"``'s fragments of at least k points (one
+  neighbourhood) that continue an end as `attach_piece` takes a piece: too small to
+  contract, such a fragment is one node (`_fragment`) joined to that end.
 
 The root of the skeleton is the branch node nearest the centroid of the cloud (any node
 if there is no branch node), a neutral choice that the matching stage may override.
@@ -245,6 +247,10 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
             if sizes[c] <= PIECE_FRACTION * sizes[big[0]]:
                 ids = np.nonzero(comp == c)[0]
                 pieces[c] = (ids, _component(upts, rings, ids, contraction, simplification, timings, counts))
+        for c in order:
+            if k <= sizes[c] < MIN_POINTS:
+                ids = np.nonzero(comp == c)[0]
+                pieces[int(c)] = (ids, _fragment(upts[ids], rings.normals[ids], simplification.anchor_weight))
         # A piece joined can carry the end that the next one continues (an arm cut off at
         # the shoulder and its hand cut off at the wrist), so the others are tried again.
         while pieces:
@@ -570,6 +576,29 @@ def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
                 joined.update((e, b))
                 break
     return np.vstack([edges, np.array(new, np.int64).reshape(-1, 2)]) if new else edges
+
+
+def _fragment(points: np.ndarray, normals: np.ndarray,
+              anchor_weight: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, ContractionResult]:
+    """A one-node skeleton of a fragment too small to contract (the same tuple as
+    `_component`): the point nearest its points' normal lines, pulled to their centroid
+    where the normals leave a direction free (`refine_embedding`), with the points' mean
+    distance to it as the radius. On the round tip of a limb the normal lines meet at the
+    centre of the tip, as `refine_ends` places an end; on a piece of a tube they meet on
+    its axis, at the centroid along it. Only `attach_piece` joins one (a one-node skeleton
+    has no end for `join_limb`'s test). Measured: the dog with 10 % missing, seed 3, holes
+    took its tail from 32 to 44 mm along its 60 mm and its last 8 mm (the nearest point
+    left 10 mm = 5.6 % of the height from the tail's end); the 22 points between were left
+    out and the tail ended at the hole's near side, 17.9 % of the height from its true end;
+    joined, 7.3 % (at their centroid: 7.0 %, but the centroid of a round tip's shell lies
+    beyond the tip's centre: 24 mm at the Y's 30 mm arm in the tests, 2.7 mm at the
+    normals' meeting point). No other bench cloud over seeds 1-6 has such a fragment
+    beyond an end (crouch/missing seed 4's 43 toe points lie behind an end at the heel)."""
+    labels = np.zeros(len(points), np.int64)
+    node = refine_embedding(points, normals, labels, points.mean(0)[None], anchor_weight)
+    radius = float(np.linalg.norm(points - node[0], axis=1).mean())
+    cres = ContractionResult(positions=np.repeat(node, len(points), 0), iterations=0, stop_reason="fragment")
+    return node, np.zeros((0, 2), np.int64), np.array([radius]), labels, cres
 
 
 def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points: np.ndarray,

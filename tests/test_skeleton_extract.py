@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from skeleton.errors import ComponentsError, InputError
-from skeleton.extract import centre_branch_nodes, extract_skeleton, run_extraction
+from skeleton.extract import MIN_POINTS, centre_branch_nodes, extract_skeleton, run_extraction
 from skeleton.neighbourhood import local_delaunay_one_rings
 from skeleton.preview import render_preview
 from skeleton.simplification import refine_embedding
@@ -243,3 +243,21 @@ def test_two_ends_side_by_side_are_not_joined():
     caps = [((0, 0, 0), (0, 0, 300), 15.0), ((60, 0, 0), (60, 0, 300), 15.0), ((0, 0, 300), (60, 0, 300), 15.0)]
     s = extract_skeleton(capsule_union(caps, 5000, seed=3) + OFFSET)
     assert len(s.ends()) == 2 and s.cycle_count() == 0
+
+
+def test_a_tip_too_small_to_contract_is_joined_at_the_centre_of_its_cap():
+    # A 48 mm slab missing across one arm of the Y (radius 30), from 30 mm short of the
+    # end of its axis to 18 mm beyond: the 43 points of the tip's cap left beyond it are a
+    # component too small to skeletonise (< MIN_POINTS). Their normal lines meet at the
+    # cap's centre (200, 0, 600), which becomes the arm's end; left out, the arm ended at
+    # the hole's near side, and at their centroid the end would lie 24 mm beyond.
+    pts = capsule_union(Y_SHAPE, 4000, seed=5)
+    a, b = np.array([0.0, 0.0, 400.0]), np.array([200.0, 0.0, 600.0])
+    length = np.linalg.norm(b - a)
+    along = (pts - a) @ ((b - a) / length)
+    pts = pts[~((along > length - 30) & (along < length + 18) & (pts[:, 0] > 0))] + OFFSET
+    res = run_extraction(pts)
+    s = res.skeleton
+    assert res.component_sizes[1] < MIN_POINTS and len(res.skipped_points) == 0
+    assert len(s.ends()) == 3 and len(s.branch_nodes()) == 1 and s.component_count() == 1
+    assert np.linalg.norm(s.nodes[s.ends()] - (b + OFFSET), axis=1).min() < 5.0
