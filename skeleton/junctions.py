@@ -120,12 +120,30 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     Of the qualifying pairs, the one whose meeting point is deepest is peeled off: a new
     node at m takes the pair's two branches and those of the node's points nearer to m
     than to the node, and is joined to the node. Repeated while some node qualifies.
+
     Measured on the bench's 21 cases (20k points), before the rule: on the hand-on-hip
     humanoid with noise and with holes, the hand and the left leg meet 1.0 r from the fused
     pelvis node, at the hip, at a depth of 0.61 and 0.86 r; at the chests of valence 4 the
     closest pairs meet 1.0–1.2 r from the node, but with a third axis through m (T-pose),
     at a depth of 1.06–1.2 r (hand-on-hip clean, wave with holes), or ahead of the node on
     both axes; no other node is split.
+
+    A meeting point nearer than `apart` × r to the node makes the node the pair's own
+    junction, and the other branches may have theirs beside it: the collapse fuses the
+    pelvis into the hip as well as the hip into the pelvis (hand on hip, 0.3 % noise, seed
+    6: one node of the spine, both legs and the hand, 1.2 % of the height from the hip
+    joint, where the hand's and the left leg's axes meet 0.40 r from it; `centre_junctions`
+    then took it with its four branches into the pelvis's ball, and the hip was lost, 6.67 %
+    from the nearest branch node). Such a pair qualifies by the tests above but the first
+    when the depth grows from the node out of a window of r round it and peaks within 2 r
+    (`_ball_beside`; there the pelvis's ball, 1.43 r away, 1.30 r deep where the node is
+    0.93 r) and neither of the pair's axes passes within `apart` × r of that peak (they end
+    at the node): then the node's other branches are peeled off, to a new node at the
+    peak. Of the 126 cases of seeds 1–6 (20k points), four have a pair meeting within
+    `apart` × r that passes the other tests: that hand on hip and three chests (human rest
+    and wave with holes, seeds 3 and 4, the quadruped's with holes, seed 6); only at rest s3
+    does the depth grow out of the window too (the chest node sits 1 r above the chest's
+    ball), and there the neck's axis runs 0.31 r from the ball's peak.
 
     Parameters
     ----------
@@ -159,7 +177,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     pi, pj = ci + ti * di, cj + tj * dj
                     m = 0.5 * (pi + pj)
                     dist = float(np.linalg.norm(m - nodes[b]))
-                    if np.linalg.norm(pi - pj) > 0.5 * r or not apart * r <= dist <= reach * r:
+                    if np.linalg.norm(pi - pj) > 0.5 * r or dist > reach * r:
                         continue
                     # past the node on neither axis, level with it on one: beside the node
                     ahead_i, ahead_j = (nodes[b] - ci) @ di - ti, (nodes[b] - cj) @ dj - tj
@@ -167,19 +185,27 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                         continue
                     # where a third branch's axis passes too, the whole junction is at m and
                     # the node is only misplaced (`refine_junctions` moves it)
-                    if any(np.linalg.norm((m - ck) - ((m - ck) @ dk) * dk) < apart * r
-                           for k, (_, ck, dk) in enumerate(axes) if k not in (i, j)):
+                    if any(_off_axis(m, ck, dk) < apart * r for k, (_, ck, dk) in enumerate(axes) if k not in (i, j)):
                         continue
                     depth = float(tree.query(m, rank)[0][-1])
                     # the inscribed ball at m is a limb's, smaller than the node's cross-section;
                     # two halves of one junction (a split chest) share its widest ball
                     if not depth_range[0] * r <= depth <= depth_range[1] * r:
                         continue
+                    moving, at = {fi, fj}, m
+                    if dist < apart * r:
+                        # the pair meets at the node: the node is their junction, and the
+                        # other branches' is a deeper ball beside it, if there is one
+                        at = _ball_beside(tree, nodes[b], r, rank)
+                        moving = adj[b] - moving
+                        # the pair ends at the node: the ball is on neither's axis
+                        if at is None or min(_off_axis(at, ci, di), _off_axis(at, cj, dj)) <= apart * r:
+                            continue
                     if best is None or depth > best[0]:
-                        best = (depth, b, fi, fj, m)
+                        best = (depth, b, moving, at)
         if best is None:
             return labels, nodes, edges
-        _, b, fi, fj, m = best
+        _, b, moving, m = best
         new = len(nodes)
         mine = np.nonzero(labels == b)[0]
         moved = mine[np.linalg.norm(points[mine] - m, axis=1) < np.linalg.norm(points[mine] - nodes[b], axis=1)]
@@ -188,7 +214,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         labels[moved] = new
         nodes = np.vstack([nodes, m])
         radii = np.append(radii, radii[b])
-        rewired = [[new if (a == b and c in (fi, fj)) else a, new if (c == b and a in (fi, fj)) else c]
+        rewired = [[new if (a == b and c in moving) else a, new if (c == b and a in moving) else c]
                    for a, c in edges.tolist()]
         edges = np.array(rewired + [[b, new]], np.int64)
 
@@ -196,7 +222,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
 def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
                      radii: np.ndarray, reach: float = 3.0, tolerance: float = 0.05, rank: int = 4,
                      samples: int = 10, gap: float = 0.25, waist: float = 0.1,
-                     ball: float = 0.75, top: float = 0.1
+                     ball: float = 0.75, top: float = 0.1, shallow: float = 0.5
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Move each branch node to the centre of the largest ball inscribed in its junction.
 
@@ -296,6 +322,22 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     had gone into the pelvis (three branch nodes, as expected, two of them wrong): now it
     counts two. No other case changes.
 
+    Then a branch node still less than `shallow` × r deep lies off the medial axis of all
+    its branches (a node on a tube's axis is about r deep, one in a junction's ball
+    deeper): it is where the collapse ran two branches together before they reached their
+    junction, and it goes into the nearest branch node along the skeleton (within `reach` ×
+    r), with the valence-2 nodes between them, unless that would lose a cycle (`_absorb`).
+    The path between them may lie on a cycle: `merge_close_branch_nodes` does not merge
+    across one, because a handle meets the body at a junction of its own (a hand on the
+    hip, beside the pelvis), but that junction lies inside the shape, on its branches'
+    axes. Bench, 20k points, after the steps above: the branch nodes of the 126 cases of
+    seeds 1–6 are 0.73–1.57 r deep (the hip where a hand rests 0.84–1.21 r), but for one
+    half of the hand on hip's chest, holding the neck and the hand's arm (0.3 % noise,
+    seeds 3 and 6: 0.39 and 0.28 r deep, 1.77 and 1.56 r along the skeleton from the other
+    half, on the hand's cycle); at seed 3 the chest then has its four branches and the
+    topology is right, at seed 6 only with `split_junctions`' hip beside the pelvis (its
+    three branch nodes had been a chest in two halves and the hip fused into the pelvis).
+
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
     off. A chest cannot come much nearer than 2 %: from the figures' meshes, the largest
@@ -317,6 +359,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     ball : float, least depth, in units of r, of the ball that a node in no ball moves into
     top : float, relative depth below the peak that still counts as the top of the ball
         (`ball_centre`'s tolerance)
+    shallow : float, a branch node less deep than this × r is merged into the nearest one
 
     Returns
     -------
@@ -409,6 +452,15 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             if (v > b and deg[v] > 2 and np.linalg.norm(out[v] - out[b]) < gap * float(max(radii[b], radii[v]))
                     and _absorb(b, v, adj, deg, owner)):
                 out[b] = 0.5 * (out[b] + out[v])
+    # a branch node left near the surface is no junction of the shape: it goes into the
+    # nearest junction along the skeleton
+    for b in branch.tolist():
+        if owner[b] == b and deg[b] > 2 and tree.query(out[b], rank)[0][-1] < shallow * float(radii[b]):
+            path = _path_to_junction(b, out, adj, deg)
+            if path and _length(out[path]) <= reach * float(radii[b]):
+                trial = [set(a) for a in adj], deg.copy(), owner.copy()
+                if all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
+                    adj, deg, owner = trial
     kept = np.nonzero(owner == np.arange(len(nodes)))[0]
     if len(kept) == len(nodes):
         return labels.copy(), out, edges.copy(), radii.copy()
@@ -473,19 +525,9 @@ def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.1, 
     (3,) float64 mm, or None when there is no enclosed top within the windows
     """
     for half, count in ((r, steps), (grow * r, int(round(grow * steps)))):
-        n = 2 * count + 1
-        ax = np.arange(-count, count + 1) * (half / count)
-        grid = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3) + x
-        depth = tree.query(grid, rank)[0][:, -1].reshape(n, n, n)
-        at = (count, count, count)
-        while True:
-            box = tuple(slice(max(i - 1, 0), i + 2) for i in at)
-            step = np.unravel_index(np.argmax(depth[box]), depth[box].shape)
-            up = tuple(int(s.start + k) for s, k in zip(box, step))
-            if depth[up] <= depth[at]:
-                break
-            at = up
-        if min(at) == 0 or max(at) == n - 1:
+        grid, depth = _depth_grid(tree, x, half, count, rank)
+        at = _climb(depth)
+        if at is None:
             return None
         labels, _ = ndimage.label(depth >= (1.0 - tolerance) * depth[at], structure=np.ones((3, 3, 3)))
         top = labels == labels[at]
@@ -493,6 +535,53 @@ def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.1, 
                 or top[:, :, 0].any() or top[:, :, -1].any()):
             return grid[top.ravel()].mean(0)
     return None
+
+
+def _off_axis(x: np.ndarray, c: np.ndarray, d: np.ndarray) -> float:
+    """Distance (mm) of the point `x` (3,) from the line through `c` (3,) along the unit `d`."""
+    w = x - c
+    return float(np.linalg.norm(w - (w @ d) * d))
+
+
+def _ball_beside(tree: cKDTree, x: np.ndarray, r: float, rank: int = 4, steps: int = 6,
+                 grow: float = 2.0) -> np.ndarray | None:
+    """Peak of a deeper ball beside `x` (3,) mm: where the steepest ascent of the depth (as
+    in `ball_centre`) from x stops in a window of half-size `grow` × `r` mm, when it leaves
+    the window of half-size r (the depth keeps growing past r, as from a hip into the
+    pelvis) but not the larger one; else None."""
+    if _climb(_depth_grid(tree, x, r, steps, rank)[1]) is not None:
+        return None
+    grid, depth = _depth_grid(tree, x, grow * r, int(round(grow * steps)), rank)
+    at = _climb(depth)
+    return None if at is None else grid[np.ravel_multi_index(at, depth.shape)]
+
+
+def _depth_grid(tree: cKDTree, x: np.ndarray, half: float, count: int,
+                rank: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic grid of half-size `half` mm centred on `x` (3,) mm, `count` cells from the
+    centre to a face: its points ((2 count + 1)³, 3) mm and the depth at each (distance to
+    the `rank`-th nearest point of `tree`), shaped (2 count + 1,) * 3."""
+    n = 2 * count + 1
+    ax = np.arange(-count, count + 1) * (half / count)
+    grid = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3) + x
+    return grid, tree.query(grid, rank)[0][:, -1].reshape(n, n, n)
+
+
+def _climb(depth: np.ndarray) -> tuple[int, ...] | None:
+    """Steepest ascent of a depth grid (`_depth_grid`) over the 26 neighbours of each cell
+    from its centre: the cell of the peak reached, or None when that lies on the grid's
+    boundary (the depth keeps growing out of the window)."""
+    at = tuple(k // 2 for k in depth.shape)
+    while True:
+        box = tuple(slice(max(i - 1, 0), i + 2) for i in at)
+        step = np.unravel_index(np.argmax(depth[box]), depth[box].shape)
+        up = tuple(int(s.start + k) for s, k in zip(box, step))
+        if depth[up] <= depth[at]:
+            break
+        at = up
+    if min(at) == 0 or max(at) == depth.shape[0] - 1:
+        return None
+    return at
 
 
 def _lowest_on_the_way(b: int, along: np.ndarray, pred: np.ndarray, sel: np.ndarray,
@@ -520,6 +609,25 @@ def _lowest_on_the_way(b: int, along: np.ndarray, pred: np.ndarray, sel: np.ndar
     from_0 = np.minimum(np.minimum.accumulate(on_edge, axis=0), low[sel[:, 0]][None])
     from_1 = np.minimum(np.minimum.accumulate(on_edge[::-1], axis=0)[::-1], low[sel[:, 1]][None])
     return np.maximum(from_0, from_1).ravel()
+
+
+def _path_to_junction(b: int, x: np.ndarray, adj: list[set[int]], deg: np.ndarray) -> list[int]:
+    """Nodes from branch node `b` through valence-2 nodes to the nearest other branch node
+    along the skeleton (nodes at `x` (N, 3) mm), b first; [] when no branch leads to one."""
+    best: list[int] = []
+    for first in sorted(adj[b]):
+        path, prev, cur = [b, first], b, first
+        while deg[cur] == 2:
+            prev, cur = cur, next(w for w in adj[cur] if w != prev)
+            path.append(cur)
+        if deg[cur] > 2 and cur != b and (not best or _length(x[path]) < _length(x[best])):
+            best = path
+    return best
+
+
+def _length(x: np.ndarray) -> float:
+    """Length of the polyline through the rows of `x` (k, 3), mm."""
+    return float(np.linalg.norm(np.diff(x, axis=0), axis=1).sum())
 
 
 def _absorb(b: int, v: int, adj: list[set[int]], deg: np.ndarray, owner: np.ndarray) -> bool:

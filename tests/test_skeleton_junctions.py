@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from skeleton.junctions import ball_centre, centre_junctions
+from skeleton.junctions import ball_centre, centre_junctions, split_junctions
 
 from skeleton_shapes import capsule_union
 
@@ -193,3 +193,69 @@ def test_two_halves_of_a_junction_in_one_ball_become_one_node():
     (b,) = np.nonzero(deg > 2)[0]
     assert np.linalg.norm(out[b]) < 1.5, out[b]
     assert len(out) == 2 + 4 * 8 - 1 and len(out_radii) == len(out) and out_labels.max() == len(out) - 1
+
+
+def test_branch_node_near_the_surface_goes_into_the_nearest_junction_across_a_cycle():
+    # a chest (a ball of radius 18 mm at the origin) with a spine down, a neck up and a
+    # right arm, and a left arm that runs out, down and back into the spine: a handle, as a
+    # hand on the hip closes one. The collapse left the chest as two nodes: one at the
+    # ball's centre with the spine and the right arm, and one 2.4 mm under the ball's
+    # surface, where the neck and the left arm ran together before they reached the chest
+    # (hand on hip, 0.3 % noise, seed 3: 4.4 mm deep, 0.39 of its radius, 20 mm from the
+    # chest node). It is in no junction of the shape; before the rule it stayed, and the
+    # chest counted two branch nodes. The path between them lies on the handle's cycle,
+    # which the merge keeps, and the junction where the handle meets the spine stays.
+    shape = [((0, 0, -0.1), (0, 0, 0.1), 18.0), ((0, 0, 0), (0, 0, -200), 10.0), ((0, 0, 0), (0, 0, 80), 6.0),
+             ((0, 0, 8), (-150, 0, 8), 6.0), ((0, 0, 8), (60, 0, 8), 6.0), ((60, 0, 8), (60, 0, -120), 6.0),
+             ((60, 0, -120), (0, 0, -120), 6.0)]
+    pts = capsule_union(shape, 20000, seed=14)
+    # chest, its shallow half, where the handle meets the spine; then the spine between the
+    # chest and that junction, and the handle from the shallow half round to it
+    nodes = [np.zeros(3), np.array([11.0, 0, 11]), np.array([0.0, 0, -120]),
+             *_chain((0, 0, -25), (0, 0, -100), 5),
+             *_chain((25, 0, 8), (60, 0, 8), 3), *_chain((60, 0, -10), (60, 0, -110), 5),
+             *_chain((40, 0, -120), (20, 0, -120), 2)]
+    edges = [[0, 1], [0, 3], [7, 2], [1, 8], [17, 2]] + [[i, i + 1] for i in (*range(3, 7), *range(8, 17))]
+    out, out_edges, deg, _, _ = _centred(pts, nodes, edges,
+                                         [(1, (4, 0, 30), (0, 0, 75), 4), (0, (-25, 0, 8), (-140, 0, 8), 8),
+                                          (2, (0, 0, -140), (0, 0, -190), 3)], {0: 18.0, 1: 12.0, 2: 10.0}, 6.0)
+    assert sorted(deg[deg > 2].tolist()) == [3, 4], deg
+    chest, low = int(np.argmax(deg)), int(np.argmin(np.where(deg == 3, 0, 1)))
+    assert np.linalg.norm(out[chest]) < 2.0, out[chest]
+    assert np.linalg.norm(out[low] - [0, 0, -120]) < 3.0, out[low]
+    assert len(out_edges) - len(out) + 1 == 1            # still the handle's one cycle
+
+
+def test_junction_fused_at_a_hip_gives_its_other_branches_to_the_deeper_ball_beside_it():
+    # a pelvis (a ball of radius 20 mm at the origin) with a spine up and a right leg down,
+    # and 18 mm to its left a hip where the left leg (radius 9) and a hand coming down at
+    # 45° (radius 6) meet. The collapse fused all four branches into one node at the hip
+    # (hand on hip, 0.3 % noise, seed 6: the node 1.2 % of the height from the hip joint,
+    # 1.8 r from the pelvis's): the hand's and the left leg's axes meet at the node itself,
+    # and the depth grows from it into the pelvis's ball (before: no split, and
+    # `centre_junctions` took the node into the pelvis with the hip's branches). The spine
+    # and the right leg get a node of their own at the pelvis's ball; the hip keeps the
+    # left leg and the hand.
+    hip = np.array([18.0, 0, 0])
+    up = np.array([1.0, 0, 1]) / np.sqrt(2)
+    shape = [((0, 0, -0.1), (0, 0, 0.1), 20.0), ((0, 0, 0), (0, 0, 200), 12.0), ((-12, 0, 0), (-12, 0, -200), 9.0),
+             (tuple(hip), (18, 0, -200), 9.0), (tuple(hip), tuple(hip + 150 * up), 6.0)]
+    pts = capsule_union(shape, 20000, seed=15)
+    nodes, edges = [hip], []
+    for a, b in (((0, 0, 25), (0, 0, 190)), ((-12, 0, -25), (-12, 0, -190)), ((18, 0, -20), (18, 0, -190)),
+                 (hip + 20 * up, hip + 140 * up)):
+        start = len(nodes)
+        nodes += _chain(a, b, 8)
+        edges += [[0, start]] + [[start + i, start + i + 1] for i in range(7)]
+    nodes, edges = np.array(nodes), np.array(edges)
+    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
+    new_labels, out, out_edges = split_junctions(pts, labels, nodes, edges, np.full(len(nodes), 11.0))
+    deg = np.bincount(out_edges.ravel(), minlength=len(out))
+    assert len(out) == len(nodes) + 1 and sorted(deg[deg > 2].tolist()) == [3, 3], deg
+    pelvis = len(nodes)
+    assert np.linalg.norm(out[pelvis]) < 3.0, out[pelvis]
+    assert np.array_equal(out[0], hip)
+    # the spine's and the right leg's first nodes (1 and 9) hang from the new node, and so
+    # does the hip
+    assert sorted(out_edges[(out_edges == pelvis).any(1)].ravel().tolist()) == [0, 1, 9] + [pelvis] * 3
+    assert (new_labels == pelvis).sum() > 0
