@@ -78,7 +78,9 @@ class MergeOptions:
     fuse_voxel_mm : float
         Voxel of the fusion; 0 keeps every point.
     outlier_neighbours, outlier_std_ratio
-        Statistical outlier removal (open3d ``remove_statistical_outlier``).
+        Statistical outlier removal (`remove_outliers`): a point whose mean distance to its
+        `outlier_neighbours` nearest points exceeds the median of those distances by more
+        than `outlier_std_ratio` robust standard deviations (1.4826 x their MAD) is dropped.
     min_component_fraction, component_voxel_mm : float
         Pieces of the cloud not connected to the rest on a grid of `component_voxel_mm`
         and holding less than this fraction of the points are dropped (the table's rim).
@@ -98,7 +100,7 @@ class MergeOptions:
     encoder_sigma_mm: float = 0.5
     fuse_voxel_mm: float = 0.5
     outlier_neighbours: int = 20
-    outlier_std_ratio: float = 2.5
+    outlier_std_ratio: float = 8.0
     min_component_fraction: float = 0.01
     component_voxel_mm: float = 3.0
     poisson_depth: int | None = None
@@ -431,14 +433,43 @@ def fuse(clouds: list[TriangulatedCloud], voxel_mm: float) -> MergedCloud:
                        (np.bincount(inv, w * qual, m) / wsum).astype(np.float32), count.astype(np.int32))
 
 
-def _remove_outliers(cloud: MergedCloud, opt: MergeOptions) -> MergedCloud:
-    import open3d as o3d
+def neighbour_spacing(points: np.ndarray, k: int) -> np.ndarray:
+    """(N,) mean distance of each point to its `k` nearest other points, mm."""
+    from scipy.spatial import cKDTree
 
+    dist, _ = cKDTree(points).query(points, k + 1, workers=-1)
+    return dist[:, 1:].mean(axis=1)
+
+
+def outlier_cut(spacing: np.ndarray, ratio: float) -> float:
+    """Cut on the neighbour spacing (mm): its median plus `ratio` robust standard deviations
+    (1.4826 x the median absolute deviation, the standard deviation of a normal sample).
+
+    open3d's ``remove_statistical_outlier`` and PCL's ``StatisticalOutlierRemoval`` cut at
+    the mean plus `ratio` sample standard deviations, which the outliers themselves set: on
+    the quick demo's walk, 5 table points left 117-150 mm from the body (of 21.6k) raised the
+    standard deviation from 0.52 to 1.88 mm and the cut from 3.65 to 7.07 mm, so 542 points
+    on the surface stayed or went with those 5. The median and MAD move by at most a few
+    points' rank for a few outliers, however far they are (breakdown point 50 %).
+
+    The default ratio 8 (MergeOptions) is loose on purpose: on the full demo's fused clouds
+    (walk, wave, crouch: 166-192k points) no point lay over 0.43 mm from the true surface,
+    and the spacing's right tail is surface seen by few views: mean + 2.5 std removed 2.0-3.3 %
+    of the points, all on the surface, and the surface within 0.5 mm of the cloud fell from
+    97.5 / 97.6 / 91.7 % to 91.9 / 93.9 / 84.6 %; ratio 8 (cut 1.35-1.41 mm, 1.7 x the median
+    spacing, 27 x the cloud's 0.05 mm RMS to the surface) removes 0.35-1.7 %.
+    """
+    med = float(np.median(spacing))
+    return med + ratio * 1.4826 * float(np.median(np.abs(spacing - med)))
+
+
+def remove_outliers(cloud: MergedCloud, opt: MergeOptions) -> MergedCloud:
+    """Drop the points whose neighbour spacing (`outlier_neighbours` nearest) is above
+    `outlier_cut` (``outlier_std_ratio``): isolated specks, not the surface."""
     if len(cloud) <= opt.outlier_neighbours:
         return cloud
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
-    _, keep = pcd.remove_statistical_outlier(opt.outlier_neighbours, opt.outlier_std_ratio)
-    k = np.asarray(keep, np.int64)
+    spacing = neighbour_spacing(cloud.points, opt.outlier_neighbours)
+    k = np.flatnonzero(spacing <= outlier_cut(spacing, opt.outlier_std_ratio))
     return MergedCloud(cloud.points[k], cloud.normals[k], cloud.colours[k], cloud.quality[k], cloud.support[k])
 
 
@@ -509,7 +540,7 @@ def merge_views(clouds: list[TriangulatedCloud], poses: list[ViewPose],
     fused = fuse(world, options.fuse_voxel_mm)
     timings["fuse"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    fused = _remove_outliers(fused, options)
+    fused = remove_outliers(fused, options)
     fused = _keep_large_components(fused, options)
     timings["outliers"] = time.perf_counter() - t0
     return MergeResult(fused, [C @ p.world_from_camera for C, p in zip(corrections, poses)],

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from reconstruction.merge import (MergeError, MergeOptions, find_table_plane, fuse, merge_session,
-                                  merge_views, refine_poses, remove_table)
+from reconstruction.merge import (MergeError, MergedCloud, MergeOptions, find_table_plane, fuse, merge_session,
+                                  merge_views, neighbour_spacing, outlier_cut, refine_poses, remove_outliers,
+                                  remove_table)
 from reconstruction.partial_cloud import load_partial
 from reconstruction.session import ScanPlan, run_scan
 from reconstruction.triangulate import TriangulatedCloud
@@ -227,3 +228,26 @@ def test_merging_the_same_views_again_gives_the_same_cloud_to_the_bit(session):
         assert np.array_equal(np.array(again.world_from_camera), np.array(first.world_from_camera))
         for name in ("points", "normals", "colours", "quality", "support"):
             assert np.array_equal(getattr(again.cloud, name), getattr(first.cloud, name)), name
+
+
+def test_a_few_far_outliers_do_not_move_the_outlier_cut(figure):
+    """Mean + k std (open3d, PCL) let 5 table points 117-150 mm from the body raise the cut
+    from 3.65 to 7.07 mm on the quick demo's walk: the surface points kept depended on them.
+    The median + k MAD cut keeps the same surface points with or without five far specks,
+    and drops the specks (mean + 2.5 std here: 7.33 -> 13.9 mm)."""
+    pts, _ = sample_cloud(figure, 4000, noise_mm=0.5, missing_fraction=0.0, seed=1)
+    specks = pts[:5] + [140.0, 0.0, 0.0] + np.arange(5)[:, None] * [0.0, 8.0, 0.0]
+
+    def merged(p):
+        n = len(p)
+        return MergedCloud(p, np.tile([0.0, 0.0, 1.0], (n, 1)), np.zeros((n, 3), np.float32),
+                           np.arange(n, dtype=np.float32), np.ones(n, np.int32))
+
+    opt = MergeOptions()
+    with_specks = np.concatenate([pts, specks])
+    cut = outlier_cut(neighbour_spacing(pts, opt.outlier_neighbours), opt.outlier_std_ratio)
+    cut_specks = outlier_cut(neighbour_spacing(with_specks, opt.outlier_neighbours), opt.outlier_std_ratio)
+    assert abs(cut_specks - cut) < 0.002 * cut, (cut, cut_specks)
+    clean, dirty = remove_outliers(merged(pts), opt), remove_outliers(merged(with_specks), opt)
+    assert np.array_equal(dirty.quality, clean.quality), "the same surface points are kept"
+    assert dirty.quality.max() < len(pts), "the specks are dropped"
