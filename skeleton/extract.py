@@ -525,7 +525,13 @@ def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     neighbour) to b's, is shorter than e's branch (end to the first node of valence ≠ 2),
     the second case of `attach_piece`. b's own axis is not asked for: a hole at an elbow
     leaves the upper arm's end pointing along the upper arm, at right angles to the
-    forearm. Ends are taken in order, each at most once. Run on the skeleton with its
+    forearm. Nor is b joined when another part of the skeleton lies nearer in front of e
+    (`_blocked`: a point of neither e's branch nor b and its neighbour, within the gap of
+    e's points and the cone of its axis): then e points at that part, not at b (hand_on_hip
+    with 10 % missing, seeds 7-9: a hole at the left shoulder left the arm's stump pointing
+    up past the chest at the head's end; without the test it was joined to it, the head
+    lost its end and the end error went from 1.1-1.2 to 51-62 %). Ends are taken in order,
+    each at most once. Run on the skeleton with its
     pieces joined (the end of a stump that a piece continues is no end any more: run before,
     rest and hand_on_hip with 10 % missing, seeds 1 and 3, joined such a stump to another
     end instead, end errors 1.2 -> 10-11 %). Bench: topology held-out seeds 4-6 62 -> 63
@@ -554,6 +560,7 @@ def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     bounds = np.searchsorted(labels[order], np.arange(len(nodes) + 1))
     own = {e: np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (e, next(iter(adj[e])))]) for e in ends}
     trees = {e: cKDTree(points[own[e]]) for e in ends if len(own[e])}
+    tree = cKDTree(points[labels >= 0])
     joined: set[int] = set()
     new = []
     for e in ends:
@@ -571,11 +578,34 @@ def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
                 continue
             to_b = points[own[b][near[int(np.argmin(gaps))]]] - nodes[e]
             cos = float(axis @ to_b) / max(float(np.linalg.norm(axis) * np.linalg.norm(to_b)), 1e-12)
-            if cos >= np.cos(ATTACH_CONE):
+            if cos >= np.cos(ATTACH_CONE) and not _blocked(points, labels, nodes, adj, e, b, own, gap, axis, tree):
                 new.append((e, b))
                 joined.update((e, b))
                 break
     return np.vstack([edges, np.array(new, np.int64).reshape(-1, 2)]) if new else edges
+
+
+def _blocked(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, adj: list[set[int]], e: int,
+             b: int, own: dict, gap: float, axis: np.ndarray, tree: cKDTree) -> bool:
+    """Whether, for end e facing end b across `gap` mm along `axis`, a point of another part
+    of the skeleton (neither e's branch nor b and its neighbour) lies nearer in front of e:
+    within `gap` of e's points and within `ATTACH_CONE` of the axis (`tree` over the points
+    with a node, `labels` >= 0)."""
+    mine = {e}
+    prev, cur = e, next(iter(adj[e]))
+    while len(adj[cur]) == 2:
+        mine.add(cur)
+        prev, cur = cur, next(x for x in adj[cur] if x != prev)
+    mine.update((b, next(iter(adj[b]))))
+    rows = np.nonzero(labels >= 0)[0]
+    hits = np.unique(np.concatenate(tree.query_ball_point(points[own[e]], gap)))
+    if len(hits) == 0:
+        return False
+    hits = rows[hits.astype(np.int64)]
+    hits = hits[~np.isin(labels[hits], list(mine))]
+    way = points[hits] - nodes[e]
+    cos = way @ axis / np.maximum(np.linalg.norm(way, axis=1) * np.linalg.norm(axis), 1e-12)
+    return bool((cos >= np.cos(ATTACH_CONE)).any())
 
 
 def _fragment(points: np.ndarray, normals: np.ndarray,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from skeleton.errors import ComponentsError, InputError
-from skeleton.extract import MIN_POINTS, centre_branch_nodes, extract_skeleton, run_extraction
+from skeleton.extract import MIN_POINTS, centre_branch_nodes, extract_skeleton, join_facing_ends, run_extraction
 from skeleton.neighbourhood import local_delaunay_one_rings
 from skeleton.preview import render_preview
 from skeleton.simplification import refine_embedding
@@ -261,3 +261,35 @@ def test_a_tip_too_small_to_contract_is_joined_at_the_centre_of_its_cap():
     assert res.component_sizes[1] < MIN_POINTS and len(res.skipped_points) == 0
     assert len(s.ends()) == 3 and len(s.branch_nodes()) == 1 and s.component_count() == 1
     assert np.linalg.norm(s.nodes[s.ends()] - (b + OFFSET), axis=1).min() < 5.0
+
+
+def _rings_at(xs: np.ndarray, first_label: int) -> tuple[np.ndarray, np.ndarray]:
+    """12 points on a 5 mm ring in the y-z plane around each x of `xs` (mm), labelled from
+    `first_label` on, one label per ring."""
+    t = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    pts = np.vstack([np.column_stack([np.full(12, x), 5 * np.cos(t), 5 * np.sin(t)]) for x in xs])
+    return pts, np.repeat(first_label + np.arange(len(xs)), 12)
+
+
+def test_an_end_facing_another_across_a_gap_is_joined_unless_a_third_part_lies_nearer():
+    # Two straight branches along x, their ends at x = −20 (pointing +x) and x = 40
+    # (pointing −x), 60 mm apart, less than either branch (80 mm). Alone they are joined
+    # (one limb cut by a hole); with a third part's node between them at x = 10 (an arm's
+    # stump facing the chest, with the head beyond it: hand_on_hip/missing seed 7), the
+    # nearer part is what the end points at, and nothing is joined.
+    left, right = np.array([-100.0, -80, -60, -40, -20]), np.array([120.0, 100, 80, 60, 40])
+    pl, ll = _rings_at(left, 0)
+    pr, lr = _rings_at(right, 5)
+    nodes = np.column_stack([np.r_[left, right], np.zeros(10), np.zeros(10)])
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [5, 6], [6, 7], [7, 8], [8, 9]])
+    got = join_facing_ends(np.vstack([pl, pr]), np.r_[ll, lr], nodes, edges, np.full(10, 5.0))
+    assert len(got) == len(edges) + 1 and set(got[-1]) == {4, 9}
+    # the third part: a path of five nodes across x = 10, only its middle one has points
+    pm, _ = _rings_at(np.array([10.0]), 12)
+    third = np.column_stack([np.full(5, 10.0), [-60.0, -30.0, 0.0, 30.0, 60.0], np.zeros(5)])
+    nodes3 = np.vstack([nodes, third])
+    edges3 = np.vstack([edges, [[10, 11], [11, 12], [12, 13], [13, 14]]])
+    points3 = np.vstack([pl, pr, pm])
+    labels3 = np.r_[ll, lr, np.full(12, 12)]
+    got = join_facing_ends(points3, labels3, nodes3, edges3, np.full(15, 5.0))
+    assert len(got) == len(edges3)
