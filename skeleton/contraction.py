@@ -14,7 +14,8 @@ in place (Au et al., section 4.1). L_t is the cotangent Laplacian at the current
 with the input's connectivity. The process stops when the total one-ring area has shrunk
 below `area_ratio_stop` of its start, or, once below `collapsed_ratio`, when an iteration
 shrinks it by less than `slowdown` (the cross-sections are gone), or after `max_iter`; an
-iteration that shrinks it by less than `stall` is discarded (`ContractionParams`).
+iteration that shrinks it by less than `stall`, or that carries the cloud's centroid
+farther than `max_drift`, is discarded (`ContractionParams`).
 
 Scale: the cotangent Laplacian is dimensionless, so W_L / W_H balances two lengths and the
 result does not depend on the unit. It is not area-normalised, though: on a tube of radius r
@@ -101,6 +102,25 @@ class ContractionParams:
         seed 4 end 2.18 -> 3.88 % (off target before). Discarding every iteration that stops
         on `slowdown` (shrinking the area by 5-20 %) instead lost the quadruped's tail with
         10 % missing (seed 3) and fused hand_on_hip missing seed 3's left hip into the pelvis.
+    max_drift : float
+        Once Σ A_t / Σ A_0 < collapsed_ratio, an iteration that moves the cloud's centroid
+        by more than this fraction of the bounding-box diagonal is discarded and ends the
+        contraction. Contraction moves the points to their own local centre, opposite sides
+        of a limb in opposite directions, and the centroid barely moves (< 1 % per
+        iteration until the last ones, on every bench figure); an iteration that carries
+        it several percent slides parts that are already curves along themselves: the
+        crouched humanoid at 0.5 mm noise (bench_joints, seed 3) moved 4.7 % in its
+        seventh iteration while its torso sagged from 10 to 30 mm below where it was and
+        the legs bunched up into one branch (4 ends), so that pose was not the union's
+        reference and its set of poses found 7 of the nine joints with 2 false ones (9 and
+        1 with the iteration discarded; bench_joints over seeds 0-7: found 0.944 -> 0.972,
+        false 0.375 -> 0.25 per seed, seed sets meeting the target 5 -> 6 of 8). Bench, 20k
+        points: seeds 1-3 node p95 59 -> 60 of 63 (the dog with noise, seeds 1 and 3: its
+        hips 2.61 -> 2.01 and 2.32 -> 1.9 %), nothing worse; seeds 4-6 node mean 61 -> 63,
+        topology 63 -> 62: wave with holes, seed 6, lost its head (its sixth iteration,
+        3.4 %, discarded: the raised arm, which a hole cut off, was then joined to the
+        head's tip); seeds 7-9, never measured before, topology 53 -> 54, p95 57 -> 58,
+        ends 54 -> 55, nothing worse. 2 % lost that head as well (a 2.0 % iteration).
     """
 
     wl0_scale: float = 5.0e-4
@@ -114,6 +134,7 @@ class ContractionParams:
     collapsed_ratio: float = 0.5
     slowdown: float = 0.8
     stall: float = 0.95
+    max_drift: float = 0.03
 
 
 @dataclass
@@ -129,6 +150,8 @@ class ContractionResult:
     spread_ratios : list of float
         RMS distance to the centroid after each iteration over its value before it.
     stop_reason : str
+    drifts : list of float
+        How far each iteration moved the cloud's centroid, over the bounding-box diagonal.
     """
 
     positions: np.ndarray
@@ -136,6 +159,7 @@ class ContractionResult:
     area_ratios: list[float] = field(default_factory=list)
     spread_ratios: list[float] = field(default_factory=list)
     stop_reason: str = ""
+    drifts: list[float] = field(default_factory=list)
 
 
 def contract(points: np.ndarray, triangles: np.ndarray,
@@ -167,6 +191,7 @@ def contract(points: np.ndarray, triangles: np.ndarray,
     wh = np.full(n, params.wh0)
     ratios: list[float] = []
     spreads: list[float] = []
+    drifts: list[float] = []
     reason = "max_iter"
     it = 0
     prev = 1.0
@@ -191,12 +216,18 @@ def contract(points: np.ndarray, triangles: np.ndarray,
             break
         spread = _rms_spread(Pn)
         spreads.append(spread / prev_spread)
+        drift = float(np.linalg.norm(Pn.mean(0) - P.mean(0))) / diag
+        drifts.append(drift)
         if ratio < params.collapsed_ratio and spread < params.min_spread * prev_spread:
             reason = "shrank_lengthwise"
             it -= 1
             break
         if ratio < params.collapsed_ratio and ratio > params.stall * prev:
             reason = "stalled"
+            it -= 1
+            break
+        if ratio < params.collapsed_ratio and drift > params.max_drift:
+            reason = "drifted"
             it -= 1
             break
         prev_spread = spread
@@ -212,7 +243,7 @@ def contract(points: np.ndarray, triangles: np.ndarray,
         wl = min(wl * params.s_l, wl_cap)
         wh = params.wh0 * np.sqrt(a0 / np.maximum(at, 1e-12 * a0))
     return ContractionResult(positions=P, iterations=it, area_ratios=ratios, spread_ratios=spreads,
-                             stop_reason=reason)
+                             stop_reason=reason, drifts=drifts)
 
 
 def _rms_spread(P: np.ndarray) -> float:

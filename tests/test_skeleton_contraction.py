@@ -46,3 +46,18 @@ def test_an_iteration_that_shrinks_the_area_by_under_5_percent_is_discarded():
     assert res.stop_reason == "stalled"
     drift = np.linalg.norm((res.positions - pts).mean(0))
     assert drift < 0.04 * fig.height_mm
+
+
+def test_an_iteration_that_carries_the_cloud_along_is_discarded():
+    # The crouched humanoid with 0.5 mm noise (seed 3): its seventh iteration moves the
+    # contracted cloud's centroid by 4.7 % of the bounding diagonal while the torso, already
+    # a curve, slides on from 10 to 30 mm below where it was, towards the feet; the coarser
+    # clustering that follows fused the legs (4 ends).
+    from sim.figures import make_figure, sample_cloud
+
+    fig = make_figure("humanoid", "crouch")
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.5, seed=3)
+    res = contract(pts, local_delaunay_one_rings(pts, 12).triangles)
+    assert res.stop_reason == "drifted"
+    torso = (pts[:, 2] > 120) & (pts[:, 2] < 170)
+    assert abs(np.mean(res.positions[torso, 2] - pts[torso, 2])) < 15.0
