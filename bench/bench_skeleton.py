@@ -52,7 +52,11 @@ at which the issue measured it) and shifted by 2 m on each axis; its nodes are m
 Run: ``.venv/bin/python bench/bench_skeleton.py [--n 20000] [--quick] [--no-peer] [--seeds 1,2,3]``.
 Prints one JSON object per line, and how many cases meet each of the issue's targets
 (``skeleton/all/cases_meeting/...``). Seed 1 alone is optimistic: run several seeds before
-reading a figure as met.
+reading a figure as met. Seeds 1-6 have shaped the extraction's rules (1-3 to develop them,
+4-6 measured after each change), so they flatter it: seeds 7-9, first run in session 5,
+gave topology 53 of 63 cases where 1-3 and 4-6 gave 62 each with the same code. Judge a
+change on seeds it was not developed on, and move to fresh ones (10-12, ...) once a set
+has steered a rule.
 """
 from __future__ import annotations
 
