@@ -380,6 +380,12 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     errors 9.3, 12.9, 27.6, 26.6 % of the height); those pieces lay 5–18 degrees off the
     axis, 80–130 mm branches; toe pieces, 54–71 degrees off the shin, are within 3.5 r.
     The end with the smallest gap / r is joined to the nearer end of the piece's path.
+    "Beyond" is read on the branch's axis, not on the end's last edge: the collapse can
+    leave an end on top of its neighbour (wave with 10 % missing, seed 6: the head's end),
+    whose edge then points anywhere, and the raised arm that a hole had cut off at the
+    shoulder, beside and below the head's end (129 degrees off the neck's axis, 3.4 r
+    away), was taken for the head's continuation (4 ends; `join_limb` joins it at the
+    chest now). Bench 20k: seeds 1-3 identical, 4-6 topology 62 -> 63 of 63.
 
     Parameters
     ----------
@@ -403,12 +409,11 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     best = None
     for e, nb, r, gaps, near in _end_gaps(adj, radii, node_of, points, tree):
         gap = float(gaps.min())
-        outward = nodes[e] - nodes[nb]
-        if (piece_points[near].mean(0) - nodes[e]) @ outward <= 0:
+        back, length = _branch_back(nodes, adj, e, 2 * r)
+        axis = nodes[e] - nodes[back]
+        if (piece_points[near].mean(0) - nodes[e]) @ axis <= 0:
             continue
         if gap >= attach_factor * r:
-            back, length = _branch_back(nodes, adj, e, 2 * r)
-            axis = nodes[e] - nodes[back]
             to_piece = piece_points[near[int(np.argmin(gaps))]] - nodes[e]
             cos = float(axis @ to_piece) / max(float(np.linalg.norm(axis) * np.linalg.norm(to_piece)), 1e-12)
             if gap >= length or cos < np.cos(ATTACH_CONE):

@@ -89,3 +89,38 @@ def test_toes_cut_off_in_front_of_an_ankle_continue_the_leg_s_end():
     assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
     toe = fig.joints[fig.joint_names.index("r_foot_end")]
     assert np.linalg.norm(s.nodes[s.ends()] - toe, axis=1).min() < 0.02 * fig.height_mm
+
+
+def test_a_piece_behind_an_end_whose_last_edge_is_degenerate_is_not_attached():
+    # The collapse can leave an end node on top of its neighbour (wave with 10 % missing,
+    # seed 6: the head's end and its neighbour at the same place), so the last edge gives
+    # no direction: the raised arm, which a hole had cut off at the shoulder and which lies
+    # beside and below the head's end (129 degrees off the neck's axis), was taken for the
+    # head's continuation. "Beyond the end" is read on the branch's axis (2 r back).
+    from skeleton.extract import attach_piece
+
+    rng = np.random.default_rng(0)
+    z = rng.uniform(0.0, 100.0, 3000)
+    t = rng.uniform(0.0, 2 * np.pi, 3000)
+    points = np.column_stack([10 * np.cos(t), 10 * np.sin(t), z]) + OFFSET
+    nodes = np.vstack([np.column_stack([np.zeros(10), np.zeros(10), np.arange(0.0, 100.0, 10.0)]),
+                       [[1e-3, 0.0, 100.0], [0.0, 0.0, 100.0]]]) + OFFSET
+    edges = np.array([[i, i + 1] for i in range(11)])
+    node_of = np.minimum(np.rint(z / 10).astype(int), 10)
+    node_of[z > 97.0] = 11
+    radii = np.full(len(nodes), 10.0)
+    s = rng.uniform(0.0, 1.0, 400)[:, None]
+    piece_points = (np.array([-32.0, 0.0, 88.0]) + s * np.array([-30.0, 0.0, -30.0])
+                    + rng.normal(0.0, 2.0, (400, 3)) + OFFSET)
+    piece_nodes = np.array([[-32.0, 0.0, 88.0], [-62.0, 0.0, 58.0]]) + OFFSET
+    piece_labels = (s[:, 0] > 0.5).astype(int)
+    args = (points, node_of, nodes, edges, radii, piece_points, piece_labels, piece_nodes,
+            np.array([[0, 1]]), 3.5)
+    assert attach_piece(*args) is None
+    # the same piece straight beyond the end is its continuation
+    ahead = piece_points - OFFSET
+    ahead = np.column_stack([ahead[:, 2] - 88.0, ahead[:, 1], 132.0 - ahead[:, 0]]) + OFFSET
+    ahead_nodes = np.column_stack([piece_nodes[:, 2] - OFFSET[2] - 88.0, piece_nodes[:, 1] - OFFSET[1],
+                                   132.0 - (piece_nodes[:, 0] - OFFSET[0])]) + OFFSET
+    assert attach_piece(points, node_of, nodes, edges, radii, ahead, piece_labels, ahead_nodes,
+                        np.array([[0, 1]]), 3.5) == (11, 0)
