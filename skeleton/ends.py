@@ -189,5 +189,7 @@ def _geodesic_tip(points: np.ndarray, surface_edges: np.ndarray, region: np.ndar
     g = sp.csr_matrix((np.maximum(w, 1e-9), (e[:, 0], e[:, 1])), shape=(len(region),) * 2)
     d = dijkstra(g, directed=False, indices=local[sources], min_only=True)[local[candidates]]
     d[~np.isfinite(d)] = -1.0
-    tied = candidates[d >= (1.0 - TIP_TIE) * d.max()]
+    far = float(d.max())
+    # none reachable (all -1): all tied, the farthest in space
+    tied = candidates[d >= ((1.0 - TIP_TIE) * far if far > 0 else far)]
     return int(tied[int(np.argmax(np.linalg.norm(points[tied] - origin, axis=1)))])

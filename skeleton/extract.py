@@ -407,7 +407,7 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     adj = adjacency_sets(len(nodes), edges)
     tree = cKDTree(piece_points)
     best = None
-    for e, nb, r, gaps, near in _end_gaps(adj, radii, node_of, points, tree):
+    for e, r, gaps, near in _end_gaps(adj, radii, node_of, points, tree):
         gap = float(gaps.min())
         back, length = _branch_back(nodes, adj, e, 2 * r)
         axis = nodes[e] - nodes[back]
@@ -491,7 +491,7 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     tree = cKDTree(points[main])
     length = float(np.linalg.norm(np.diff(piece_nodes[piece_edges], axis=1), axis=2).sum())
     best = None
-    for p, nb, r, gaps, near in _end_gaps(padj, piece_radii, piece_labels, piece_points, tree):
+    for p, r, gaps, near in _end_gaps(padj, piece_radii, piece_labels, piece_points, tree):
         gap = float(gaps.min())
         back, _ = _branch_back(piece_nodes, padj, p, 2 * r)
         axis = piece_nodes[p] - piece_nodes[back]
@@ -637,9 +637,9 @@ def _fragment(points: np.ndarray, normals: np.ndarray,
 
 
 def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points: np.ndarray,
-              tree: cKDTree) -> Iterator[tuple[int, int, float, np.ndarray, np.ndarray]]:
+              tree: cKDTree) -> Iterator[tuple[int, float, np.ndarray, np.ndarray]]:
     """Per end node e of a skeleton (`adj`, `radii`; `labels` the node of each of its
-    `points`): its neighbour nb, r the larger radius of the two, and the distance from each
+    `points`): r, the larger radius of e and its neighbour nb, and the distance from each
     point of e and nb to the nearest point of the other part (`tree`) with that point's index.
     Ends without points or radius are skipped."""
     for e in [v for v in range(len(adj)) if len(adj[v]) == 1]:
@@ -649,7 +649,7 @@ def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points
         if len(own) == 0 or not r > 0:
             continue
         gaps, near = tree.query(points[own])
-        yield e, nb, r, gaps, near
+        yield e, r, gaps, near
 
 
 def _is_path(count: int, edges: np.ndarray) -> bool:
