@@ -433,6 +433,11 @@ def fuse(clouds: list[TriangulatedCloud], voxel_mm: float) -> MergedCloud:
                        (np.bincount(inv, w * qual, m) / wsum).astype(np.float32), count.astype(np.int32))
 
 
+#: Lowest `outlier_cut`, in median neighbour spacings: the spacing at a right-angled corner
+#: (see `outlier_cut`).
+BORDER_SPACING = 2.0
+
+
 def neighbour_spacing(points: np.ndarray, k: int) -> np.ndarray:
     """(N,) mean distance of each point to its `k` nearest other points, mm."""
     from scipy.spatial import cKDTree
@@ -458,9 +463,15 @@ def outlier_cut(spacing: np.ndarray, ratio: float) -> float:
     of the points, all on the surface, and the surface within 0.5 mm of the cloud fell from
     97.5 / 97.6 / 91.7 % to 91.9 / 93.9 / 84.6 %; ratio 8 (cut 1.35-1.41 mm, 1.7 x the median
     spacing, 27 x the cloud's 0.05 mm RMS to the surface) removes 0.35-1.7 %.
+
+    The cut is never below `BORDER_SPACING` times the median spacing: a point on the border
+    of an evenly sampled surface finds its neighbours in a half disc, √2 times as far as
+    inside, and at a right-angled corner in a quarter disc, twice as far. Where the spacing
+    hardly varies the MAD cannot see this: on a 60 x 60 lattice it is 0, the cut falls on
+    the median, and 464 of the 3600 points, the whole border, would go.
     """
     med = float(np.median(spacing))
-    return med + ratio * 1.4826 * float(np.median(np.abs(spacing - med)))
+    return max(med + ratio * 1.4826 * float(np.median(np.abs(spacing - med))), BORDER_SPACING * med)
 
 
 def remove_outliers(cloud: MergedCloud, opt: MergeOptions) -> MergedCloud:

@@ -251,3 +251,17 @@ def test_a_few_far_outliers_do_not_move_the_outlier_cut(figure):
     clean, dirty = remove_outliers(merged(pts), opt), remove_outliers(merged(with_specks), opt)
     assert np.array_equal(dirty.quality, clean.quality), "the same surface points are kept"
     assert dirty.quality.max() < len(pts), "the specks are dropped"
+
+
+def test_an_evenly_spaced_cloud_keeps_its_border():
+    """On a lattice more than half the points share one spacing, so the MAD is 0 and a
+    median + k MAD cut alone lies on the median: it dropped the whole border of this 60 x 60
+    grid (464 of 3600 points). With the cut at least twice the median, the grid stays whole
+    and a speck 10 spacings off its corner still goes."""
+    grid = np.stack(np.meshgrid(np.arange(60.0), np.arange(60.0), [0.0]), -1).reshape(-1, 3)
+    pts = np.vstack([grid, [[-10.0, -10.0, 0.0]]])
+    n = len(pts)
+    cloud = MergedCloud(pts, np.tile([0.0, 0.0, 1.0], (n, 1)), np.zeros((n, 3), np.float32),
+                        np.arange(n, dtype=np.float32), np.ones(n, np.int32))
+    kept = remove_outliers(cloud, MergeOptions())
+    assert np.array_equal(kept.quality, np.arange(len(grid), dtype=np.float32))
