@@ -35,7 +35,9 @@ the surface missing in patches. Both systems get the same points. Figures, per c
   however well it is extracted: pelvis 0.07–0.20 %, humanoid chest 1.5–1.8 % (crouch
   2.2 %), quadruped hips 2.6 %, chest 4.3 %. A joint whose depth grows out of the window
   (the hand-on-hip's left hip, beside the pelvis) has no junction ball of its own and no
-  floor line;
+  floor line. ``cases_meeting/junctions_within_2pct_of_truth_or_medial`` counts the cases
+  whose every true branch joint has a branch node within 2 % of it or of that medial
+  junction: the misses it leaves are the extraction's, not the floor's;
 - end error: the same for the true end joints and the skeleton's ends;
 - junction / end Hausdorff error: the larger of that and the distance from each skeleton
   branch node (end) to the nearest true one, so that spurious branch nodes and ends count
@@ -197,11 +199,11 @@ def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
     }
 
 
-def junction_floor(fig, n: int = 200000, seed: int = 0) -> dict[str, float]:
-    """Distance of each true branch joint from the medial junction of the figure's mesh, %
-    of height (module doc): `ball_centre` on n noiseless points sampled from the mesh,
-    started at the joint with its depth (distance to the rank-th nearest point) as the
-    window. Joints without a junction ball of their own are left out."""
+def medial_junctions(fig, n: int = 200000, seed: int = 0) -> dict[str, np.ndarray]:
+    """The medial junction of the figure's mesh at each true branch joint, mm (module doc):
+    `ball_centre` on n noiseless points sampled from the mesh, started at the joint with its
+    depth (distance to the rank-th nearest point) as the window. Joints without a junction
+    ball of their own are left out."""
     from scipy.spatial import cKDTree
     from skeleton.junctions import ball_centre
     tree = cKDTree(sample_cloud(fig, n, seed=seed)[0])
@@ -211,8 +213,24 @@ def junction_floor(fig, n: int = 200000, seed: int = 0) -> dict[str, float]:
         joint = fig.joints[j]
         centre = ball_centre(tree, joint, float(tree.query(joint, 4)[0][-1]))
         if centre is not None:
-            out[fig.joint_names[j]] = float(100 * np.linalg.norm(centre - joint) / fig.height_mm)
+            out[fig.joint_names[j]] = centre
     return out
+
+
+def medial_ok(fig, nodes: np.ndarray, edges: np.ndarray, medial: dict[str, np.ndarray]) -> bool:
+    """Whether every true branch joint has a branch node within 2 % of the height of the
+    joint or of its medial junction (`medial_junctions`): the junction target with the
+    floor taken out, so that its misses are the extraction's."""
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
+    branches = nodes[np.bincount(edges.ravel(), minlength=len(nodes)) > 2]
+    _, gdeg = true_graph(fig)
+    for j in np.nonzero(gdeg > 2)[0]:
+        targets = [fig.joints[j]] + ([medial[fig.joint_names[j]]] if fig.joint_names[j] in medial else [])
+        gap = min((np.linalg.norm(branches - t, axis=1).min() for t in targets), default=np.inf) \
+            if len(branches) else np.inf
+        if 100 * gap / fig.height_mm > 2.0:
+            return False
+    return True
 
 
 def run_peer(pts_mm: np.ndarray, height_mm: float) -> tuple[np.ndarray, np.ndarray, float] | None:
@@ -245,12 +263,13 @@ def run_peer(pts_mm: np.ndarray, height_mm: float) -> tuple[np.ndarray, np.ndarr
     return nodes, np.asarray(out["edges"], np.int64).reshape(-1, 2), float(out["seconds"])
 
 
-#: The issue's targets, per case.
+#: The issue's targets, per case, and the junction target with the floor taken out (`medial_ok`).
 TARGETS = {
     "topology": lambda r: r["topology_ok"] == 1,
     "node_mean_under_0.5pct": lambda r: r["node_err_mean_pct"] < 0.5,
     "node_p95_under_1.5pct": lambda r: r["node_err_p95_pct"] < 1.5,
     "junctions_within_2pct": lambda r: r["junction_err_pct"] <= 2.0,
+    "junctions_within_2pct_of_truth_or_medial": lambda r: r["junction_medial_ok"],
     "ends_within_2pct": lambda r: r["end_err_pct"] <= 2.0,
 }
 
@@ -264,7 +283,7 @@ def quality(args: argparse.Namespace) -> None:
     meets: dict[str, list[bool]] = {name: [] for name in TARGETS}
     cases = [(body, pose, c, seed) for body, pose in poses for c in conditions for seed in args.seeds]
     figures = {bp: make_figure(*bp) for bp in poses}
-    floors = {} if args.peer_only else {bp: junction_floor(fig) for bp, fig in figures.items()}
+    medial = {} if args.peer_only else {bp: medial_junctions(fig) for bp, fig in figures.items()}
     for body, pose, (cname, noise, missing), seed in cases:
         fig = figures[(body, pose)]
         pts, _ = sample_cloud(fig, args.n, noise_mm=noise * fig.height_mm, missing_fraction=missing, seed=seed)
@@ -276,6 +295,7 @@ def quality(args: argparse.Namespace) -> None:
         ours_t = time.perf_counter() - t
         ours = score(fig, res.skeleton.nodes, res.skeleton.edges)
         ours["seconds"] = ours_t
+        ours["junction_medial_ok"] = medial_ok(fig, res.skeleton.nodes, res.skeleton.edges, medial[(body, pose)])
         peer = None
         if args.peer:
             out = run_peer(pts, fig.height_mm)
@@ -295,8 +315,9 @@ def quality(args: argparse.Namespace) -> None:
         for name, value in ours["junction_by_joint"].items():
             emit(f"skeleton/{case}/junction/{name}", value, "% height",
                  None if peer is None else peer["junction_by_joint"][name])
-        for name, value in floors[(body, pose)].items():
-            emit(f"skeleton/{case}/junction_floor/{name}", value, "% height")
+        for name, centre in medial[(body, pose)].items():
+            floor = 100 * np.linalg.norm(centre - fig.joints[fig.joint_names.index(name)]) / fig.height_mm
+            emit(f"skeleton/{case}/junction_floor/{name}", floor, "% height")
         emit(f"skeleton/{case}/true_ends_branch_cycles",
              100 * ours["true_ends"] + 10 * ours["true_branch_nodes"] + ours["true_cycles"], "code")
     for name, oks in meets.items():
