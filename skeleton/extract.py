@@ -40,6 +40,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -78,6 +79,14 @@ LIMB_CONE = np.radians(60.0)
 BRANCH_PASSES = 2
 
 _COMPONENT_MODES = ("largest", "all", "error")
+
+
+class Link(NamedTuple):
+    """Where a piece of the cloud joins the main skeleton (`attach_piece`, `join_limb`)."""
+
+    main: int      #: node of the main skeleton
+    piece: int     #: node of the piece's skeleton
+    gap: float     #: mm, between the points of the two sides that face each other
 
 
 @dataclass
@@ -252,23 +261,16 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
                 ids = np.nonzero(comp == c)[0]
                 pieces[int(c)] = (ids, _fragment(upts[ids], rings.normals[ids], simplification.anchor_weight))
         # A piece joined can carry the end that the next one continues (an arm cut off at
-        # the shoulder and its hand cut off at the wrist), so the others are tried again.
-        while pieces:
-            for c, (ids, (pn, pe, pr, pl, cres)) in pieces.items():
-                link = attach_piece(upts, node_of, nodes, edges, radii, upts[ids], pl, pn, pe,
-                                    simplification.attach_factor)
-                if link is None:
-                    link = join_limb(upts, node_of, nodes, edges, radii, upts[ids], pl, pn, pe, pr,
-                                     simplification.attach_factor)
-                if link is not None:
-                    break
-            else:
-                break
-            del pieces[c]
+        # the shoulder and its hand cut off at the wrist), so the others are tried again;
+        # of the pieces that join, the one across the smallest gap goes first (`_next_link`).
+        while (found := _next_link(upts, node_of, nodes, edges, radii, pieces,
+                                   simplification.attach_factor)) is not None:
+            c, link = found
+            ids, (pn, pe, pr, pl, cres) = pieces.pop(c)
             results.append(cres)
             contracted[ids] = cres.positions
             node_of[ids] = pl + len(nodes)
-            edges = np.vstack([edges, pe + len(nodes), [[link[0], link[1] + len(nodes)]]])
+            edges = np.vstack([edges, pe + len(nodes), [[link.main, link.piece + len(nodes)]]])
             nodes = np.vstack([nodes, pn])
             radii = np.concatenate([radii, pr])
         edges = join_facing_ends(upts, node_of, nodes, edges, radii)
@@ -359,10 +361,29 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     return nodes, kedges, radii, labels, cres
 
 
+def _next_link(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
+               radii: np.ndarray, pieces: dict, attach_factor: float) -> tuple[int, Link] | None:
+    """The piece to join next and where: of the pieces (component → (its point ids, its
+    skeleton as `_component` returns it)) that continue an end (`attach_piece`) or, failing
+    that, join as a limb (`join_limb`), the one across the smallest gap (mm; ties to the
+    first). Taken one by one in order of size instead, a foot cut off beyond a shin that a
+    second hole cut off below the knee was joined to the knee's end, across the shin's
+    place, before the shin (walk with 10 % missing, seed 10: 61.6 mm against the shin's
+    8.0 mm); the shin then joined the knee as a third branch and the foot's end was lost."""
+    best = None
+    for c, (ids, (pn, pe, pr, pl, _)) in pieces.items():
+        link = attach_piece(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, attach_factor)
+        if link is None:
+            link = join_limb(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, pr, attach_factor)
+        if link is not None and (best is None or link.gap < best[1].gap):
+            best = (c, link)
+    return best
+
+
 def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
                  radii: np.ndarray, piece_points: np.ndarray, piece_labels: np.ndarray,
                  piece_nodes: np.ndarray, piece_edges: np.ndarray,
-                 attach_factor: float) -> tuple[int, int] | None:
+                 attach_factor: float) -> Link | None:
     """Where a small piece of the cloud continues an end of the main skeleton across a hole.
 
     A hole in the scan can cut the tip off a limb (the toes of a foot, a shin and its foot):
@@ -397,7 +418,7 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
 
     Returns
     -------
-    (main end node, piece node) to join, or None when the piece continues no end.
+    Link (main end node, piece node, gap mm), or None when the piece continues no end.
     """
     m = len(piece_nodes)
     if not _is_path(m, piece_edges):
@@ -420,14 +441,14 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
                 continue
         if best is None or gap / r < best[0]:
             tip = piece_ends[np.argmin(np.linalg.norm(piece_nodes[piece_ends] - nodes[e], axis=1))]
-            best = (gap / r, e, int(tip))
-    return None if best is None else (best[1], best[2])
+            best = (gap / r, e, int(tip), gap)
+    return None if best is None else Link(best[1], best[2], best[3])
 
 
 def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
               radii: np.ndarray, piece_points: np.ndarray, piece_labels: np.ndarray,
               piece_nodes: np.ndarray, piece_edges: np.ndarray, piece_radii: np.ndarray,
-              attach_factor: float) -> tuple[int, int] | None:
+              attach_factor: float) -> Link | None:
     """Where a limb cut off at its root by a hole joins the main skeleton, as a new branch.
 
     A hole in the scan can cut a whole limb off where it leaves the body (an arm at the
@@ -481,7 +502,7 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
 
     Returns
     -------
-    (main node, piece end node) to join, or None when the piece is not a limb of the body.
+    Link (main node, piece end node, gap mm), or None when the piece is not a limb of the body.
     """
     m = len(piece_nodes)
     if not _is_path(m, piece_edges):
@@ -504,17 +525,17 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         if not (close or in_line):
             continue
         if best is None or gap / r < best[0]:
-            best = (gap / r, b0, p)
+            best = (gap / r, b0, p, gap)
     if best is None:
         return None
-    _, b0, p = best
+    _, b0, p, gap = best
     deg = np.bincount(edges.ravel(), minlength=len(nodes))
     snap = np.nonzero(deg != 2)[0]
     if len(snap):
         d = np.linalg.norm(nodes[snap] - nodes[b0], axis=1)
         if d.min() <= 2 * radii[b0]:
             b0 = int(snap[np.argmin(d)])
-    return b0, p
+    return Link(b0, p, gap)
 
 
 def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,

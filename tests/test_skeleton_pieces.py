@@ -91,6 +91,23 @@ def test_toes_cut_off_in_front_of_an_ankle_continue_the_leg_s_end():
     assert np.linalg.norm(s.nodes[s.ends()] - toe, axis=1).min() < 0.02 * fig.height_mm
 
 
+def test_of_two_pieces_the_one_across_the_smaller_gap_is_joined_first():
+    # Walking humanoid, 10 % missing (seed 10): holes cut the left leg below the knee and
+    # above the ankle, so the shin (545 points) and the foot (617) are pieces of their own.
+    # The foot lies on the knee's axis across the shin's place (61.6 mm), so taken first,
+    # by size, it was joined to the knee's end; the shin then joined the knee as a third
+    # branch (3 branch nodes, a cycle through the foot, the foot's end lost: 41 %). The
+    # shin, 8.0 mm from the knee's end, goes first and the foot continues the shin.
+    fig = make_figure("humanoid", "walk")
+    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=10)
+    res = run_extraction(pts)
+    s = res.skeleton
+    assert {545, 617} <= set(res.component_sizes)
+    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
+    foot = fig.joints[fig.joint_names.index("l_foot_end")]
+    assert np.linalg.norm(s.nodes[s.ends()] - foot, axis=1).min() < 0.02 * fig.height_mm
+
+
 def test_a_piece_behind_an_end_whose_last_edge_is_degenerate_is_not_attached():
     # The collapse can leave an end node on top of its neighbour (wave with 10 % missing,
     # seed 6: the head's end and its neighbour at the same place), so the last edge gives
@@ -122,5 +139,6 @@ def test_a_piece_behind_an_end_whose_last_edge_is_degenerate_is_not_attached():
     ahead = np.column_stack([ahead[:, 2] - 88.0, ahead[:, 1], 132.0 - ahead[:, 0]]) + OFFSET
     ahead_nodes = np.column_stack([piece_nodes[:, 2] - OFFSET[2] - 88.0, piece_nodes[:, 1] - OFFSET[1],
                                    132.0 - (piece_nodes[:, 0] - OFFSET[0])]) + OFFSET
-    assert attach_piece(points, node_of, nodes, edges, radii, ahead, piece_labels, ahead_nodes,
-                        np.array([[0, 1]]), 3.5) == (11, 0)
+    link = attach_piece(points, node_of, nodes, edges, radii, ahead, piece_labels, ahead_nodes,
+                        np.array([[0, 1]]), 3.5)
+    assert (link.main, link.piece) == (11, 0)
