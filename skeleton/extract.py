@@ -363,20 +363,25 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
 
 def _next_link(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
                radii: np.ndarray, pieces: dict, attach_factor: float) -> tuple[int, Link] | None:
-    """The piece to join next and where: of the pieces (component → (its point ids, its
-    skeleton as `_component` returns it)) that continue an end (`attach_piece`) or, failing
-    that, join as a limb (`join_limb`), the one across the smallest gap (mm; ties to the
-    first). Taken one by one in order of size instead, a foot cut off beyond a shin that a
-    second hole cut off below the knee was joined to the knee's end, across the shin's
-    place, before the shin (walk with 10 % missing, seed 10: 61.6 mm against the shin's
-    8.0 mm); the shin then joined the knee as a third branch and the foot's end was lost."""
+    """The piece to join next and where: of the links of the pieces (component → (its point
+    ids, its skeleton as `_component` returns it)) as continuations of an end
+    (`attach_piece`) or as limbs (`join_limb`), the one across the smallest gap (mm; ties
+    to the first piece, and to `attach_piece`). Taken one by one in order of size instead,
+    a foot cut off beyond a shin that a second hole cut off below the knee was joined to
+    the knee's end, across the shin's place, before the shin (walk with 10 % missing, seed
+    10: 61.6 mm against the shin's 8.0 mm); the shin then joined the knee as a third branch
+    and the foot's end was lost. And `join_limb` was asked only when `attach_piece` found
+    no end: the crouch's right toes (10 % missing, seed 11), cut off in front of the
+    right ankle's end (10.6 mm, 104 degrees off the shin, so no continuation of it), lay
+    beside the left foot's end (24.4 mm, 89 degrees off) and were taken for its
+    continuation (the left foot's end lost: 14.5 %); as a limb they join the right ankle's
+    end, 10.6 mm away (end error 1.8 %)."""
     best = None
     for c, (ids, (pn, pe, pr, pl, _)) in pieces.items():
-        link = attach_piece(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, attach_factor)
-        if link is None:
-            link = join_limb(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, pr, attach_factor)
-        if link is not None and (best is None or link.gap < best[1].gap):
-            best = (c, link)
+        for link in (attach_piece(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, attach_factor),
+                     join_limb(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, pr, attach_factor)):
+            if link is not None and (best is None or link.gap < best[1].gap):
+                best = (c, link)
     return best
 
 
@@ -400,7 +405,14 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     (seed 2, 10 % missing: rest, tpose, walk, hand on hip, each its right hand's tip, end
     errors 9.3, 12.9, 27.6, 26.6 % of the height); those pieces lay 5–18 degrees off the
     axis, 80–130 mm branches; toe pieces, 54–71 degrees off the shin, are within 3.5 r.
-    The end with the smallest gap / r is joined to the nearer end of the piece's path.
+    Of the ends that take it, the nearest (smallest gap in mm) is joined to the nearer end
+    of the piece's path: the gap is what the hole took, and a thick end's radius, which
+    widens the gap it accepts, is no reason to prefer it (wave with 10 % missing, seed 14:
+    the right forearm, cut off below the elbow, lay 3.45 radii of the head (16.4 mm,
+    56.8 mm away, 83 degrees off the neck) and 3.68 radii of the elbow's end (29.7 mm at
+    20 degrees); taken by gap / r it became the head's continuation, head end 18.5 %, and
+    now continues the arm; over seeds 1-15 with 10 % missing no other piece had two ends
+    to choose from whose two orders differ).
     "Beyond" is read on the branch's axis, not on the end's last edge: the collapse can
     leave an end on top of its neighbour (wave with 10 % missing, seed 6: the head's end),
     whose edge then points anywhere, and the raised arm that a hole had cut off at the
@@ -439,10 +451,10 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
             cos = float(axis @ to_piece) / max(float(np.linalg.norm(axis) * np.linalg.norm(to_piece)), 1e-12)
             if gap >= length or cos < np.cos(ATTACH_CONE):
                 continue
-        if best is None or gap / r < best[0]:
+        if best is None or gap < best.gap:
             tip = piece_ends[np.argmin(np.linalg.norm(piece_nodes[piece_ends] - nodes[e], axis=1))]
-            best = (gap / r, e, int(tip), gap)
-    return None if best is None else Link(best[1], best[2], best[3])
+            best = Link(e, int(tip), gap)
+    return best
 
 
 def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,

@@ -108,6 +108,23 @@ def test_of_two_pieces_the_one_across_the_smaller_gap_is_joined_first():
     assert np.linalg.norm(s.nodes[s.ends()] - foot, axis=1).min() < 0.02 * fig.height_mm
 
 
+def test_toes_beside_one_foot_s_end_join_the_other_foot_s_ankle_across_the_smaller_gap():
+    # Crouched humanoid, 10 % missing (seed 11): the right foot's toes (116 points) are cut
+    # off in front of the right ankle, 10.6 mm from its end but 104 degrees off the shin,
+    # and lie 24.4 mm beside the left foot's end, barely in front of it: as its
+    # continuation they took the left foot's end away (end error 14.5 %). Joined as a limb
+    # across the smaller gap, at the right ankle's end, both feet keep their ends.
+    fig = make_figure("humanoid", "crouch")
+    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=11)
+    res = run_extraction(pts)
+    s = res.skeleton
+    assert 116 in res.component_sizes and len(res.skipped_points) == 0
+    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
+    for name in ("l_foot_end", "r_foot_end"):
+        tip = fig.joints[fig.joint_names.index(name)]
+        assert np.linalg.norm(s.nodes[s.ends()] - tip, axis=1).min() < 0.02 * fig.height_mm, name
+
+
 def test_a_piece_behind_an_end_whose_last_edge_is_degenerate_is_not_attached():
     # The collapse can leave an end node on top of its neighbour (wave with 10 % missing,
     # seed 6: the head's end and its neighbour at the same place), so the last edge gives
