@@ -377,12 +377,21 @@ def _next_link(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges
     continuation (the left foot's end lost: 14.5 %); as a limb they join the right ankle's
     end, 10.6 mm away (end error 1.8 %)."""
     best = None
+    body = _body(points, node_of)
     for c, (ids, (pn, pe, pr, pl, _)) in pieces.items():
         for link in (attach_piece(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, attach_factor),
-                     join_limb(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, pr, attach_factor)):
+                     join_limb(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, pr, attach_factor,
+                               body)):
             if link is not None and (best is None or link.gap < best[1].gap):
                 best = (c, link)
     return best
+
+
+def _body(points: np.ndarray, node_of: np.ndarray) -> tuple[np.ndarray, cKDTree]:
+    """The rows of `points` that belong to a node of the main skeleton (`node_of` >= 0) and a
+    k-d tree over them."""
+    main = np.nonzero(node_of >= 0)[0]
+    return main, cKDTree(points[main])
 
 
 def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
@@ -460,7 +469,7 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
 def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
               radii: np.ndarray, piece_points: np.ndarray, piece_labels: np.ndarray,
               piece_nodes: np.ndarray, piece_edges: np.ndarray, piece_radii: np.ndarray,
-              attach_factor: float) -> Link | None:
+              attach_factor: float, body: tuple[np.ndarray, cKDTree] | None = None) -> Link | None:
     """Where a limb cut off at its root by a hole joins the main skeleton, as a new branch.
 
     A hole in the scan can cut a whole limb off where it leaves the body (an arm at the
@@ -476,7 +485,14 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
       `LIMB_CONE` of the piece's axis (from the node ≈ 2 r back to the end), or
     - is shorter than the piece (its path's length), with that centroid within
       `ATTACH_CONE` of the axis: a wide hole across the root of a straight limb, as in
-      `attach_piece`.
+      `attach_piece`; or shorter than the branch of the main skeleton's end that the
+      nearest body point belongs to (that end or its neighbour), when the piece's end lies
+      beyond that end on its axis (`_stump`): the piece then faces the stump of the limb
+      it continues straight on, the case of `attach_piece` seen from the piece (wave with
+      10 % missing, seed 14: the left foot's toes, 136 points, 23.3 mm = 4.3 r from the
+      left ankle's end, 5 degrees off their axis but 88 degrees off the shin's, so neither
+      case took them; end error 8.8 -> 1.2 %; before the shin was joined they faced the
+      right foot's end at 20 degrees, 23.8 mm away, but lay behind it, 2.6 mm).
 
     A piece beside the body and parallel to it sees the body at ≈ 90 degrees from its
     axis; one off the end of a limb's axis farther than its own length and `attach_factor`
@@ -511,6 +527,7 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     piece_points : (m, 3) mm ; piece_labels : (m,) node of each point in the piece's skeleton
     piece_nodes : (M, 3) mm ; piece_edges : (F, 2) ; piece_radii : (M,) mm, the piece's skeleton
     attach_factor : float, largest gap of the first case, in units of the end's radius
+    body : the rows of `points` with a node and their k-d tree (`_body`), if already built
 
     Returns
     -------
@@ -520,8 +537,8 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     if not _is_path(m, piece_edges):
         return None
     padj = adjacency_sets(m, piece_edges)
-    main = np.nonzero(node_of >= 0)[0]
-    tree = cKDTree(points[main])
+    adj = adjacency_sets(len(nodes), edges)
+    main, tree = _body(points, node_of) if body is None else body
     length = float(np.linalg.norm(np.diff(piece_nodes[piece_edges], axis=1), axis=2).sum())
     best = None
     for p, r, gaps, near in _end_gaps(padj, piece_radii, piece_labels, piece_points, tree):
@@ -533,7 +550,7 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         cos = float(axis @ to_body) / max(float(np.linalg.norm(axis) * np.linalg.norm(to_body)), 1e-12)
         b0 = int(node_of[main[near[int(np.argmin(gaps))]]])
         close = gap < attach_factor * r and cos >= np.cos(LIMB_CONE)
-        in_line = gap < length and cos >= np.cos(ATTACH_CONE)
+        in_line = gap < max(length, _stump(nodes, adj, radii, b0, piece_nodes[p])) and cos >= np.cos(ATTACH_CONE)
         if not (close or in_line):
             continue
         if best is None or gap / r < best[0]:
@@ -683,6 +700,17 @@ def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points
             continue
         gaps, near = tree.query(points[own])
         yield e, r, gaps, near
+
+
+def _stump(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, v: int, tip: np.ndarray) -> float:
+    """Length (mm) of the branch of the end that node v is or is next to, when `tip` (mm)
+    lies beyond that end on its axis (from the node ≈ 2 r back, as `attach_piece` reads
+    it); 0 otherwise."""
+    for e in [v, *sorted(adj[v])]:
+        if len(adj[e]) == 1:
+            back, length = _branch_back(nodes, adj, e, 2 * float(max(radii[e], radii[next(iter(adj[e]))])))
+            return length if (tip - nodes[e]) @ (nodes[e] - nodes[back]) > 0 else 0.0
+    return 0.0
 
 
 def _is_path(count: int, edges: np.ndarray) -> bool:

@@ -125,6 +125,23 @@ def test_toes_beside_one_foot_s_end_join_the_other_foot_s_ankle_across_the_small
         assert np.linalg.norm(s.nodes[s.ends()] - tip, axis=1).min() < 0.02 * fig.height_mm, name
 
 
+def test_toes_that_face_an_ankle_s_end_across_a_wide_hole_continue_it():
+    # Waving humanoid, 10 % missing (seed 14): a hole of 23 mm (4.3 radii) cut the left
+    # foot's toes (136 points) off in front of the ankle, where the leg's skeleton ends
+    # (once the shin, a piece too, is joined). They point at the ankle's end (5 degrees
+    # off their axis) at right angles to the shin, and are too short (1 mm) for the
+    # in-line case of a limb: they were left out (end error 8.8 %). The ankle's branch is
+    # longer than the gap: joined there, the left foot's end is at its tip.
+    fig = make_figure("humanoid", "wave")
+    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=14)
+    res = run_extraction(pts)
+    s = res.skeleton
+    assert 136 in res.component_sizes and len(res.skipped_points) == 0
+    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
+    toe = fig.joints[fig.joint_names.index("l_foot_end")]
+    assert np.linalg.norm(s.nodes[s.ends()] - toe, axis=1).min() < 0.02 * fig.height_mm
+
+
 def test_a_piece_behind_an_end_whose_last_edge_is_degenerate_is_not_attached():
     # The collapse can leave an end node on top of its neighbour (wave with 10 % missing,
     # seed 6: the head's end and its neighbour at the same place), so the last edge gives
