@@ -31,7 +31,17 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     past `near` when the branch has them), and the node is put
     at the least-squares meeting point of those lines, weakly held at its old position for
     the directions the lines leave free; a move of more than the junction's radius (nearly
-    parallel branches, whose lines meet far away) is not made.
+    parallel branches, whose lines meet far away) is not made, nor any move when no two of
+    the lines cross at more than 30°: nearly parallel lines meet nowhere, and the
+    least-squares point is only their mean across (hand on hip, 0.3 % noise, seed 7: once
+    `split_junctions` had given the hip its node, the pelvis kept the spine and the right
+    leg, and was moved half way across to the right hip, 0.21 r deep, where
+    `centre_junctions` merged it as a shallow node into the hip: two branch nodes, the
+    pelvis 4.8 % of the height from the nearest. Of the 189 cases of seeds 7–15, 20k points,
+    the rule keeps one node in 83, each a humanoid's pelvis with its spine and legs, which
+    the lines had moved 0.26–5.2 % of the height (median 2.1 %); `centre_junctions` then
+    takes it into its ball, and but for that case its error changes by at most 0.32 % of
+    the height, either way).
 
     Parameters
     ----------
@@ -46,13 +56,14 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     for b in [v for v in range(len(nodes)) if len(adj[v]) > 2]:
         A = np.zeros((3, 3))
         rhs = np.zeros(3)
-        lines = 0
-        for _, c, d in _branch_axes(nodes, adj, b, near * radii[b], far * radii[b]):
+        axes = _branch_axes(nodes, adj, b, near * radii[b], far * radii[b])
+        for _, c, d in axes:
             proj = np.eye(3) - np.outer(d, d)
             A += proj
             rhs += proj @ c
-            lines += 1
-        if lines >= 2:
+        lines = len(axes)
+        # lines that are all nearly parallel (a spine and a leg) meet nowhere
+        if any(float(di @ dj) ** 2 <= 0.75 for k, (_, _, di) in enumerate(axes) for (_, _, dj) in axes[k + 1:]):
             x = np.linalg.solve(A + 0.05 * lines * np.eye(3), rhs + 0.05 * lines * nodes[b])
             # nearly parallel branches (two legs) meet far away or nowhere: keep the node
             if np.linalg.norm(x - nodes[b]) <= radii[b]:
@@ -93,7 +104,8 @@ def _branch_axes(nodes: np.ndarray, adj: list[set[int]], b: int, lo: float,
 def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
                     radii: np.ndarray, near: float = 1.0, far: float = 4.0, apart: float = 0.75,
                     reach: float = 2.0, before: float = 0.5, rank: int = 4,
-                    depth_range: tuple[float, float] = (0.5, 0.95)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    depth_range: tuple[float, float] = (0.5, 0.95), thinner: float = 0.85
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split off a junction that the collapse fused into a neighbouring one.
 
     Where a handle of the shape rests on a limb next to a junction (a hand on the hip, an
@@ -112,10 +124,14 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
       misplaced node, which `refine_junctions` moves);
     - no other branch's axis passes within `apart` × r of m (where a third axis passes
       too, as the trunk's does where both arms of a T-pose cross it, the whole junction
-      is at m);
+      is at m); for a pair holding a handle (one of its branches on a cycle through the
+      node), not every other branch's axis does;
     - its depth (distance to the `rank`-th nearest input point) is within `depth_range`
       × r: inside the shape, and in a part thinner than the node's cross-section (a
-      limb's); two halves of one junction (a split chest) share its widest ball.
+      limb's); two halves of one junction (a split chest) share its widest ball. For a
+      pair holding a handle, at least `depth_range[0]` × r and at most `thinner` × the
+      depth of the ball that the depth's steepest ascent from the node reaches within
+      `reach` × r (`_ball_depth`).
 
     Of the qualifying pairs, the one whose meeting point is deepest is peeled off: a new
     node at m takes the pair's two branches and those of the node's points nearer to m
@@ -145,10 +161,25 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     does the depth grow out of the window too (the chest node sits 1 r above the chest's
     ball), and there the neck's axis runs 0.31 r from the ball's peak.
 
+    The handle's pairs are judged on their own because, on fresh seeds (7–15, 20k points,
+    before the distinction), the hip was lost into the pelvis in 10 of the 27 hand-on-hip
+    cases, and the tests had vetoed it in five of them: the spine, leaving the fused node at
+    a slant, passed 0.06–0.27 r from the hip where the hand's and the left leg's axes meet
+    (clean s8, s11, noise s13, s14), though the right leg passed 2.1–2.6 r from it; and the
+    hip lay 0.96–1.00 r deep (clean s8, s14), over the 0.95 r bound. Against the ball the
+    node climbs to, the hips where the split was wanted lie 0.56–0.79 of its depth deep, the
+    halves of split chests 0.93–0.96 (hand on hip clean s8, walk with holes s15). Without
+    the handle, the relaxed tests would split chests too: wave with holes s15, where the
+    left arm, the neck and the spine meet 1.65 r from the node, the right arm 1.82 r away,
+    exactly as the hip's three axes do (an extra branch node); a handle's cycle is what
+    tells them apart.
+
     Parameters
     ----------
     points : (n, 3) mm ; labels : (n,) node of each point ; nodes : (N, 3) mm ;
     edges : (E, 2) ; radii : (N,) mm
+    thinner : float, for a handle's pair, the largest depth at m relative to the depth of
+        the ball beside the node
 
     Returns
     -------
@@ -165,16 +196,15 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         for b in [v for v in range(len(nodes)) if len(adj[v]) > 3]:
             r = float(radii[b])
             axes = _branch_axes(nodes, adj, b, near * r, far * r)
+            looped = {f: _on_cycle(len(nodes), edges, [b, f]) for f, _, _ in axes}
+            ball = None
             for i in range(len(axes)):
                 for j in range(i + 1, len(axes)):
                     (fi, ci, di), (fj, cj, dj) = axes[i], axes[j]
-                    cos = float(di @ dj)
-                    if cos * cos > 0.75:
+                    meeting = _meeting(ci, di, cj, dj)
+                    if meeting is None:
                         continue
-                    w = ci - cj
-                    ti = (cos * (dj @ w) - di @ w) / (1.0 - cos * cos)
-                    tj = ((dj @ w) - cos * (di @ w)) / (1.0 - cos * cos)
-                    pi, pj = ci + ti * di, cj + tj * dj
+                    pi, pj, ti, tj = meeting
                     m = 0.5 * (pi + pj)
                     dist = float(np.linalg.norm(m - nodes[b]))
                     if np.linalg.norm(pi - pj) > 0.5 * r or dist > reach * r:
@@ -185,12 +215,18 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                         continue
                     # where a third branch's axis passes too, the whole junction is at m and
                     # the node is only misplaced (`refine_junctions` moves it)
-                    if any(_off_axis(m, ck, dk) < apart * r for k, (_, ck, dk) in enumerate(axes) if k not in (i, j)):
+                    passing = [_off_axis(m, ck, dk) < apart * r for k, (_, ck, dk) in enumerate(axes) if k not in (i, j)]
+                    if (all(passing) if looped[fi] or looped[fj] else any(passing)):
                         continue
                     depth = float(tree.query(m, rank)[0][-1])
                     # the inscribed ball at m is a limb's, smaller than the node's cross-section;
                     # two halves of one junction (a split chest) share its widest ball
-                    if not depth_range[0] * r <= depth <= depth_range[1] * r:
+                    if looped[fi] or looped[fj]:
+                        if ball is None:
+                            ball = _ball_depth(tree, nodes[b], reach * r, rank)
+                        if not depth_range[0] * r <= depth <= thinner * ball:
+                            continue
+                    elif not depth_range[0] * r <= depth <= depth_range[1] * r:
                         continue
                     moving, at = {fi, fj}, m
                     if dist < apart * r:
@@ -312,7 +348,16 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
 
     Last, two neighbouring branch nodes left within `gap` × r of each other (the larger r)
     are one node at their midpoint, unless they share a neighbour (the merge would close
-    a cycle of three into an edge): the collapse can leave a junction of four branches as
+    a cycle of three into an edge) or one of them is a junction of its own beside the
+    ball: two of its branches' axes crossed at its place before the move (within r/4,
+    `_axes_cross_at`) and that place lies outside the ball (farther from the midpoint than
+    the depth there); that node goes back to its place. A hip where the hand rests, beside
+    a pelvis whose node the collapse left off its ball (hand on hip, seeds 7–15: clean s9,
+    0.3 % noise s12 and s15, with holes s10), has the pelvis's ball in its own part of the
+    skeleton, and both nodes climbed into it: two branch nodes, the hip 6.6–6.7 % from the
+    nearest. Their axes had crossed 0.02–0.08 r from the hips, 1.12–1.49 ball depths from
+    the ball's centre; of the 9 pairs merged in the 189 cases, no half of a chest has two
+    axes crossing within 2 r of it. The collapse can leave a junction of four branches as
     two nodes of three, `merge_close_branch_nodes` merges them only when the path between
     them is short, and both halves then climb to the centre of the same ball. Bench, 20k
     points: the humanoid's chest as two nodes 0.4–0.5 mm apart on rest with 0.3 % noise at
@@ -373,6 +418,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     if len(branch) == 0:
         return labels.copy(), out, edges.copy(), radii.copy()
     adj = adjacency_sets(len(nodes), edges)
+    crossed = {b: _axes_cross_at(nodes, adj, b, float(radii[b])) for b in branch.tolist()}
     length = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1)
     g = sp.csr_matrix((np.maximum(length, 1e-9), (edges[:, 0], edges[:, 1])), shape=(len(nodes),) * 2)
     along, pred = dijkstra(g, directed=False, indices=branch, return_predecessors=True,
@@ -446,12 +492,18 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
         for v in list(adj[b]):
             if deg[v] == 2 and np.linalg.norm(nodes[v] - out[b]) < gap * float(radii[b]):
                 _absorb(b, v, adj, deg, owner)
-    # two halves of one junction that went to the same ball are one node
+    # two halves of one junction that went to the same ball are one node; but a junction
+    # of two tubes beside the ball (a hip where a hand rests, by the pelvis) goes back
     for b in branch.tolist():
         for v in sorted(adj[b]):
-            if (v > b and deg[v] > 2 and np.linalg.norm(out[v] - out[b]) < gap * float(max(radii[b], radii[v]))
-                    and _absorb(b, v, adj, deg, owner)):
-                out[b] = 0.5 * (out[b] + out[v])
+            if v > b and deg[v] > 2 and np.linalg.norm(out[v] - out[b]) < gap * float(max(radii[b], radii[v])):
+                mid = 0.5 * (out[b] + out[v])
+                deep = float(tree.query(mid, rank)[0][-1])
+                beside = [x for x in (b, v) if crossed[x] and np.linalg.norm(nodes[x] - mid) > deep]
+                for x in beside:
+                    out[x] = nodes[x]
+                if not beside and _absorb(b, v, adj, deg, owner):
+                    out[b] = mid
     # a branch node left near the surface is no junction of the shape: it goes into the
     # nearest junction along the skeleton
     for b in branch.tolist():
@@ -537,6 +589,35 @@ def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.1, 
     return None
 
 
+def _meeting(ci: np.ndarray, di: np.ndarray, cj: np.ndarray,
+             dj: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float] | None:
+    """Closest points of two axes (lines through `ci`, `cj` (3,) mm along the unit `di`,
+    `dj`) that cross at more than 30°: the point of each (3,) mm and its parameter (mm
+    along d from c); None for axes nearer to parallel."""
+    cos = float(di @ dj)
+    if cos * cos > 0.75:
+        return None
+    w = ci - cj
+    ti = (cos * (dj @ w) - di @ w) / (1.0 - cos * cos)
+    tj = ((dj @ w) - cos * (di @ w)) / (1.0 - cos * cos)
+    return ci + ti * di, cj + tj * dj, ti, tj
+
+
+def _axes_cross_at(nodes: np.ndarray, adj: list[set[int]], b: int, r: float, near: float = 1.0,
+                   far: float = 4.0, at: float = 0.25) -> bool:
+    """Whether two branches of branch node `b` cross at it: their axes (`_branch_axes`,
+    between `near` and `far` × `r` mm) at more than 30°, within r/2 of each other, meeting
+    within `at` × r of the node (nodes (N, 3) mm)."""
+    axes = _branch_axes(nodes, adj, b, near * r, far * r)
+    for i in range(len(axes)):
+        for j in range(i + 1, len(axes)):
+            meeting = _meeting(axes[i][1], axes[i][2], axes[j][1], axes[j][2])
+            if (meeting is not None and np.linalg.norm(meeting[0] - meeting[1]) <= 0.5 * r
+                    and np.linalg.norm(0.5 * (meeting[0] + meeting[1]) - nodes[b]) <= at * r):
+                return True
+    return False
+
+
 def _off_axis(x: np.ndarray, c: np.ndarray, d: np.ndarray) -> float:
     """Distance (mm) of the point `x` (3,) from the line through `c` (3,) along the unit `d`."""
     w = x - c
@@ -567,21 +648,35 @@ def _depth_grid(tree: cKDTree, x: np.ndarray, half: float, count: int,
     return grid, tree.query(grid, rank)[0][:, -1].reshape(n, n, n)
 
 
+def _ball_depth(tree: cKDTree, x: np.ndarray, half: float, rank: int = 4, steps: int = 12) -> float:
+    """Depth (mm) of the ball that the steepest ascent of the depth (as in `ball_centre`)
+    from `x` (3,) mm climbs to within a window of half-size `half` mm (`steps` cells from
+    its centre to a face): where it stops, on the window's boundary if it gets there."""
+    depth = _depth_grid(tree, x, half, steps, rank)[1]
+    return float(depth[_ascend(depth)])
+
+
 def _climb(depth: np.ndarray) -> tuple[int, ...] | None:
     """Steepest ascent of a depth grid (`_depth_grid`) over the 26 neighbours of each cell
     from its centre: the cell of the peak reached, or None when that lies on the grid's
     boundary (the depth keeps growing out of the window)."""
+    at = _ascend(depth)
+    if min(at) == 0 or max(at) == depth.shape[0] - 1:
+        return None
+    return at
+
+
+def _ascend(depth: np.ndarray) -> tuple[int, ...]:
+    """Cell where the steepest ascent of a depth grid over the 26 neighbours of each cell,
+    from its centre, stops."""
     at = tuple(k // 2 for k in depth.shape)
     while True:
         box = tuple(slice(max(i - 1, 0), i + 2) for i in at)
         step = np.unravel_index(np.argmax(depth[box]), depth[box].shape)
         up = tuple(int(s.start + k) for s, k in zip(box, step))
         if depth[up] <= depth[at]:
-            break
+            return at
         at = up
-    if min(at) == 0 or max(at) == depth.shape[0] - 1:
-        return None
-    return at
 
 
 def _lowest_on_the_way(b: int, along: np.ndarray, pred: np.ndarray, sel: np.ndarray,

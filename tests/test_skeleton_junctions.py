@@ -259,3 +259,55 @@ def test_junction_fused_at_a_hip_gives_its_other_branches_to_the_deeper_ball_bes
     # does the hip
     assert sorted(out_edges[(out_edges == pelvis).any(1)].ravel().tolist()) == [0, 1, 9] + [pelvis] * 3
     assert (new_labels == pelvis).sum() > 0
+
+
+def _hand_on_hip(seed: int, noise: float = 0.0) -> tuple[int, float]:
+    """Branch nodes of the skeleton of the hand-on-hip humanoid (20k points, noise as a
+    fraction of its height, bench seed `seed`) and the distance of the nearest one to the
+    left hip joint, % of the height."""
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+
+    fig = make_figure("humanoid", "hand_on_hip")
+    pts, _ = sample_cloud(fig, 20000, noise_mm=noise * fig.height_mm, seed=seed)
+    sk = run_extraction(pts).skeleton
+    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
+    hip = fig.joints[fig.joint_names.index("l_hip")]
+    return int((deg > 2).sum()), float(np.linalg.norm(sk.nodes[deg > 2] - hip, axis=1).min() / fig.height_mm * 100)
+
+
+def test_hip_beside_the_pelvis_that_went_into_its_ball_goes_back():
+    # 0.3 % noise, seed 15 (a dev seed of session 6): the collapse gave the hip where the
+    # hand rests a node of its own (the hand's and the left leg's axes cross at it, 1.4 %
+    # from the hip joint) and left the pelvis's node 5.1 % off, so the pelvis's ball lay in
+    # the hip's part of the skeleton; both nodes climbed into it and were merged as two
+    # halves of one junction (two branch nodes, the hip 6.7 % from the nearest)
+    count, hip = _hand_on_hip(15, 0.003)
+    assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_pelvis_whose_branches_are_nearly_parallel_is_not_moved_by_their_axes():
+    # 0.3 % noise, seed 7: once the hip was split off, the pelvis kept the spine and the
+    # right leg, nearly parallel; the least-squares meeting point of their lines is only
+    # half way across between them, and `refine_junctions` moved the node there, 0.21 r
+    # deep, so `centre_junctions` merged it as a shallow node into the hip (two branch
+    # nodes, the pelvis 4.8 % from the nearest)
+    count, hip = _hand_on_hip(7, 0.003)
+    assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_handle_resting_on_a_limb_is_split_off_though_the_trunk_passes_its_junction():
+    # clean, seed 11: the hand's and the left leg's axes meet at the hip 1.3 r from the
+    # fused pelvis node; the spine, leaving that node at a slant, passes 0.17 r from the
+    # meeting point, which vetoed the split as a junction all at the meeting point (as
+    # where a T-pose's arms cross the trunk), though the right leg passes 2.4 r from it
+    count, hip = _hand_on_hip(11)
+    assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_handle_is_split_off_where_the_hip_is_thinner_than_the_pelvis_beside_it():
+    # clean, seed 14: the node of the hip holds the pelvis's branches too; the hand's and
+    # the left leg's axes meet 0.55 r from it, 0.96 r deep, over the 0.95 r that bounds a
+    # limb's depth, but 0.70 of the depth of the pelvis's ball the node climbs to
+    count, hip = _hand_on_hip(14)
+    assert count == 3 and hip < 2.0, (count, hip)
