@@ -293,7 +293,24 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     from its mesh) with waists of 16.9 and 17.8 mm between them; on its noisy and holed
     clouds at seeds 2 and 3 (20k points) the hips node jumped 30–38 mm across the first
     waist into the spine's ball, 22–25 % of the height from the hips joint, 2.2–2.3 % with
-    the rule; no other junction of the 63 cases of seeds 1–3 moves. A node in no ball (the
+    the rule; no other junction of the 63 cases of seeds 1–3 moves. The waist is read on
+    the skeleton, whose edges can run below the trunk's axis: on the clean clouds of seeds 8
+    and 13 the collapse left the hips node 11 mm low and 7–24 mm forward, between the
+    balls of the hips and the spine (21.7–21.9 and 21.0 mm deep at the centres of their
+    tops), its edges sampled the hips ball at 18.0 mm and crossed no waist on the way to
+    the spine's, or one on the way to the hips', and the node went into the spine's ball,
+    27 % of the height from the hips joint. So when the balls of the peaks within reach
+    (`ball_centre`, depth at the centre of each top), within `top` of the deepest, include
+    two with a narrowing between them (the depth on the straight segment between their
+    centres below (1 − `waist`) × the shallower: two parts of the body), the junction's
+    is the one nearest the hub of its branches (the mean of the points 2 r along each:
+    where they come together, below the hips between the legs and the tail), and the node
+    moves, when it is less deep than that ball by `tolerance`, to the sample within r of
+    the ball's centre nearest to it, the skeleton's waist test put aside; those two cases
+    2.36 and 2.42 % (bench 20k, seeds 7-15: no other case changes its targets; crouch with
+    holes, seed 13, whose chest node lay between its chest and neck balls, stays at 2.04 %
+    only because the node goes to the ball's centre, not to its deepest sample, which the
+    skeleton missed). A node in no ball (the
     deepest point within r/2 of it less than r/2 deep) moves only into a ball at least
     `ball` × r deep: the junction's ball holds its branches' cross-sections and is about r
     deep, the tube of one branch about half that, and a node that the contraction left off
@@ -464,15 +481,39 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
         # a deeper ball beyond a waist (the quadruped's spine, between its hips and chest) is
         # another part of the body, not this junction's
         level = (low >= (1.0 - waist) * np.minimum(there, depth)) | (there < window)
-        inside = own & level & (np.linalg.norm(cand - nodes[b], axis=1) <= limit - window)
+        anywhere = own & (np.linalg.norm(cand - nodes[b], axis=1) <= limit - window)
         if there < window:
             # a node in no ball moves only into the junction's ball, not along the tube of
             # one of its branches
-            inside &= depth >= ball * float(radii[b])
+            anywhere &= depth >= ball * float(radii[b])
+        inside = anywhere & level
+        ok = np.nonzero(peak & anywhere)[0]
+        target = None          # (centre, depth) of the junction's ball among two parts of the body
+        if len(ok) > 1:
+            # balls of the peaks, and the one nearest where the branches come together
+            hub = _branch_hub(nodes, adj, b, 2.0 * float(radii[b]))
+            balls = [_ball_top(tree, cand[i], float(radii[b]), top, rank, depth[i]) for i in ok]
+            ball_depth = np.array([bd for _, bd in balls])
+            centres = np.array([c for c, _ in balls])
+            contenders = np.nonzero(ball_depth >= (1.0 - top) * ball_depth.max())[0]
+            ci = contenders[np.argmin(np.linalg.norm(cand[ok[contenders]] - hub, axis=1))]
+            apart = [k for k in contenders if k != ci
+                     and _narrowing(tree, centres[ci], centres[k], rank) < (1.0 - waist) * min(ball_depth[ci], ball_depth[k])]
+            if apart:
+                # two parts of the body: the junction's is the one its branches come to
+                inside = anywhere & (np.linalg.norm(cand - centres[ci], axis=1) <= float(radii[b]))
+                target = (centres[ci], float(ball_depth[ci]))
         ok = np.nonzero(peak & inside)[0]
-        if len(ok) and depth[0] < (1.0 - tolerance) * depth[ok].max():
+        best = None
+        if target is not None:
+            # into that ball, at the sample nearest its centre
+            if inside.any() and depth[0] < (1.0 - tolerance) * target[1]:
+                good = np.nonzero(inside)[0]
+                best = good[np.argmin(np.linalg.norm(cand[good] - target[0], axis=1))]
+        elif len(ok) and depth[0] < (1.0 - tolerance) * depth[ok].max():
             good = np.nonzero(inside & (depth >= (1.0 - tolerance) * depth[ok].max()))[0]
             best = good[np.argmin(np.linalg.norm(cand[good] - nodes[b], axis=1))]
+        if best is not None:
             out[b] = cand[best]
             # the nodes passed over, from the new place back to b
             passed, v = [], int(entry[best])
@@ -815,3 +856,37 @@ def _cycles(owner: np.ndarray, edges: np.ndarray) -> int:
     g = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
     comps = connected_components(g, directed=False)[0] - (n - len(used))
     return int(len(e) - len(used) + comps)
+
+
+def _branch_hub(nodes: np.ndarray, adj: list[set[int]], b: int, reach: float) -> np.ndarray:
+    """Mean of the points `reach` mm along each branch of branch node `b` (or the branch's
+    last node, of valence != 2, when it is shorter)."""
+    tips = []
+    for first in adj[b]:
+        prev, cur, dist = b, first, 0.0
+        while True:
+            step = float(np.linalg.norm(nodes[cur] - nodes[prev]))
+            if dist + step >= reach:
+                f = (reach - dist) / max(step, 1e-12)
+                tips.append(nodes[prev] + f * (nodes[cur] - nodes[prev]))
+                break
+            dist += step
+            if len(adj[cur]) != 2:
+                tips.append(nodes[cur])
+                break
+            prev, cur = cur, next(x for x in adj[cur] if x != prev)
+    return np.mean(tips, axis=0)
+
+
+def _ball_top(tree: cKDTree, x: np.ndarray, r: float, top: float, rank: int,
+              fallback: float) -> tuple[np.ndarray, float]:
+    """Centre of the top of the ball at `x` (`ball_centre`) and the depth there (mm), or x
+    and `fallback` when it has no enclosed top."""
+    c = ball_centre(tree, x, r, top, rank)
+    return (x, fallback) if c is None else (c, float(tree.query(c, rank)[0][-1]))
+
+
+def _narrowing(tree: cKDTree, a: np.ndarray, b: np.ndarray, rank: int, samples: int = 11) -> float:
+    """Least depth (mm) on the straight segment from `a` to `b` (3,) mm, at `samples` points."""
+    seg = a + np.linspace(0.0, 1.0, samples)[:, None] * (b - a)
+    return float(tree.query(seg, rank)[0][:, -1].min())

@@ -311,3 +311,20 @@ def test_handle_is_split_off_where_the_hip_is_thinner_than_the_pelvis_beside_it(
     # limb's depth, but 0.70 of the depth of the pelvis's ball the node climbs to
     count, hip = _hand_on_hip(14)
     assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_hips_node_left_between_two_balls_goes_to_the_one_its_branches_come_to():
+    # the quadruped, clean, seed 8 (a dev seed of session 6): the collapse left the hips
+    # node 11 mm low between the hips' ball and the spine's (21.7 and 21.0 mm deep); read
+    # along the skeleton's low edges no waist parted them, and the node went into the
+    # spine's ball, 27 % of the height from the hips joint
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+
+    fig = make_figure("quadruped", "rest")
+    pts, _ = sample_cloud(fig, 20000, seed=8)
+    sk = run_extraction(pts).skeleton
+    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
+    hips = fig.joints[fig.joint_names.index("hips")]
+    gap = float(np.linalg.norm(sk.nodes[deg > 2] - hips, axis=1).min() / fig.height_mm * 100)
+    assert gap < 3.0, gap
