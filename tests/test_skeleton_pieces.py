@@ -23,6 +23,20 @@ def body_points():
     return capsule_union(BODY, 9000, seed=11)
 
 
+def _holed(pose: str, seed: int):
+    """The humanoid in `pose` sampled with 20k points and 10 % of its surface missing in
+    patches (bench seed `seed`), and its extraction."""
+    fig = make_figure("humanoid", pose)
+    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=seed)
+    return fig, run_extraction(pts)
+
+
+def _end_gap(s, fig, name: str) -> float:
+    """Distance of the skeleton's end nearest to the figure's joint `name`, % of its height."""
+    tip = fig.joints[fig.joint_names.index(name)]
+    return float(100 * np.linalg.norm(s.nodes[s.ends()] - tip, axis=1).min() / fig.height_mm)
+
+
 def test_an_arm_cut_off_at_the_shoulder_joins_the_chest(body_points):
     # A 25 mm slab missing across the right arm where it leaves the trunk (x from −60 to
     # −35, the trunk's surface at −30): the whole arm is a component with no end of the
@@ -65,15 +79,12 @@ def test_a_figure_whose_arm_a_hole_cut_off_has_its_five_ends():
     # right shoulder cuts the whole arm off (1747 points, 10.1 % of the rest) and another
     # the shin below the knee. Both are joined: 5 ends and 2 branch nodes as the figure
     # has, the right hand's end at its tip, only outliers skipped.
-    fig = make_figure("humanoid", "tpose")
-    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=3)
-    res = run_extraction(pts)
+    fig, res = _holed("tpose", 3)
     s = res.skeleton
     assert len(res.component_sizes) >= 3 and res.component_sizes[1] > 0.1 * res.component_sizes[0]
     assert len(res.skipped_points) < 50
     assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
-    hand = fig.joints[fig.joint_names.index("r_hand_end")]
-    assert np.linalg.norm(s.nodes[s.ends()] - hand, axis=1).min() < 0.02 * fig.height_mm
+    assert _end_gap(s, fig, "r_hand_end") < 2.0
 
 
 def test_toes_cut_off_in_front_of_an_ankle_continue_the_leg_s_end():
@@ -82,13 +93,10 @@ def test_toes_cut_off_in_front_of_an_ankle_continue_the_leg_s_end():
     # to the shin, so `attach_piece` does not take them. The body point nearest them
     # belongs to a node 1.7 radii above that end: joining there would leave the end as a
     # stub and make a third branch node, so they are joined to the end itself.
-    fig = make_figure("humanoid", "crouch")
-    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=5)
-    res = run_extraction(pts)
+    fig, res = _holed("crouch", 5)
     s = res.skeleton
     assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
-    toe = fig.joints[fig.joint_names.index("r_foot_end")]
-    assert np.linalg.norm(s.nodes[s.ends()] - toe, axis=1).min() < 0.02 * fig.height_mm
+    assert _end_gap(s, fig, "r_foot_end") < 2.0
 
 
 def test_of_two_pieces_the_one_across_the_smaller_gap_is_joined_first():
@@ -98,14 +106,11 @@ def test_of_two_pieces_the_one_across_the_smaller_gap_is_joined_first():
     # by size, it was joined to the knee's end; the shin then joined the knee as a third
     # branch (3 branch nodes, a cycle through the foot, the foot's end lost: 41 %). The
     # shin, 8.0 mm from the knee's end, goes first and the foot continues the shin.
-    fig = make_figure("humanoid", "walk")
-    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=10)
-    res = run_extraction(pts)
+    fig, res = _holed("walk", 10)
     s = res.skeleton
     assert {545, 617} <= set(res.component_sizes)
     assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
-    foot = fig.joints[fig.joint_names.index("l_foot_end")]
-    assert np.linalg.norm(s.nodes[s.ends()] - foot, axis=1).min() < 0.02 * fig.height_mm
+    assert _end_gap(s, fig, "l_foot_end") < 2.0
 
 
 def test_toes_beside_one_foot_s_end_join_the_other_foot_s_ankle_across_the_smaller_gap():
@@ -114,15 +119,12 @@ def test_toes_beside_one_foot_s_end_join_the_other_foot_s_ankle_across_the_small
     # and lie 24.4 mm beside the left foot's end, barely in front of it: as its
     # continuation they took the left foot's end away (end error 14.5 %). Joined as a limb
     # across the smaller gap, at the right ankle's end, both feet keep their ends.
-    fig = make_figure("humanoid", "crouch")
-    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=11)
-    res = run_extraction(pts)
+    fig, res = _holed("crouch", 11)
     s = res.skeleton
     assert 116 in res.component_sizes and len(res.skipped_points) == 0
     assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
     for name in ("l_foot_end", "r_foot_end"):
-        tip = fig.joints[fig.joint_names.index(name)]
-        assert np.linalg.norm(s.nodes[s.ends()] - tip, axis=1).min() < 0.02 * fig.height_mm, name
+        assert _end_gap(s, fig, name) < 2.0, name
 
 
 def test_toes_that_face_an_ankle_s_end_across_a_wide_hole_continue_it():
@@ -132,14 +134,11 @@ def test_toes_that_face_an_ankle_s_end_across_a_wide_hole_continue_it():
     # off their axis) at right angles to the shin, and are too short (1 mm) for the
     # in-line case of a limb: they were left out (end error 8.8 %). The ankle's branch is
     # longer than the gap: joined there, the left foot's end is at its tip.
-    fig = make_figure("humanoid", "wave")
-    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=14)
-    res = run_extraction(pts)
+    fig, res = _holed("wave", 14)
     s = res.skeleton
     assert 136 in res.component_sizes and len(res.skipped_points) == 0
     assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
-    toe = fig.joints[fig.joint_names.index("l_foot_end")]
-    assert np.linalg.norm(s.nodes[s.ends()] - toe, axis=1).min() < 0.02 * fig.height_mm
+    assert _end_gap(s, fig, "l_foot_end") < 2.0
 
 
 def test_a_piece_behind_an_end_whose_last_edge_is_degenerate_is_not_attached():
