@@ -56,7 +56,7 @@ from skeleton.junctions import centre_junctions, merge_close_branch_nodes, refin
 from skeleton.simplification import (RING_MARGIN, SimplificationParams, adjacency_sets, cluster_contracted,
                                      collapse_to_skeleton, narrow_cycle_nodes, node_means,
                                      point_to_skeleton_distances, prune_short_branches, refine_embedding,
-                                     zip_spurious_cycles)
+                                     walk_branch, zip_spurious_cycles)
 
 #: Smallest cloud (or component) that is skeletonised.
 MIN_POINTS = 50
@@ -646,12 +646,7 @@ def _blocked(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, adj: lis
     of the skeleton (neither e's branch nor b and its neighbour) lies nearer in front of e:
     within `gap` of e's points and within `ATTACH_CONE` of the axis (`tree` over the points
     with a node, `labels` >= 0)."""
-    mine = {e}
-    prev, cur = e, next(iter(adj[e]))
-    while len(adj[cur]) == 2:
-        mine.add(cur)
-        prev, cur = cur, next(x for x in adj[cur] if x != prev)
-    mine.update((b, next(iter(adj[b]))))
+    mine = set(walk_branch(adj, e, next(iter(adj[e])))[:-1]) | {b, next(iter(adj[b]))}
     rows = np.nonzero(labels >= 0)[0]
     hits = np.unique(np.concatenate(tree.query_ball_point(points[own[e]], gap)))
     if len(hits) == 0:
@@ -723,14 +718,10 @@ def _is_path(count: int, edges: np.ndarray) -> bool:
 def _branch_back(nodes: np.ndarray, adj: list[set[int]], end: int, reach: float) -> tuple[int, float]:
     """Walking from an end node along its branch: the first node at least `reach` mm back
     (or the branch's last node, of valence ≠ 2), and the branch's length to that last node."""
-    prev, cur, length, back = end, next(iter(adj[end])), 0.0, None
-    while True:
-        length += float(np.linalg.norm(nodes[cur] - nodes[prev]))
-        if back is None and length >= reach:
-            back = cur
-        if len(adj[cur]) != 2:
-            return (cur if back is None else back), length
-        prev, cur = cur, next(x for x in adj[cur] if x != prev)
+    path = walk_branch(adj, end, next(iter(adj[end])))
+    along = np.cumsum(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1))
+    far = np.nonzero(along >= reach)[0]
+    return path[1 + int(far[0])] if len(far) else path[-1], float(along[-1])
 
 
 def _prune(P: np.ndarray, normals: np.ndarray, C: np.ndarray, labels: np.ndarray, edges: np.ndarray,

@@ -17,7 +17,7 @@ from scipy import ndimage
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from skeleton.simplification import adjacency_sets, resolve_owners
+from skeleton.simplification import adjacency_sets, resolve_owners, walk_branch
 
 
 def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
@@ -863,18 +863,16 @@ def _branch_hub(nodes: np.ndarray, adj: list[set[int]], b: int, reach: float) ->
     last node, of valence != 2, when it is shorter)."""
     tips = []
     for first in adj[b]:
-        prev, cur, dist = b, first, 0.0
-        while True:
-            step = float(np.linalg.norm(nodes[cur] - nodes[prev]))
-            if dist + step >= reach:
-                f = (reach - dist) / max(step, 1e-12)
-                tips.append(nodes[prev] + f * (nodes[cur] - nodes[prev]))
-                break
-            dist += step
-            if len(adj[cur]) != 2:
-                tips.append(nodes[cur])
-                break
-            prev, cur = cur, next(x for x in adj[cur] if x != prev)
+        path = walk_branch(adj, b, first)
+        steps = np.linalg.norm(np.diff(nodes[path], axis=0), axis=1)
+        along = np.cumsum(steps)
+        far = np.nonzero(along >= reach)[0]
+        if len(far):
+            i = int(far[0])
+            f = (reach - (along[i - 1] if i else 0.0)) / max(float(steps[i]), 1e-12)
+            tips.append(nodes[path[i]] + f * (nodes[path[i + 1]] - nodes[path[i]]))
+        else:
+            tips.append(nodes[path[-1]])
     return np.mean(tips, axis=0)
 
 

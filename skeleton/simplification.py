@@ -415,23 +415,21 @@ def adjacency_sets(count: int, edges: np.ndarray) -> list[set[int]]:
     return adj
 
 
+def walk_branch(adj: list[set[int]], start: int, first: int) -> list[int]:
+    """The branch that leaves node `start` by its neighbour `first`: the nodes from `start`
+    through nodes of valence 2 to the first node of valence ≠ 2 (`start` first, that node
+    last; back at `start` when the branch is a loop)."""
+    path, prev, cur = [start, first], start, first
+    while len(adj[cur]) == 2 and cur != start:
+        prev, cur = cur, next(x for x in adj[cur] if x != prev)
+        path.append(cur)
+    return path
+
+
 def _leaf_branches(adj: list[set[int]], alive: np.ndarray) -> list[list[int]]:
     """Paths from every leaf to the first node of valence ≠ 2 (that node last)."""
-    out = []
-    for leaf in np.nonzero(alive)[0].tolist():
-        if len(adj[leaf]) != 1:
-            continue
-        path, prev, cur = [leaf], -1, leaf
-        while True:
-            nxt = [x for x in adj[cur] if x != prev]
-            if len(nxt) != 1:
-                break
-            prev, cur = cur, nxt[0]
-            path.append(cur)
-            if len(adj[cur]) != 2:
-                break
-        out.append(path)
-    return out
+    return [walk_branch(adj, leaf, next(iter(adj[leaf])))
+            for leaf in np.nonzero(alive)[0].tolist() if len(adj[leaf]) == 1]
 
 
 def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, labels: np.ndarray,
