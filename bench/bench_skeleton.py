@@ -57,8 +57,9 @@ Prints one JSON object per line, and how many cases meet each of the issue's tar
 reading a figure as met. Seeds 1-6 have shaped the extraction's rules (1-3 to develop them,
 4-6 measured after each change), so they flatter it: seeds 7-9, first run in session 5,
 gave topology 53 of 63 cases where 1-3 and 4-6 gave 62 each with the same code. Judge a
-change on seeds it was not developed on, and move to fresh ones (10-12, ...) once a set
-has steered a rule.
+change on seeds it was not developed on, and move to fresh ones once a set has steered a
+rule. Session 6 developed on 7-15 and held 16-21 out (topology 111 -> 118 of 126 there,
+no case worse); all of 1-21 have now been seen, so validate new rules on 22 and up.
 """
 from __future__ import annotations
 
