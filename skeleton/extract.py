@@ -451,14 +451,12 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     best = None
     for e, r, gaps, near in _end_gaps(adj, radii, node_of, points, tree):
         gap = float(gaps.min())
-        back, length = _branch_back(nodes, adj, e, 2 * r)
-        axis = nodes[e] - nodes[back]
+        axis, length = _end_axis(nodes, adj, radii, e)
         if (piece_points[near].mean(0) - nodes[e]) @ axis <= 0:
             continue
         if gap >= attach_factor * r:
             to_piece = piece_points[near[int(np.argmin(gaps))]] - nodes[e]
-            cos = float(axis @ to_piece) / max(float(np.linalg.norm(axis) * np.linalg.norm(to_piece)), 1e-12)
-            if gap >= length or cos < np.cos(ATTACH_CONE):
+            if gap >= length or _cos(axis, to_piece) < np.cos(ATTACH_CONE):
                 continue
         if best is None or gap < best.gap:
             tip = piece_ends[np.argmin(np.linalg.norm(piece_nodes[piece_ends] - nodes[e], axis=1))]
@@ -543,11 +541,9 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     best = None
     for p, r, gaps, near in _end_gaps(padj, piece_radii, piece_labels, piece_points, tree):
         gap = float(gaps.min())
-        back, _ = _branch_back(piece_nodes, padj, p, 2 * r)
-        axis = piece_nodes[p] - piece_nodes[back]
+        axis, _ = _end_axis(piece_nodes, padj, piece_radii, p)
         rim = points[main[np.unique(near[gaps <= gap + r])]]
-        to_body = rim.mean(0) - piece_nodes[p]
-        cos = float(axis @ to_body) / max(float(np.linalg.norm(axis) * np.linalg.norm(to_body)), 1e-12)
+        cos = _cos(axis, rim.mean(0) - piece_nodes[p])
         b0 = int(node_of[main[near[int(np.argmin(gaps))]]])
         close = gap < attach_factor * r and cos >= np.cos(LIMB_CONE)
         in_line = gap < max(length, _stump(nodes, adj, radii, b0, piece_nodes[p])) and cos >= np.cos(ATTACH_CONE)
@@ -622,8 +618,7 @@ def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
         r = float(max(radii[e], radii[next(iter(adj[e]))]))
         if e in joined or len(own[e]) == 0 or not r > 0:
             continue
-        back, length = _branch_back(nodes, adj, e, 2 * r)
-        axis = nodes[e] - nodes[back]
+        axis, length = _end_axis(nodes, adj, radii, e)
         for b in ends:
             if b == e or b in joined or len(own[b]) == 0:
                 continue
@@ -632,8 +627,7 @@ def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             if not gap < length:
                 continue
             to_b = points[own[b][near[int(np.argmin(gaps))]]] - nodes[e]
-            cos = float(axis @ to_b) / max(float(np.linalg.norm(axis) * np.linalg.norm(to_b)), 1e-12)
-            if cos >= np.cos(ATTACH_CONE) and not _blocked(points, labels, nodes, adj, e, b, own, gap, axis, tree):
+            if _cos(axis, to_b) >= np.cos(ATTACH_CONE) and not _blocked(points, labels, nodes, adj, e, b, own, gap, axis, tree):
                 new.append((e, b))
                 joined.update((e, b))
                 break
@@ -703,8 +697,8 @@ def _stump(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, v: int, ti
     it); 0 otherwise."""
     for e in [v, *sorted(adj[v])]:
         if len(adj[e]) == 1:
-            back, length = _branch_back(nodes, adj, e, 2 * float(max(radii[e], radii[next(iter(adj[e]))])))
-            return length if (tip - nodes[e]) @ (nodes[e] - nodes[back]) > 0 else 0.0
+            axis, length = _end_axis(nodes, adj, radii, e)
+            return length if (tip - nodes[e]) @ axis > 0 else 0.0
     return 0.0
 
 
@@ -715,13 +709,22 @@ def _is_path(count: int, edges: np.ndarray) -> bool:
     return connected_components(g, directed=False)[0] == 1 and deg.max() <= 2 and len(edges) == count - 1
 
 
-def _branch_back(nodes: np.ndarray, adj: list[set[int]], end: int, reach: float) -> tuple[int, float]:
-    """Walking from an end node along its branch: the first node at least `reach` mm back
-    (or the branch's last node, of valence ≠ 2), and the branch's length to that last node."""
+def _end_axis(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, end: int) -> tuple[np.ndarray, float]:
+    """The axis of an end node's branch (3,) mm: from the first node at least 2 r back along
+    it (r the larger radius of the end and its neighbour; or from the branch's last node, of
+    valence ≠ 2, when the branch is shorter) to the end; and the branch's length to that
+    last node, mm."""
     path = walk_branch(adj, end, next(iter(adj[end])))
+    reach = 2 * float(max(radii[end], radii[path[1]]))
     along = np.cumsum(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1))
     far = np.nonzero(along >= reach)[0]
-    return path[1 + int(far[0])] if len(far) else path[-1], float(along[-1])
+    back = path[1 + int(far[0])] if len(far) else path[-1]
+    return nodes[end] - nodes[back], float(along[-1])
+
+
+def _cos(a: np.ndarray, b: np.ndarray) -> float:
+    """Cosine of the angle between the vectors `a` and `b` (3,)."""
+    return float(a @ b) / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-12)
 
 
 def _prune(P: np.ndarray, normals: np.ndarray, C: np.ndarray, labels: np.ndarray, edges: np.ndarray,
