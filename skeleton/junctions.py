@@ -17,7 +17,7 @@ from scipy import ndimage
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from skeleton.simplification import adjacency_sets, resolve_owners, walk_branch
+from skeleton.simplification import adjacency_sets, path_length, resolve_owners, walk_branch
 
 
 def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
@@ -63,7 +63,7 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
             rhs += proj @ c
         lines = len(axes)
         # lines that are all nearly parallel (a spine and a leg) meet nowhere
-        if any(float(di @ dj) ** 2 <= 0.75 for k, (_, _, di) in enumerate(axes) for (_, _, dj) in axes[k + 1:]):
+        if any(_crossing(di, dj) for k, (_, _, di) in enumerate(axes) for (_, _, dj) in axes[k + 1:]):
             x = np.linalg.solve(A + 0.05 * lines * np.eye(3), rhs + 0.05 * lines * nodes[b])
             # nearly parallel branches (two legs) meet far away or nowhere: keep the node
             if np.linalg.norm(x - nodes[b]) <= radii[b]:
@@ -549,8 +549,8 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     # nearest junction along the skeleton
     for b in branch.tolist():
         if owner[b] == b and deg[b] > 2 and tree.query(out[b], rank)[0][-1] < shallow * float(radii[b]):
-            path = _path_to_junction(b, out, adj, deg)
-            if path and _length(out[path]) <= reach * float(radii[b]):
+            path = _path_to_junction(b, out, adj)
+            if path and path_length(out[path]) <= reach * float(radii[b]):
                 trial = [set(a) for a in adj], deg.copy(), owner.copy()
                 if all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
                     adj, deg, owner = trial
@@ -630,14 +630,19 @@ def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.1, 
     return None
 
 
+def _crossing(di: np.ndarray, dj: np.ndarray) -> bool:
+    """Whether two unit directions (3,) are more than 30° from parallel (either way)."""
+    return float(di @ dj) ** 2 <= 0.75
+
+
 def _meeting(ci: np.ndarray, di: np.ndarray, cj: np.ndarray,
              dj: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float] | None:
     """Closest points of two axes (lines through `ci`, `cj` (3,) mm along the unit `di`,
     `dj`) that cross at more than 30°: the point of each (3,) mm and its parameter (mm
     along d from c); None for axes nearer to parallel."""
-    cos = float(di @ dj)
-    if cos * cos > 0.75:
+    if not _crossing(di, dj):
         return None
+    cos = float(di @ dj)
     w = ci - cj
     ti = (cos * (dj @ w) - di @ w) / (1.0 - cos * cos)
     tj = ((dj @ w) - cos * (di @ w)) / (1.0 - cos * cos)
@@ -747,23 +752,15 @@ def _lowest_on_the_way(b: int, along: np.ndarray, pred: np.ndarray, sel: np.ndar
     return np.maximum(from_0, from_1).ravel()
 
 
-def _path_to_junction(b: int, x: np.ndarray, adj: list[set[int]], deg: np.ndarray) -> list[int]:
+def _path_to_junction(b: int, x: np.ndarray, adj: list[set[int]]) -> list[int]:
     """Nodes from branch node `b` through valence-2 nodes to the nearest other branch node
     along the skeleton (nodes at `x` (N, 3) mm), b first; [] when no branch leads to one."""
     best: list[int] = []
     for first in sorted(adj[b]):
-        path, prev, cur = [b, first], b, first
-        while deg[cur] == 2:
-            prev, cur = cur, next(w for w in adj[cur] if w != prev)
-            path.append(cur)
-        if deg[cur] > 2 and cur != b and (not best or _length(x[path]) < _length(x[best])):
+        path = walk_branch(adj, b, first)
+        if len(adj[path[-1]]) > 2 and path[-1] != b and (not best or path_length(x[path]) < path_length(x[best])):
             best = path
     return best
-
-
-def _length(x: np.ndarray) -> float:
-    """Length of the polyline through the rows of `x` (k, 3), mm."""
-    return float(np.linalg.norm(np.diff(x, axis=0), axis=1).sum())
 
 
 def _absorb(b: int, v: int, adj: list[set[int]], deg: np.ndarray, owner: np.ndarray) -> bool:
@@ -805,15 +802,11 @@ def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.nda
     owner = np.arange(n_nodes)
     for b in np.nonzero(deg > 2)[0].tolist():
         for first in list(adj[b]):
-            path, prev, cur = [b, first], b, first
-            while deg[cur] == 2:
-                nxt = [x for x in adj[cur] if x != prev]
-                prev, cur = cur, nxt[0]
-                path.append(cur)
+            path = walk_branch(adj, b, first)
+            cur = path[-1]
             if deg[cur] < 3 or cur == b:
                 continue
-            length = float(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1).sum())
-            if length >= merge_factor * max(radii[b], radii[cur]):
+            if path_length(nodes[path]) >= merge_factor * max(radii[b], radii[cur]):
                 continue
             if _on_cycle(n_nodes, edges, path):
                 continue

@@ -426,6 +426,11 @@ def walk_branch(adj: list[set[int]], start: int, first: int) -> list[int]:
     return path
 
 
+def path_length(x: np.ndarray) -> float:
+    """Length of the polyline through the rows of `x` (k, 3), mm."""
+    return float(np.linalg.norm(np.diff(x, axis=0), axis=1).sum())
+
+
 def _leaf_branches(adj: list[set[int]], alive: np.ndarray) -> list[list[int]]:
     """Paths from every leaf to the first node of valence ≠ 2 (that node last)."""
     return [walk_branch(adj, leaf, next(iter(adj[leaf])))
@@ -502,7 +507,7 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
             junction = path[-1]
             if len(adj[junction]) < 3:
                 continue
-            length = float(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1).sum())
+            length = path_length(nodes[path])
             # The junction's own radius can be tiny when it holds few points; its other
             # neighbours see the same cross-section.
             local = max(radii[junction], max(radii[x] for x in adj[junction] if x != path[-2]))
