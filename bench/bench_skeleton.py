@@ -31,14 +31,21 @@ the surface missing in patches. Both systems get the same points. Figures, per c
   the figure's own mesh, % of height: the estimator that places our branch nodes
   (`skeleton.junctions.ball_centre`, the centroid of the top of the depth field) run on a
   dense noiseless sample of the mesh (200k points) from the true joint, with the joint's
-  depth as the window. A branch node at the medial junction is that far from the joint
+  depth as the window (`skeleton_floors.medial_junctions`). A branch node at the medial junction is that far from the joint
   however well it is extracted: pelvis 0.07–0.20 %, humanoid chest 1.5–1.8 % (crouch
   2.2 %), quadruped hips 2.6 %, chest 4.3 %. A joint whose depth grows out of the window
   (the hand-on-hip's left hip, beside the pelvis) has no junction ball of its own and no
   floor line. ``cases_meeting/junctions_within_2pct_of_truth_or_medial`` counts the cases
   whose every true branch joint has a branch node within 2 % of it or of that medial
   junction: the misses it leaves are the extraction's, not the floor's;
-- end error: the same for the true end joints and the skeleton's ends;
+- end error: the same for the true end joints and the skeleton's ends (each end's own
+  error is printed too, ``end/<joint>``);
+- end floor (``end_floor/<joint>``, printed where over 0.5 %): how far the cloud's tip of
+  that limb lies behind the whole surface's, along the end bone, % of height
+  (`skeleton_floors.retreated_tips`): a hole that took the tip leaves nothing a skeleton
+  end could stand for nearer the true end. ``cases_meeting/ends_within_2pct_of_truth_or_tip``
+  counts the cases whose every true end has a skeleton end within 2 % of it or of the end
+  moved back by that retreat: the misses it leaves are the extraction's;
 - junction / end Hausdorff error: the larger of that and the distance from each skeleton
   branch node (end) to the nearest true one, so that spurious branch nodes and ends count
   too (a skeleton with dozens of them scores well on the one-sided error alone);
@@ -79,6 +86,7 @@ sys.path.insert(0, str(ROOT))
 
 from sim.figures import make_figure, sample_cloud  # noqa: E402
 from skeleton.extract import run_extraction  # noqa: E402
+from skeleton_floors import dense_surface, medial_junctions, retreated_tips, true_graph  # noqa: E402
 
 PEER = "pc-skeletor 1.0.0"
 PEER_PYTHON = ROOT / "bench" / ".venv-pcskeletor" / "bin" / "python"
@@ -147,13 +155,6 @@ def topology(nodes: np.ndarray, edges: np.ndarray) -> dict[str, int]:
             "cycles": int(len(edges) - used.sum() + n_comp), "components": n_comp}
 
 
-def true_graph(fig) -> tuple[np.ndarray, np.ndarray]:
-    """The ground truth's edges (the bones and the pose's loop-closing edges) and the
-    degree of each joint in them."""
-    gt_edges = np.array(list(fig.bones) + list(fig.extra_edges))
-    return gt_edges, np.bincount(gt_edges.ravel(), minlength=len(fig.joints))
-
-
 def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
     """Quality figures of a skeleton graph against the figure's ground truth (module doc)."""
     gt_edges, gdeg = true_graph(fig)
@@ -184,8 +185,10 @@ def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
 
     true_ends, true_branches = np.nonzero(gdeg == 1)[0], np.nonzero(gdeg > 2)[0]
     by_joint = {fig.joint_names[j]: worst_gap(np.array([j]), branches) for j in true_branches}
+    end_by_joint = {fig.joint_names[j]: worst_gap(np.array([j]), ends) for j in true_ends}
     return {
         "junction_by_joint": by_joint,
+        "end_by_joint": end_by_joint,
         "junction_hausdorff_pct": hausdorff(true_branches, branches),
         "end_hausdorff_pct": hausdorff(true_ends, ends),
         "ends": len(ends), "true_ends": len(true_ends),
@@ -200,24 +203,6 @@ def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
     }
 
 
-def medial_junctions(fig, n: int = 200000, seed: int = 0) -> dict[str, np.ndarray]:
-    """The medial junction of the figure's mesh at each true branch joint, mm (module doc):
-    `ball_centre` on n noiseless points sampled from the mesh, started at the joint with its
-    depth (distance to the rank-th nearest point) as the window. Joints without a junction
-    ball of their own are left out."""
-    from scipy.spatial import cKDTree
-    from skeleton.junctions import ball_centre
-    tree = cKDTree(sample_cloud(fig, n, seed=seed)[0])
-    _, gdeg = true_graph(fig)
-    out = {}
-    for j in np.nonzero(gdeg > 2)[0]:
-        joint = fig.joints[j]
-        centre = ball_centre(tree, joint, float(tree.query(joint, 4)[0][-1]))
-        if centre is not None:
-            out[fig.joint_names[j]] = centre
-    return out
-
-
 def medial_ok(fig, nodes: np.ndarray, edges: np.ndarray, medial: dict[str, np.ndarray]) -> bool:
     """Whether every true branch joint has a branch node within 2 % of the height of the
     joint or of its medial junction (`medial_junctions`): the junction target with the
@@ -229,6 +214,22 @@ def medial_ok(fig, nodes: np.ndarray, edges: np.ndarray, medial: dict[str, np.nd
         targets = [fig.joints[j]] + ([medial[fig.joint_names[j]]] if fig.joint_names[j] in medial else [])
         gap = min((np.linalg.norm(branches - t, axis=1).min() for t in targets), default=np.inf) \
             if len(branches) else np.inf
+        if 100 * gap / fig.height_mm > 2.0:
+            return False
+    return True
+
+
+def tips_ok(fig, nodes: np.ndarray, edges: np.ndarray, tips: dict[str, np.ndarray]) -> bool:
+    """Whether every true end has a skeleton end within 2 % of the height of the end or of
+    its retreated tip (`skeleton_floors.retreated_tips`): the end target with the holes'
+    floor taken out, so that its misses are the extraction's."""
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
+    ends = nodes[np.bincount(edges.ravel(), minlength=len(nodes)) == 1]
+    if len(ends) == 0:
+        return False
+    for name, tip in tips.items():
+        end = fig.joints[fig.joint_names.index(name)]
+        gap = min(np.linalg.norm(ends - end, axis=1).min(), np.linalg.norm(ends - tip, axis=1).min())
         if 100 * gap / fig.height_mm > 2.0:
             return False
     return True
@@ -264,7 +265,8 @@ def run_peer(pts_mm: np.ndarray, height_mm: float) -> tuple[np.ndarray, np.ndarr
     return nodes, np.asarray(out["edges"], np.int64).reshape(-1, 2), float(out["seconds"])
 
 
-#: The issue's targets, per case, and the junction target with the floor taken out (`medial_ok`).
+#: The issue's targets, per case, and the junction and end targets with their floors taken
+#: out (`medial_ok`, `tips_ok`).
 TARGETS = {
     "topology": lambda r: r["topology_ok"] == 1,
     "node_mean_under_0.5pct": lambda r: r["node_err_mean_pct"] < 0.5,
@@ -272,6 +274,7 @@ TARGETS = {
     "junctions_within_2pct": lambda r: r["junction_err_pct"] <= 2.0,
     "junctions_within_2pct_of_truth_or_medial": lambda r: r["junction_medial_ok"],
     "ends_within_2pct": lambda r: r["end_err_pct"] <= 2.0,
+    "ends_within_2pct_of_truth_or_tip": lambda r: r["tips_ok"],
 }
 
 
@@ -284,7 +287,8 @@ def quality(args: argparse.Namespace) -> None:
     meets: dict[str, list[bool]] = {name: [] for name in TARGETS}
     cases = [(body, pose, c, seed) for body, pose in poses for c in conditions for seed in args.seeds]
     figures = {bp: make_figure(*bp) for bp in poses}
-    medial = {} if args.peer_only else {bp: medial_junctions(fig) for bp, fig in figures.items()}
+    surfaces = {} if args.peer_only else {bp: dense_surface(fig) for bp, fig in figures.items()}
+    medial = {bp: medial_junctions(figures[bp], surface) for bp, surface in surfaces.items()}
     for body, pose, (cname, noise, missing), seed in cases:
         fig = figures[(body, pose)]
         pts, _ = sample_cloud(fig, args.n, noise_mm=noise * fig.height_mm, missing_fraction=missing, seed=seed)
@@ -297,6 +301,8 @@ def quality(args: argparse.Namespace) -> None:
         ours = score(fig, res.skeleton.nodes, res.skeleton.edges)
         ours["seconds"] = ours_t
         ours["junction_medial_ok"] = medial_ok(fig, res.skeleton.nodes, res.skeleton.edges, medial[(body, pose)])
+        tips = retreated_tips(fig, pts, surfaces[(body, pose)])
+        ours["tips_ok"] = tips_ok(fig, res.skeleton.nodes, res.skeleton.edges, tips)
         peer = None
         if args.peer:
             out = run_peer(pts, fig.height_mm)
@@ -319,6 +325,13 @@ def quality(args: argparse.Namespace) -> None:
         for name, centre in medial[(body, pose)].items():
             floor = 100 * np.linalg.norm(centre - fig.joints[fig.joint_names.index(name)]) / fig.height_mm
             emit(f"skeleton/{case}/junction_floor/{name}", floor, "% height")
+        for name, value in ours["end_by_joint"].items():
+            emit(f"skeleton/{case}/end/{name}", value, "% height",
+                 None if peer is None else peer["end_by_joint"][name])
+        for name, tip in tips.items():
+            retreat = 100 * np.linalg.norm(tip - fig.joints[fig.joint_names.index(name)]) / fig.height_mm
+            if retreat > 0.5:
+                emit(f"skeleton/{case}/end_floor/{name}", retreat, "% height")
         emit(f"skeleton/{case}/true_ends_branch_cycles",
              100 * ours["true_ends"] + 10 * ours["true_branch_nodes"] + ours["true_cycles"], "code")
     for name, oks in meets.items():
