@@ -428,6 +428,20 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     shoulder, beside and below the head's end (129 degrees off the neck's axis, 3.4 r
     away), was taken for the head's continuation (4 ends; `join_limb` joins it at the
     chest now). Bench 20k: seeds 1-3 identical, 4-6 topology 62 -> 63 of 63.
+    A piece whose skeleton is shorter than the end's r has no axis of its own, so it can be
+    no limb of its own (`join_limb` cannot tell what it faces): within `attach_factor` × r
+    of an end it is that end's lost tip on whichever side of the end it lies. A crouched
+    foot bends back more than 90 degrees from the shin, so its toes lie behind the ankle's
+    end on the shin's axis (the crouch with 10 % missing: seed 4, a 43-point fragment
+    11.4 mm = 1.40 r from the left ankle's end at 108 degrees, left out, end error 12.9 %;
+    seed 15, 57 points 20.3 mm = 2.84 r from it at 107 degrees, taken for the continuation
+    of the right foot's complete end 27.8 mm away at 82 degrees, the left foot's end lost,
+    14.3 %). Over seeds 1-21 with 10 % missing (147 clouds) nine more pieces that short lie
+    within `attach_factor` r behind an end: toes behind their own ankle's end (the crouch,
+    seeds 5, 9, 11, 13, 20), where `join_limb` already joined them, and a heel or toes
+    behind the other foot's end but nearer an end of their own (rest seed 11; wave seed 14,
+    23.8 mm behind the right foot's end, joined by `join_limb` to the left ankle's end
+    across 23.3 mm); on those the bench's figures are unchanged.
 
     Parameters
     ----------
@@ -446,13 +460,15 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
         return None
     pdeg = np.bincount(piece_edges.ravel(), minlength=m) if len(piece_edges) else np.zeros(m, int)
     piece_ends = np.nonzero(pdeg <= 1)[0]
+    extent = float(np.linalg.norm(np.diff(piece_nodes[piece_edges], axis=1), axis=2).sum())
     adj = adjacency_sets(len(nodes), edges)
     tree = cKDTree(piece_points)
     best = None
     for e, r, gaps, near in _end_gaps(adj, radii, node_of, points, tree):
         gap = float(gaps.min())
         axis, length = _end_axis(nodes, adj, radii, e)
-        if (piece_points[near].mean(0) - nodes[e]) @ axis <= 0:
+        ahead = (piece_points[near].mean(0) - nodes[e]) @ axis > 0
+        if not ahead and not (extent < r and gap < attach_factor * r):
             continue
         if gap >= attach_factor * r:
             to_piece = piece_points[near[int(np.argmin(gaps))]] - nodes[e]

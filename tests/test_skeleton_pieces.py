@@ -175,3 +175,19 @@ def test_a_piece_behind_an_end_whose_last_edge_is_degenerate_is_not_attached():
     link = attach_piece(points, node_of, nodes, edges, radii, ahead, piece_labels, ahead_nodes,
                         np.array([[0, 1]]), 3.5)
     assert (link.main, link.piece) == (11, 0)
+
+
+def test_toes_too_short_for_an_axis_behind_an_ankle_s_end_are_its_tip():
+    # Crouched humanoid, 10 % missing (seed 15): a hole took the left foot's instep; its toes
+    # (57 points, a skeleton of no length) lie 20.3 mm (2.84 r) from the left ankle's end
+    # but 107 degrees off the shin, which slopes back to the heel: behind the end. They were
+    # taken for the continuation of the right foot's complete end, 27.8 mm away at 82
+    # degrees (left foot end 14.3 % off). With no axis of their own they are the tip of the
+    # nearest end within `attach_factor` r, whatever side of it they lie on.
+    fig, res = _holed("crouch", 15)
+    s = res.skeleton
+    assert 57 in res.component_sizes and len(res.skipped_points) == 0
+    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
+    for name in ("l_foot_end", "r_foot_end"):
+        assert _end_gap(s, fig, name) < 2.0, name
+
