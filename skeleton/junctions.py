@@ -21,7 +21,8 @@ from skeleton.simplification import adjacency_sets, path_length, resolve_owners,
 
 
 def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
-                     near: float = 1.0, far: float = 4.0) -> np.ndarray:
+                     near: float = 1.0, far: float = 4.0, points: np.ndarray | None = None,
+                     rank: int = 4) -> np.ndarray:
     """Move each branch node to where the axes of its branches meet.
 
     Around a junction the cross-sections of the branches overlap, so a node centred on its
@@ -43,9 +44,20 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     takes it into its ball, and but for that case its error changes by at most 0.32 % of
     the height, either way).
 
+    Given the input `points`, no move is made to where the lines meet outside the shape:
+    there the depth (distance to the `rank`-th nearest point) climbs out of a window of
+    2 r round the meeting point (`_climb_to_ball`), as it does where the outside opens
+    wider than that (not in a narrow crotch). Quadruped, clean, seed 18: the lines moved
+    the hips node, 0.67 r deep and 8.95 % of the height from the hips joint, 15 mm down
+    (z 114.4 → 99.8 mm, the joint at 119) to 1.2 mm under the belly, from where the depth
+    climbs out of windows of 1, 2 and 3 r (16.5, 32.0, 48.9 mm deep on their faces) and
+    `centre_junctions` finds no ball: 12.4 %; now 2.24 %.
+
     Parameters
     ----------
     nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm
+    points : (n, 3) mm, optional, the input points (no test of the shape without them)
+    rank : int, the depth is the distance to the rank-th nearest point
 
     Returns
     -------
@@ -53,6 +65,7 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     """
     adj = adjacency_sets(len(nodes), edges)
     out = nodes.copy()
+    tree = None if points is None else cKDTree(points)
     for b in [v for v in range(len(nodes)) if len(adj[v]) > 2]:
         A = np.zeros((3, 3))
         rhs = np.zeros(3)
@@ -65,8 +78,10 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
         # lines that are all nearly parallel (a spine and a leg) meet nowhere
         if any(_crossing(di, dj) for k, (_, _, di) in enumerate(axes) for (_, _, dj) in axes[k + 1:]):
             x = np.linalg.solve(A + 0.05 * lines * np.eye(3), rhs + 0.05 * lines * nodes[b])
-            # nearly parallel branches (two legs) meet far away or nowhere: keep the node
-            if np.linalg.norm(x - nodes[b]) <= radii[b]:
+            # nearly parallel branches (two legs) meet far away or nowhere, and lines can
+            # meet outside the shape: keep the node
+            if np.linalg.norm(x - nodes[b]) <= radii[b] and (
+                    tree is None or _climb_to_ball(tree, x, float(radii[b]), rank) is not None):
                 out[b] = x
     return out
 
@@ -258,8 +273,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
 def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
                      radii: np.ndarray, reach: float = 3.0, tolerance: float = 0.05, rank: int = 4,
                      samples: int = 10, gap: float = 0.25, waist: float = 0.1,
-                     ball: float = 0.75, top: float = 0.1, shallow: float = 0.5
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                     ball: float = 0.75, top: float = 0.1, shallow: float = 0.5,
+                     only: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Move each branch node to the centre of the largest ball inscribed in its junction.
 
     Where branches meet, the cross-sections overlap and no node is centred by its own
@@ -328,6 +343,21 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     the nearest point whose depth is above it: a tube or a trunk of even thickness has a
     flat depth along it, and there the node stays where `refine_junctions` (the branches'
     axes) put it.
+
+    The skeleton need not pass through its junction's ball, and where a hole took part of
+    the surface the depth beside it reads deep. So a node less than `shallow` × r deep
+    (off the medial axis of all its branches, as in a crotch) whose depth climbs (steepest
+    ascent in a window of r, else of 2 r round it: `_climb_to_ball`) to a ball at least
+    `ball` × r deep, and within `tolerance` as deep as the deepest peak the skeleton's
+    samples reach, takes that ball as its junction's, like the hub's choice above: it moves
+    to the sample within r of the peak nearest to it. Outside the shape the depth grows out
+    of both windows and the rule does not apply. Wave with 10 % missing, seed 19: the pelvis
+    node lay in the crotch 0.32 r deep; its spine branch passed the pelvis's ball at 14.4 mm
+    of its 15.7, and the node moved 30 mm up the spine to where a hole in the waist's back
+    read 14.8 mm deep (pelvis 4.90 % of the height from its joint; now 1.53 %). Without the
+    bound by the skeleton's peaks a climb can stop in a limb's tube: walk, clean, seed 11,
+    whose pelvis node (0.30 r deep) climbs to the top of the left thigh (11.5 mm, 0.97 r),
+    where the skeleton reaches the pelvis's ball; the node stayed in the crotch, 7.96 % off.
 
     Then, in its ball, the node goes to the centre of the ball's top (`ball_centre`: the
     centroid of the grid cells within `top` of the depth's peak, in a window of r
@@ -399,6 +429,15 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     half, on the hand's cycle); at seed 3 the chest then has its four branches and the
     topology is right, at seed 6 only with `split_junctions`' hip beside the pelvis (its
     three branch nodes had been a chest in two halves and the hip fused into the pelvis).
+    A shallow node outside the shape (its depth climbs out of both windows of
+    `_climb_to_ball`) is not merged: the contraction carried it out of the body with its
+    branches, and its depth says nothing of whether they ran together. Crouch with 10 %
+    missing, seeds 10 and 12: the pelvis node, with the legs and the spine, lay 0.26 and
+    0.19 r deep in front of the belly (at s10 the climb leaves windows of 1, 2 and 3 r,
+    20.0, 38.5 and 51.4 mm deep on their faces) and went into the chest 2.3 and 2.7 r
+    along the skeleton: one branch node of valence 5, 28.0 and 31.5 % of the height from
+    the pelvis joint; now two, the topology right, the pelvis node 12.5 and 11.7 % off (it
+    finds no ball).
 
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
@@ -422,6 +461,8 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     top : float, relative depth below the peak that still counts as the top of the ball
         (`ball_centre`'s tolerance)
     shallow : float, a branch node less deep than this × r is merged into the nearest one
+    only : (K,) int, optional, the branch nodes to place (all when None); the others keep
+        their places and still bound each node's own part of the skeleton
 
     Returns
     -------
@@ -442,7 +483,10 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
                            limit=reach * float(radii[branch].max()))
     tree = cKDTree(points)
     t = np.linspace(0.0, 1.0, samples + 1)[:, None, None]
+    placed = set(branch.tolist() if only is None else np.asarray(only).tolist())
     for row, b in enumerate(branch.tolist()):
+        if b not in placed:
+            continue
         limit = reach * float(radii[b])
         near = along[row] <= limit
         pick = np.nonzero(near[edges[:, 0]] | near[edges[:, 1]])[0]
@@ -488,8 +532,18 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             anywhere &= depth >= ball * float(radii[b])
         inside = anywhere & level
         ok = np.nonzero(peak & anywhere)[0]
-        target = None          # (centre, depth) of the junction's ball among two parts of the body
-        if len(ok) > 1:
+        target = None          # (centre, depth) of the junction's ball
+        climbed = None
+        if depth0 < shallow * float(radii[b]):
+            climbed = _climb_to_ball(tree, nodes[b], float(radii[b]), rank)
+        if climbed is not None and climbed[1] >= max(ball * float(radii[b]),
+                                                     (1.0 - tolerance) * depth[ok].max(initial=0.0)):
+            # a node off the medial axis: its junction's ball is where its depth climbs to,
+            # whether or not the skeleton passes through it; not a limb's tube, less deep
+            # than the deepest ball the skeleton reaches
+            inside = anywhere & (np.linalg.norm(cand - climbed[0], axis=1) <= float(radii[b]))
+            target = climbed
+        elif len(ok) > 1:
             # balls of the peaks, and the one nearest where the branches come together
             hub = _branch_hub(nodes, adj, b, 2.0 * float(radii[b]))
             balls = [_ball_top(tree, cand[i], float(radii[b]), top, rank, depth[i]) for i in ok]
@@ -537,7 +591,8 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     # of two tubes beside the ball (a hip where a hand rests, by the pelvis) goes back
     for b in branch.tolist():
         for v in sorted(adj[b]):
-            if v > b and deg[v] > 2 and np.linalg.norm(out[v] - out[b]) < gap * float(max(radii[b], radii[v])):
+            if (v > b and deg[v] > 2 and placed & {b, v}
+                    and np.linalg.norm(out[v] - out[b]) < gap * float(max(radii[b], radii[v]))):
                 mid = 0.5 * (out[b] + out[v])
                 deep = float(tree.query(mid, rank)[0][-1])
                 beside = [x for x in (b, v) if crossed[x] and np.linalg.norm(nodes[x] - mid) > deep]
@@ -546,9 +601,12 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
                 if not beside and _absorb(b, v, adj, deg, owner):
                     out[b] = mid
     # a branch node left near the surface is no junction of the shape: it goes into the
-    # nearest junction along the skeleton
+    # nearest junction along the skeleton; but not one outside the shape, which the
+    # contraction carried out of the body with its branches
     for b in branch.tolist():
-        if owner[b] == b and deg[b] > 2 and tree.query(out[b], rank)[0][-1] < shallow * float(radii[b]):
+        if b in placed and owner[b] == b and deg[b] > 2 and tree.query(out[b], rank)[0][-1] < shallow * float(radii[b]):
+            if _climb_to_ball(tree, out[b], float(radii[b]), rank) is None:
+                continue
             path = _path_to_junction(b, out, adj)
             if path and path_length(out[path]) <= reach * float(radii[b]):
                 trial = [set(a) for a in adj], deg.copy(), owner.copy()
@@ -681,6 +739,20 @@ def _ball_beside(tree: cKDTree, x: np.ndarray, r: float, rank: int = 4, steps: i
     grid, depth = _depth_grid(tree, x, grow * r, int(round(grow * steps)), rank)
     at = _climb(depth)
     return None if at is None else grid[np.ravel_multi_index(at, depth.shape)]
+
+
+def _climb_to_ball(tree: cKDTree, x: np.ndarray, r: float, rank: int = 4, steps: int = 6,
+                   grow: float = 2.0) -> tuple[np.ndarray, float] | None:
+    """Peak (3,) mm and depth (mm) of the ball that the steepest ascent of the depth (as in
+    `ball_centre`) from `x` (3,) mm reaches inside a window of half-size `r` mm, else inside
+    one of half-size `grow` × r; None when it leaves both (outside the shape the depth grows
+    without bound)."""
+    for half, count in ((r, steps), (grow * r, int(round(grow * steps)))):
+        grid, depth = _depth_grid(tree, x, half, count, rank)
+        at = _climb(depth)
+        if at is not None:
+            return grid[np.ravel_multi_index(at, depth.shape)], float(depth[at])
+    return None
 
 
 def _depth_grid(tree: cKDTree, x: np.ndarray, half: float, count: int,

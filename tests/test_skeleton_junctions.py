@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from skeleton.junctions import ball_centre, centre_junctions, split_junctions
+from skeleton.junctions import ball_centre, centre_junctions, refine_junctions, split_junctions
 
 from skeleton_shapes import capsule_union
 
@@ -328,3 +328,103 @@ def test_hips_node_left_between_two_balls_goes_to_the_one_its_branches_come_to()
     hips = fig.joints[fig.joint_names.index("hips")]
     gap = float(np.linalg.norm(sk.nodes[deg > 2] - hips, axis=1).min() / fig.height_mm * 100)
     assert gap < 3.0, gap
+
+
+def _pelvis_missed_by_its_skeleton():
+    """A pelvis (a ball of radius 16 mm at the origin) with a spine (radius 11) up, a
+    shallower ball on the spine (radius 14.5, 30 mm up: where a hole in the waist's back
+    makes the depth 14.8 mm against the pelvis's 15.7, wave with 10 % missing, seed 19) and
+    two legs (radius 8) down from x = ±9. The branch node sits in the crotch, 4.4 mm deep,
+    and its spine branch goes round the pelvis's centre (10 mm off it at the nearest) before
+    it reaches the spine's axis. Returns points, labels (nearest node), nodes, edges, radii
+    (18 mm at the branch node 0, 9 mm elsewhere)."""
+    shape = [((0, 0, -0.1), (0, 0, 0.1), 16.0), ((0, 0, 0), (0, 0, 200), 11.0), ((0, 0, 29.9), (0, 0, 30.1), 14.5),
+             ((9, 0, 0), (9, 0, -200), 8.0), ((-9, 0, 0), (-9, 0, -200), 8.0)]
+    pts = capsule_union(shape, 20000, seed=11)
+    nodes = [np.array([0.0, 0, -12]), np.array([10.0, 0, -6]), np.array([10.0, 0, 10]), *_chain((0, 0, 25), (0, 0, 190), 12)]
+    edges = [[0, 1], [1, 2], [2, 3]] + [[i, i + 1] for i in range(3, 14)]
+    for s in (1, -1):
+        start = len(nodes)
+        nodes += _chain((9 * s, 0, -30), (9 * s, 0, -190), 9)
+        edges += [[0, start]] + [[start + i, start + i + 1] for i in range(8)]
+    nodes = np.array(nodes)
+    radii = np.full(len(nodes), 9.0)
+    radii[0] = 18.0
+    labels = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=2), axis=1)
+    return pts, labels, nodes, np.array(edges), radii
+
+
+def test_junction_off_the_medial_axis_goes_into_the_ball_its_depth_climbs_to():
+    # the deepest sample on the skeleton is the spine's ball (14.2 mm against 12 mm where
+    # the spine branch passes the pelvis); before: the node went there, 31 mm up the spine
+    pts, labels, nodes, edges, radii = _pelvis_missed_by_its_skeleton()
+    _, out, out_edges, _ = centre_junctions(pts, labels, nodes, edges, radii)
+    deg = np.bincount(out_edges.ravel(), minlength=len(out))
+    (b,) = np.nonzero(deg > 2)[0]
+    assert np.linalg.norm(out[b]) < 2.0, out[b]
+
+
+def test_only_the_given_branch_nodes_are_placed():
+    pts, labels, nodes, edges, radii = _pelvis_missed_by_its_skeleton()
+    _, out, out_edges, _ = centre_junctions(pts, labels, nodes, edges, radii, only=np.array([], np.int64))
+    assert np.array_equal(out, nodes) and np.array_equal(out_edges, edges)
+    _, out, _, _ = centre_junctions(pts, labels, nodes, edges, radii, only=np.array([0]))
+    assert np.linalg.norm(out[0]) < 2.0, out[0]
+
+
+def test_junction_outside_the_shape_is_not_merged_as_a_shallow_one():
+    # a pelvis (a trunk of radius 14 mm from z = 0 to 30, legs of radius 7 down from x = ±8)
+    # and a chest at (0, 0, 30) with two arms and a neck. The pelvis's node is 4 mm in front
+    # of the trunk, 0.26 r deep, and its spine branch runs outside the trunk up to the
+    # chest, 2.5 r along it: from there the depth grows out of every window, as where the
+    # contraction carried the crouch's torso forward (crouch with 10 % missing, seeds 10 and
+    # 12). Before: merged into the chest as a shallow node, one branch node of valence 5.
+    shape = [((0, 0, 0), (0, 0, 30), 14.0), ((8, 0, 0), (8, 0, -150), 7.0), ((-8, 0, 0), (-8, 0, -150), 7.0),
+             ((0, 0, 30), (90, 0, 30), 6.0), ((0, 0, 30), (-90, 0, 30), 6.0), ((0, 0, 30), (0, 0, 100), 6.0)]
+    pts = capsule_union(shape, 20000, seed=12)
+    pelvis = np.array([0.0, -18, 0])
+    nodes = [pelvis, np.array([0.0, 0, 30]), *_chain((0, -18, 7), (0, -18, 20), 3), *_chain((0, -10, 25), (0, -5, 28), 2)]
+    edges = [[0, 2], [2, 3], [3, 4], [4, 5], [5, 6], [6, 1]]
+    branches = [(0, (8, -8, -12), (8, 0, -140), 8), (0, (-8, -8, -12), (-8, 0, -140), 8),
+                (1, (12, 0, 30), (85, 0, 30), 8), (1, (-12, 0, 30), (-85, 0, 30), 8), (1, (0, 0, 42), (0, 0, 95), 8)]
+    out, _, deg, _, _ = _centred(pts, nodes, edges, branches, {0: 16.0, 1: 14.0}, 6.0)
+    assert sorted(deg[deg > 2].tolist()) == [3, 4]
+    assert np.linalg.norm(out[0] - pelvis) < 1e-9
+
+
+def test_junction_is_not_moved_to_where_its_branch_lines_meet_outside_the_shape():
+    # a trunk along y (radius 12 mm) and two legs (radius 5) leaving it at 45° outwards; the
+    # branch node sits on the trunk's axis, but the skeleton's branches run below their
+    # parts, and their lines meet 15 mm under the axis, 3 mm out of the trunk (the
+    # quadruped's hips, clean, seed 18). Without the points the node goes there.
+    m = np.array([0.0, 0, -15])
+    legs = [np.array([s, 0.0, -1]) / np.sqrt(2) for s in (1, -1)]
+    shape = [((0, 60, 0), (0, -150, 0), 12.0)] + \
+        [((14 * s, 0, -5), tuple(np.array([14 * s, 0, -5]) + 150 * d), 5.0) for s, d in zip((1, -1), legs)]
+    pts = capsule_union(shape, 20000, seed=13)
+    nodes = [np.zeros(3), *_chain(m + [0, -20, 0], m + [0, -64, 0], 5), *_chain(m + [0, 20, 0], m + [0, 64, 0], 5)]
+    for d in legs:
+        nodes += _chain(m + 20 * d, m + 64 * d, 5)
+    nodes = np.array(nodes)
+    edges = np.array([e for k in range(4) for e in [[0, 1 + 5 * k]] + [[1 + 5 * k + i, 2 + 5 * k + i] for i in range(4)]])
+    radii = np.full(len(nodes), 6.0)
+    radii[0] = 16.0
+    assert np.linalg.norm(refine_junctions(nodes, edges, radii)[0] - m) < 1.5
+    assert np.array_equal(refine_junctions(nodes, edges, radii, points=pts)[0], nodes[0])
+
+
+def test_pelvis_in_the_crotch_goes_into_the_pelvis_not_the_top_of_a_thigh():
+    # walk, clean, seed 11: the pelvis node lay in the crotch, 0.30 r deep, and its depth
+    # climbs to a peak at the top of the left thigh (11.5 mm, 0.97 r; 0.55 % of the height
+    # from the hip joint), shallower than the pelvis's ball that the skeleton passes
+    # through. Taken as the junction's ball (before the depth bound), it held the node in
+    # the crotch, 7.96 % from the pelvis joint.
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+
+    fig = make_figure("humanoid", "walk")
+    pts, _ = sample_cloud(fig, 20000, seed=11)
+    sk = run_extraction(pts).skeleton
+    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
+    pelvis = fig.joints[fig.joint_names.index("pelvis")]
+    assert np.linalg.norm(sk.nodes[deg > 2] - pelvis, axis=1).min() / fig.height_mm < 0.02
