@@ -506,7 +506,20 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
       10 % missing, seed 14: the left foot's toes, 136 points, 23.3 mm = 4.3 r from the
       left ankle's end, 5 degrees off their axis but 88 degrees off the shin's, so neither
       case took them; end error 8.8 -> 1.2 %; before the shin was joined they faced the
-      right foot's end at 20 degrees, 23.8 mm away, but lay behind it, 2.6 mm).
+      right foot's end at 20 degrees, 23.8 mm away, but lay behind it, 2.6 mm). In both,
+      the body may be read where the axis points as well: the body point nearest the end
+      node within `ATTACH_CONE` of the axis. Across a wide hole the centroid of the facing
+      points says little: those within gap + r of the end's points are a handful at the
+      edge of the gap, off to the side the end's points reach (10 % missing: hand_on_hip
+      seed 14, the right forearm cut off at the elbow with its upper arm gone, 32.3 mm =
+      5.2 r from the body, the centroid 38 degrees off its axis, the point nearest its end
+      node 10 degrees, at the shoulder; wave seed 9, the left forearm, 25.2 mm, 54 and 15
+      degrees; wave seed 21, the left leg cut off above the knee, 12.3 mm, 102 and 25
+      degrees; each limb was left out, its end lost). Read so, the limb joins the node of
+      that point: the point nearest the gap may lie on another limb beside it (shins cut
+      below the knee, 10 % missing: rest seed 5, wave seeds 6 and 12, where the gap's
+      nearest point is on the other leg while the axis points at the knee's stump; joined
+      there, the leg got a third branch, 6 ends).
 
     A piece beside the body and parallel to it sees the body at ≈ 90 degrees from its
     axis; one off the end of a limb's axis farther than its own length and `attach_factor`
@@ -561,10 +574,13 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         rim = points[main[np.unique(near[gaps <= gap + r])]]
         cos = _cos(axis, rim.mean(0) - piece_nodes[p])
         b0 = int(node_of[main[near[int(np.argmin(gaps))]]])
-        close = gap < attach_factor * r and cos >= np.cos(LIMB_CONE)
-        in_line = gap < max(length, _stump(nodes, adj, radii, b0, piece_nodes[p])) and cos >= np.cos(ATTACH_CONE)
-        if not (close or in_line):
-            continue
+        if not (gap < attach_factor * r and cos >= np.cos(LIMB_CONE)):
+            hit = main[tree.query(piece_nodes[p])[1]]
+            readings = [(cos, b0), (_cos(axis, points[hit] - piece_nodes[p]), int(node_of[hit]))]
+            b0 = next((b for c, b in readings if c >= np.cos(ATTACH_CONE)
+                       and gap < max(length, _stump(nodes, adj, radii, b, piece_nodes[p]))), -1)
+            if b0 < 0:
+                continue
         if best is None or gap / r < best[0]:
             best = (gap / r, b0, p, gap)
     if best is None:

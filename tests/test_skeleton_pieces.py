@@ -191,3 +191,16 @@ def test_toes_too_short_for_an_axis_behind_an_ankle_s_end_are_its_tip():
     for name in ("l_foot_end", "r_foot_end"):
         assert _end_gap(s, fig, name) < 2.0, name
 
+
+def test_a_forearm_whose_upper_arm_a_hole_took_joins_where_its_axis_points():
+    # Hand on hip, 10 % missing (seed 14): holes took the right upper arm, so the hanging
+    # forearm (1242 points) is a piece 32.3 mm (5.2 r) from the body. The body points that
+    # face its end across the gap are a handful at the gap's edge, their centroid 38 degrees
+    # off the forearm's axis, and the arm was left out (3 ends, right hand 50.6 % off). The
+    # body point nearest its end node lies 10 degrees off the axis, at the shoulder: in
+    # line, nearer than the forearm is long, so it is joined there.
+    fig, res = _holed("hand_on_hip", 14)
+    s = res.skeleton
+    assert 1242 in res.component_sizes and len(res.skipped_points) == 0
+    assert len(s.ends()) == 4 and len(s.branch_nodes()) == 3 and s.cycle_count() == 1
+    assert _end_gap(s, fig, "r_hand_end") < 2.0
