@@ -35,11 +35,13 @@ are not connected on the surface stay apart. The steps:
    `prune_short_branches` removes a leaf branch (leaf to the first node of valence ≠ 2)
    shorter than `prune_factor` × the local radius at its junction (`keep_factor` × it
    when the branch holds `keep_share` of the points but less than the median leaf branch:
-   a head that a hole or the noise shortened), or holding fewer than `support_fraction` × the median points of the leaf
-   branches, and gives its points to the junction. Lengths are measured between the
-   nodes' contracted positions (a strip of surface that the collapse left hanging sits on
-   the axis there, but on the surface once refined); the local radius is the largest
-   radius among the junction and its other neighbours. `zip_spurious_cycles` closes up a
+   a head that a hole or the noise shortened; its length plus its end's radius against
+   `prune_factor` × it when its points stick out beyond the junction's), or holding fewer
+   than `support_fraction` × the median points of the leaf branches, and gives its points
+   to the junction. Lengths are measured between the nodes' contracted positions (a strip
+   of surface that the collapse left hanging sits on the axis there, but on the surface
+   once refined); the local radius is the largest radius among the junction and its other
+   neighbours. `zip_spurious_cycles` closes up a
    cycle whose own radius is below `cycle_factor` × the radius of the body around it (the
    ring that a hole in the sampling contracts to) by merging its two sides into the path
    down its middle. `merge_close_branch_nodes` merges branch nodes closer than
@@ -439,8 +441,8 @@ def _leaf_branches(adj: list[set[int]], alive: np.ndarray) -> list[list[int]]:
 
 def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, labels: np.ndarray,
                          prune_factor: float, support_fraction: float = 0.1, keep_factor: float = 0.0,
-                         keep_share: float = 0.0,
-                         rings: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                         keep_share: float = 0.0, rings: np.ndarray | None = None,
+                         points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Remove leaf branches shorter than `prune_factor` × the radius at their junction, or
     holding fewer than `support_fraction` × the median number of points of the leaf branches
     (a strip of surface left hanging, not a limb; counted when there are ≥ 3 leaf branches).
@@ -477,6 +479,27 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     into the head's end; the leaf kept as well makes a third junction, so a leaf whose
     junction is on a ring that may be zipped (`rings`) is judged by `prune_factor` alone.
 
+    Such a part's end node lies at the centre of its tip (a ball, the head, contracts to its
+    centre), so the part reaches about that node's radius beyond it: given the input
+    `points`, a leaf holding `keep_share` (as above) is also kept when its end node lies
+    farther than its own radius from the junction (its ball does not hold the junction),
+    its length plus that radius is at least `prune_factor` radii, and its points reach
+    farther out, along the line from the junction's node to its end node, than the
+    junction's own points do (`_sticks_out`: a part leaving the body there, not a fold of
+    the body around the junction). The waving humanoid with noise, seed 16: the raised arm
+    drew the junction up to the neck, and the head came out as one node 1.27 r from it, of
+    radius 1.06 r, holding 8.6 % of the points, its points 44 mm out along it against the
+    junction's 12 (removed: 4 ends, end error 26.5 %). Not kept: a leaf of the pelvis (tpose
+    with 10 % missing, seed 17; 1.09 r, radius 1.11 r, 4.6 %), whose junction's points
+    reach farther its way (51 against 39 mm), and in a cut-off foot (a piece of 1387
+    points, hand on hip with 10 % missing, seed 5) a leaf 4 mm from its junction with a
+    larger radius (kept, the piece was no longer a limb to join: end error 1.2 -> 11.4 %).
+    Bench 20k, all 441 dev cases (seeds 1-21): wave with noise, seeds 16 and 20, keep their
+    heads (4 -> 5 ends, end error 26.5 / 26.7 -> 0.46 / 0.57 %; in seed 20 the last
+    contraction iterations carried the head's points to the left shoulder, where it was a
+    leaf 1.09 r long), walk with 10 % missing, seed 9, node p95 0.65 -> 0.59 %; nothing else
+    changes. On the 31 shapes of bench_real_shapes no leaf comes this far.
+
     Shortest first, one at a time, until none is left; the removed nodes' points go to the
     junction. A component that is a single path is never shortened.
 
@@ -487,6 +510,8 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
         a `keep_share` of 0 turns the `keep_factor` rule off)
     rings : (N,) bool, optional, nodes on the cycles that `zip_spurious_cycles` may close
         (`narrow_cycle_nodes` with `RING_MARGIN` × `cycle_factor`); none when omitted
+    points : (n, 3) mm, optional, the input points of `labels`; without them the end
+        radius rule is off
 
     Returns
     -------
@@ -512,7 +537,11 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
             # neighbours see the same cross-section.
             local = max(radii[junction], max(radii[x] for x in adj[junction] if x != path[-2]))
             kept = (keep_share > 0 and keep_share * len(labels) <= held < typical
-                    and length >= keep_factor * local and not (rings is not None and rings[junction]))
+                    and not (rings is not None and rings[junction])
+                    and (length >= keep_factor * local
+                         or (points is not None and radii[path[0]] <= length
+                             and length + radii[path[0]] >= prune_factor * local
+                             and _sticks_out(points, resolve_owners(owner)[labels], nodes, path))))
             spurious = (length < prune_factor * local and not kept) or held < support_fraction * typical
             if spurious and (best is None or length < best[0]):
                 best = (length, path)
@@ -531,6 +560,23 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     kept_edges = np.array(sorted({(min(a, b), max(a, b)) for a in range(n_nodes) for b in adj[a]}),
                           np.int64).reshape(-1, 2)
     return owner[labels], kept_edges
+
+
+def _sticks_out(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, path: list[int]) -> bool:
+    """Whether the points of the leaf branch `path` (leaf first, junction last) reach farther
+    out, along the direction from the junction's node to the leaf's end node, than the
+    junction's own points do: a part that leaves the body there (a head beyond its neck),
+    not a fold of the body around the junction, which the junction's own points outreach.
+
+    Parameters
+    ----------
+    points : (n, 3) mm ; node_of : (n,) current node of each point ; nodes : (N, 3) mm
+    path : node indices, leaf first, junction last
+    """
+    u = nodes[path[0]] - nodes[path[-1]]
+    t = (points - nodes[path[-1]]) @ (u / max(float(np.linalg.norm(u)), 1e-12))
+    mine, own = np.isin(node_of, path[:-1]), node_of == path[-1]
+    return bool(mine.any() and (not own.any() or t[mine].max() > t[own].max()))
 
 
 def _cycle_score(ring: np.ndarray, ring_radii: np.ndarray) -> float:

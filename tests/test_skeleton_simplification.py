@@ -76,6 +76,31 @@ def test_a_short_leaf_holding_many_points_is_kept_unless_it_hangs_from_a_narrow_
         assert not (out == head).any(), (length, held)
 
 
+def test_a_short_leaf_holding_many_points_that_leaves_the_body_counts_its_end_radius():
+    # a head 12 mm above its junction, shorter than keep_factor radii (14 mm), whose end node
+    # is the centre of a ball as thick as the body (10 mm): it reaches 12 + 10 mm >=
+    # prune_factor x 10 mm, and its points reach farther up than the junction's own (a ball
+    # of 10 mm round the junction): kept when the points are given, removed by the length
+    # rules without them
+    nodes, edges, labels = _star_with_head(12.0, 30)
+    head = len(nodes) - 1
+    d = np.random.default_rng(0).normal(size=(len(labels), 3))
+    points = nodes[labels] + 10.0 * d / np.linalg.norm(d, axis=1)[:, None]
+    radii = np.full(len(nodes), 10.0)
+    rules = (2.0, 0.1, 1.4, 0.05)
+    assert (prune_short_branches(nodes, edges, radii, labels, *rules, points=points)[1] == head).any()
+    assert not (prune_short_branches(nodes, edges, radii, labels, *rules)[1] == head).any()
+    # ... not with a thinner end (7 mm: 12 + 7 < 20 mm), nor with an end whose ball holds the
+    # junction (13 mm, more than its 12 mm from it), nor when the junction's points reach
+    # farther that way (its ball 20 mm higher: a fold of the body that the junction holds)
+    thin, thick = radii.copy(), radii.copy()
+    thin[head], thick[head] = 7.0, 13.0
+    body = points.copy()
+    body[labels == 0, 2] += 20.0
+    for r, p in ((thin, points), (thick, points), (radii, body)):
+        assert not (prune_short_branches(nodes, edges, r, labels, *rules, points=p)[1] == head).any()
+
+
 def test_narrow_cycle_nodes_are_those_the_zip_closes():
     # the head loop of the zip test below (6 mm wide on a body of radius 10) and a ring of
     # radius 40 through the same junction (node 0, at the origin)
