@@ -24,7 +24,8 @@ Input rules
   end (`attach_piece`), and the limbs that a hole cut off at their root (an arm at the
   shoulder), joined to the body's skeleton as a branch (`join_limb`), and two ends
   facing each other across a hole through a limb on a loop are joined (`join_facing_ends`,
-  after the pieces); ``"all"``
+  after the pieces), and so is an end that such a hole left facing the body
+  (`join_stumps`); ``"all"``
   skeletonises each component of at least `MIN_POINTS` points into one skeleton with
   several connected parts, ``"error"`` raises
   `ComponentsError`. Components of fewer than `MIN_POINTS` points (outliers) are left
@@ -274,6 +275,7 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
             nodes = np.vstack([nodes, pn])
             radii = np.concatenate([radii, pr])
         edges = join_facing_ends(upts, node_of, nodes, edges, radii)
+        edges = join_stumps(upts, node_of, nodes, edges, radii, simplification.attach_factor)
     # back to input ids: every copy of a duplicate goes with its kept copy
     input_node = node_of[inverse]
     skipped = np.nonzero(input_node < 0)[0]
@@ -587,12 +589,19 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         return None
     _, b0, p, gap = best
     deg = np.bincount(edges.ravel(), minlength=len(nodes))
-    snap = np.nonzero(deg != 2)[0]
+    return Link(_snap(nodes, deg, radii, b0), p, gap)
+
+
+def _snap(nodes: np.ndarray, deg: np.ndarray, radii: np.ndarray, b0: int, mine: set[int] = frozenset()) -> int:
+    """Where a limb joins the body at node b0 (`join_limb`, `join_stumps`): the nearest node
+    of valence ≠ 2 (`deg`; not one of `mine`, the limb's own) when one lies within twice b0's
+    radius (a diameter of the body there), else b0."""
+    snap = np.array([v for v in np.nonzero(deg != 2)[0] if v not in mine], np.int64)
     if len(snap):
         d = np.linalg.norm(nodes[snap] - nodes[b0], axis=1)
         if d.min() <= 2 * radii[b0]:
-            b0 = int(snap[np.argmin(d)])
-    return Link(b0, p, gap)
+            return int(snap[np.argmin(d)])
+    return b0
 
 
 def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
@@ -682,6 +691,82 @@ def _blocked(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, adj: lis
     way = points[hits] - nodes[e]
     cos = way @ axis / np.maximum(np.linalg.norm(way, axis=1) * np.linalg.norm(axis), 1e-12)
     return bool((cos >= np.cos(ATTACH_CONE)).any())
+
+
+def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
+                radii: np.ndarray, attach_factor: float) -> np.ndarray:
+    """Edges of a skeleton with each limb that a hole cut off at its root, but that the
+    shape still holds on a loop, joined to the part of the body it faces.
+
+    The hand on the hip closes a loop through the arm: a hole across the shoulder or the
+    elbow leaves D in one piece (the arm hangs from the hip), so `join_limb` never sees the
+    limb, and the skeleton has an end at the cut facing the chest, the loop lost. An end e is
+    such a stump when it faces another part of the skeleton as `join_limb`'s first case
+    faces a piece to the body: the gap between the points of e and its neighbour and those
+    of any node off e's branch (end to the first node of valence ≠ 2) is below
+    `attach_factor` × r (r the larger radius of e and its neighbour), and those points
+    within gap + r of e's lie in front of it, their centroid within `LIMB_CONE` of e's axis
+    (from the node ≈ 2 r back). e is joined to the node owning the point nearest the gap, or
+    to the nearest node of valence ≠ 2 within twice its radius (`_snap`): the chest's
+    junction, or the end across the cut. Ends are taken in order; an end joined to is no
+    end any more.
+
+    Measured (bench clouds, 20k points, 10 % missing): hand_on_hip seed 7, a hole at the
+    left shoulder left the arm's end 8.1 mm (1.23 r) from the chest, 32 degrees off its
+    axis (5 ends, 3 branch nodes, no cycle; joined, the figure's 4, 3 and 1); seed 17, a
+    hole at the left elbow left the upper arm's end and the forearm's 8.2 mm apart, the
+    first 1.24 r from the second, 57 degrees off its axis (6 ends; joined, 4, 3 and 1);
+    seed 9, the arm's end at the shoulder 1.82 r from the chest, its nearest point 25
+    degrees off (the loop comes back; its hip junction is still lost into the pelvis).
+    Over seeds 1-7 and 16-21
+    in all three conditions (273 clouds, /tmp/h38/stumpsurv.py) every other end within
+    3.5 r of another part saw it 90 degrees or more off its axis (the crouch's feet, the
+    hands beside the thighs), the nearest part as well as the centroid; on seeds 7-15
+    helper-36's survey of the nearest part found the arm stumps of seeds 7 and 9 alone
+    within 89 degrees.
+
+    Parameters
+    ----------
+    points : (n, 3) mm ; labels : (n,) node of each point (−1 none)
+    nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm
+    attach_factor : float, largest gap in units of the end's radius
+
+    Returns
+    -------
+    edges : (E', 2), with one edge per stump joined
+    """
+    adj = adjacency_sets(len(nodes), edges)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(len(nodes) + 1))
+    rows = np.nonzero(labels >= 0)[0]
+    tree = cKDTree(points[rows])
+    new = []
+    for e in [v for v in range(len(nodes)) if len(adj[v]) == 1]:
+        if len(adj[e]) != 1:
+            continue
+        nb = next(iter(adj[e]))
+        r = float(max(radii[e], radii[nb]))
+        own = np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (e, nb)])
+        if len(own) == 0 or not r > 0:
+            continue
+        mine = set(walk_branch(adj, e, nb)[:-1])
+        reach = float(np.linalg.norm(points[own] - nodes[e], axis=1).max()) + attach_factor * r
+        other = rows[np.asarray(tree.query_ball_point(nodes[e], reach), np.int64)]
+        other = other[~np.isin(labels[other], list(mine))]
+        if len(other) == 0:
+            continue
+        gaps, near = cKDTree(points[other]).query(points[own])
+        gap = float(gaps.min())
+        rim = points[other[np.unique(near[gaps <= gap + r])]]
+        axis, _ = _end_axis(nodes, adj, radii, e)
+        if gap >= attach_factor * r or _cos(axis, rim.mean(0) - nodes[e]) < np.cos(LIMB_CONE):
+            continue
+        deg = np.array([len(a) for a in adj])
+        b = _snap(nodes, deg, radii, int(labels[other[near[int(np.argmin(gaps))]]]), mine | {e})
+        new.append((e, b))
+        adj[e].add(b)
+        adj[b].add(e)
+    return np.vstack([edges, np.array(new, np.int64).reshape(-1, 2)]) if new else edges
 
 
 def _fragment(points: np.ndarray, normals: np.ndarray,

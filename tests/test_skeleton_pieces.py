@@ -204,3 +204,15 @@ def test_a_forearm_whose_upper_arm_a_hole_took_joins_where_its_axis_points():
     assert 1242 in res.component_sizes and len(res.skipped_points) == 0
     assert len(s.ends()) == 4 and len(s.branch_nodes()) == 3 and s.cycle_count() == 1
     assert _end_gap(s, fig, "r_hand_end") < 2.0
+
+
+def test_an_arm_stump_that_a_hole_left_facing_the_chest_closes_the_loop_again():
+    # Hand on hip, 10 % missing (seed 7): a hole at the left shoulder cut the arm off the
+    # chest, but the hand on the hip holds it, so the cloud stays in one piece and no piece
+    # is joined: the arm ended 8.1 mm (1.23 r) from the chest, 32 degrees off its axis
+    # (5 ends, no cycle). Joined to the chest, the figure's loop is back.
+    fig, res = _holed("hand_on_hip", 7)
+    s = res.skeleton
+    assert len(s.ends()) == 4 and len(s.branch_nodes()) == 3 and s.cycle_count() == 1
+    for name in ("r_hand_end", "head_end", "l_foot_end", "r_foot_end"):
+        assert _end_gap(s, fig, name) < 2.0, name
