@@ -25,7 +25,8 @@ Input rules
   shoulder), joined to the body's skeleton as a branch (`join_limb`), and two ends
   facing each other across a hole through a limb on a loop are joined (`join_facing_ends`,
   after the pieces), and so is an end that such a hole left facing the body
-  (`join_stumps`); ``"all"``
+  (`join_stumps`); the branch nodes the joins made are then centred in their junctions'
+  balls (`centre_joined_junctions`); ``"all"``
   skeletonises each component of at least `MIN_POINTS` points into one skeleton with
   several connected parts, ``"error"`` raises
   `ComponentsError`. Components of fewer than `MIN_POINTS` points (outliers) are left
@@ -252,6 +253,7 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
     edges = np.vstack(all_edges)
     radii = np.concatenate(all_radii)
     if components == "largest":
+        body_deg = np.bincount(edges.ravel(), minlength=len(nodes))
         pieces = {}
         for c in big[1:]:
             if sizes[c] <= PIECE_FRACTION * sizes[big[0]]:
@@ -276,6 +278,8 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
             radii = np.concatenate([radii, pr])
         edges = join_facing_ends(upts, node_of, nodes, edges, radii)
         edges = join_stumps(upts, node_of, nodes, edges, radii, simplification.attach_factor)
+        node_of, nodes, edges, radii = centre_joined_junctions(upts, node_of, nodes, edges, radii, body_deg,
+                                                               simplification)
     # back to input ids: every copy of a duplicate goes with its kept copy
     input_node = node_of[inverse]
     skipped = np.nonzero(input_node < 0)[0]
@@ -290,6 +294,40 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
         skeleton=skel, k=int(k), n_input=n_input, duplicates_merged=n_input - len(uid),
         component_sizes=[int(sizes[c]) for c in order], skipped_points=skipped,
         contracted=contracted[inverse], contraction=results, counts=counts, timings=timings)
+
+
+def centre_joined_junctions(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
+                            radii: np.ndarray, body_deg: np.ndarray, sparams: SimplificationParams
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Place the branch nodes that joining pieces made or changed (`centre_junctions`, on
+    the whole skeleton): a piece joins at whatever body node lies nearest, so a leg cut off
+    at the hip makes its pelvis at a node of the other leg, in the crotch, which no step
+    after the joins moves (wave with 10 % missing, seeds 10, 17, 20: pelvis 5.6–8.5 % of the
+    height from its joint).
+
+    Parameters
+    ----------
+    points : (n, 3) mm ; node_of : (n,) node of each point, −1 where none ; nodes : (N, 3) mm ;
+    edges : (E, 2) ; radii : (N,) mm
+    body_deg : (N0,) valence of the body's first N0 nodes before the pieces joined
+
+    Returns
+    -------
+    node_of, nodes, edges, radii : as given, with nodes merged by `centre_junctions` dropped
+    """
+    deg = np.bincount(edges.ravel(), minlength=len(nodes))
+    before = np.zeros(len(nodes), np.int64)
+    before[:len(body_deg)] = body_deg
+    joined = np.nonzero((deg > 2) & (deg != before))[0]
+    if len(joined) == 0:
+        return node_of, nodes, edges, radii
+    has = node_of >= 0
+    labels, nodes, edges, radii = centre_junctions(points[has], node_of[has], nodes, edges, radii,
+                                                   sparams.junction_reach, sparams.junction_tolerance,
+                                                   only=joined)
+    node_of = node_of.copy()
+    node_of[has] = labels
+    return node_of, nodes, edges, radii
 
 
 def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionParams,
@@ -351,7 +389,7 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     labels, nodes, kedges = split_junctions(P, labels, nodes, kedges, radii)
     count = len(nodes)
     radii = _radii(P, labels, nodes, kedges, count)
-    nodes = refine_junctions(nodes, kedges, radii)
+    nodes = refine_junctions(nodes, kedges, radii, points=P)
     labels, nodes, kedges, radii = centre_junctions(P, labels, nodes, kedges, radii, sparams.junction_reach,
                                                     sparams.junction_tolerance)
     count = len(nodes)
@@ -859,7 +897,7 @@ def _prune(P: np.ndarray, normals: np.ndarray, C: np.ndarray, labels: np.ndarray
     rings = narrow_cycle_nodes(refined, edges, radii, RING_MARGIN * sparams.cycle_factor)
     labels, edges = prune_short_branches(anchors, edges, radii, labels, sparams.prune_factor,
                                          sparams.support_fraction, sparams.keep_factor,
-                                         sparams.keep_share, rings)
+                                         sparams.keep_share, rings, P)
     return _compact(labels, edges)
 
 

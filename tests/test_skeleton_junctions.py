@@ -428,3 +428,17 @@ def test_pelvis_in_the_crotch_goes_into_the_pelvis_not_the_top_of_a_thigh():
     deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
     pelvis = fig.joints[fig.joint_names.index("pelvis")]
     assert np.linalg.norm(sk.nodes[deg > 2] - pelvis, axis=1).min() / fig.height_mm < 0.02
+
+
+def test_quadruped_hips_stay_inside_where_their_branch_lines_meet_under_the_belly():
+    # clean, seed 18: refine_junctions moved the hips node 1.2 mm under the belly, where
+    # centre_junctions finds no ball (hips 12.4 % of the height from the joint); with the
+    # points it stays inside (2.24 %, the hips' floor is 2.6 %)
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+    fig = make_figure("quadruped", "rest")
+    pts, _ = sample_cloud(fig, 20000, seed=18)
+    sk = run_extraction(pts).skeleton
+    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
+    hips = fig.joints[fig.joint_names.index("hips")]
+    assert np.linalg.norm(sk.nodes[deg > 2] - hips, axis=1).min() / fig.height_mm < 0.03
