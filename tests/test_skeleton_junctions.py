@@ -413,32 +413,30 @@ def test_junction_is_not_moved_to_where_its_branch_lines_meet_outside_the_shape(
     assert np.array_equal(refine_junctions(nodes, edges, radii, points=pts)[0], nodes[0])
 
 
+def _branch_gap(body: str, pose: str, seed: int, joint: str) -> float:
+    """The figure (`sim.figures`) sampled clean with 20k points (bench seed `seed`) and
+    extracted: distance of its branch node nearest to the joint `joint`, % of the height."""
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+
+    fig = make_figure(body, pose)
+    sk = run_extraction(sample_cloud(fig, 20000, seed=seed)[0]).skeleton
+    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
+    target = fig.joints[fig.joint_names.index(joint)]
+    return float(100 * np.linalg.norm(sk.nodes[deg > 2] - target, axis=1).min() / fig.height_mm)
+
+
 def test_pelvis_in_the_crotch_goes_into_the_pelvis_not_the_top_of_a_thigh():
     # walk, clean, seed 11: the pelvis node lay in the crotch, 0.30 r deep, and its depth
     # climbs to a peak at the top of the left thigh (11.5 mm, 0.97 r; 0.55 % of the height
     # from the hip joint), shallower than the pelvis's ball that the skeleton passes
     # through. Taken as the junction's ball (before the depth bound), it held the node in
     # the crotch, 7.96 % from the pelvis joint.
-    from sim.figures import make_figure, sample_cloud
-    from skeleton.extract import run_extraction
-
-    fig = make_figure("humanoid", "walk")
-    pts, _ = sample_cloud(fig, 20000, seed=11)
-    sk = run_extraction(pts).skeleton
-    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
-    pelvis = fig.joints[fig.joint_names.index("pelvis")]
-    assert np.linalg.norm(sk.nodes[deg > 2] - pelvis, axis=1).min() / fig.height_mm < 0.02
+    assert _branch_gap("humanoid", "walk", 11, "pelvis") < 2.0
 
 
 def test_quadruped_hips_stay_inside_where_their_branch_lines_meet_under_the_belly():
     # clean, seed 18: refine_junctions moved the hips node 1.2 mm under the belly, where
     # centre_junctions finds no ball (hips 12.4 % of the height from the joint); with the
     # points it stays inside (2.24 %, the hips' floor is 2.6 %)
-    from sim.figures import make_figure, sample_cloud
-    from skeleton.extract import run_extraction
-    fig = make_figure("quadruped", "rest")
-    pts, _ = sample_cloud(fig, 20000, seed=18)
-    sk = run_extraction(pts).skeleton
-    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
-    hips = fig.joints[fig.joint_names.index("hips")]
-    assert np.linalg.norm(sk.nodes[deg > 2] - hips, axis=1).min() / fig.height_mm < 0.03
+    assert _branch_gap("quadruped", "rest", 18, "hips") < 3.0

@@ -31,6 +31,23 @@ def _holed(pose: str, seed: int):
     return fig, run_extraction(pts)
 
 
+def _assert_piece_joined(pose: str, seed: int, piece: int, topology: tuple[int, int, int],
+                         ends: tuple[str, ...]) -> None:
+    """In `_holed(pose, seed)`, the component of `piece` points is joined (no point left
+    out), the skeleton has `topology` (`_topology`) and each joint of `ends` has a skeleton
+    end within 2 % of the height."""
+    fig, res = _holed(pose, seed)
+    assert piece in res.component_sizes and len(res.skipped_points) == 0
+    assert _topology(res.skeleton) == topology
+    for name in ends:
+        assert _end_gap(res.skeleton, fig, name) < 2.0, name
+
+
+def _topology(s) -> tuple[int, int, int]:
+    """The skeleton's ends, branch nodes and independent cycles."""
+    return len(s.ends()), len(s.branch_nodes()), s.cycle_count()
+
+
 def _end_gap(s, fig, name: str) -> float:
     """Distance of the skeleton's end nearest to the figure's joint `name`, % of its height."""
     tip = fig.joints[fig.joint_names.index(name)]
@@ -83,7 +100,7 @@ def test_a_figure_whose_arm_a_hole_cut_off_has_its_five_ends():
     s = res.skeleton
     assert len(res.component_sizes) >= 3 and res.component_sizes[1] > 0.1 * res.component_sizes[0]
     assert len(res.skipped_points) < 50
-    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
+    assert _topology(s) == (5, 2, 0)
     assert _end_gap(s, fig, "r_hand_end") < 2.0
 
 
@@ -95,7 +112,7 @@ def test_toes_cut_off_in_front_of_an_ankle_continue_the_leg_s_end():
     # stub and make a third branch node, so they are joined to the end itself.
     fig, res = _holed("crouch", 5)
     s = res.skeleton
-    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
+    assert _topology(s) == (5, 2, 0)
     assert _end_gap(s, fig, "r_foot_end") < 2.0
 
 
@@ -109,7 +126,7 @@ def test_of_two_pieces_the_one_across_the_smaller_gap_is_joined_first():
     fig, res = _holed("walk", 10)
     s = res.skeleton
     assert {545, 617} <= set(res.component_sizes)
-    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
+    assert _topology(s) == (5, 2, 0)
     assert _end_gap(s, fig, "l_foot_end") < 2.0
 
 
@@ -119,12 +136,7 @@ def test_toes_beside_one_foot_s_end_join_the_other_foot_s_ankle_across_the_small
     # and lie 24.4 mm beside the left foot's end, barely in front of it: as its
     # continuation they took the left foot's end away (end error 14.5 %). Joined as a limb
     # across the smaller gap, at the right ankle's end, both feet keep their ends.
-    fig, res = _holed("crouch", 11)
-    s = res.skeleton
-    assert 116 in res.component_sizes and len(res.skipped_points) == 0
-    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
-    for name in ("l_foot_end", "r_foot_end"):
-        assert _end_gap(s, fig, name) < 2.0, name
+    _assert_piece_joined("crouch", 11, 116, (5, 2, 0), ("l_foot_end", "r_foot_end"))
 
 
 def test_toes_that_face_an_ankle_s_end_across_a_wide_hole_continue_it():
@@ -134,11 +146,7 @@ def test_toes_that_face_an_ankle_s_end_across_a_wide_hole_continue_it():
     # off their axis) at right angles to the shin, and are too short (1 mm) for the
     # in-line case of a limb: they were left out (end error 8.8 %). The ankle's branch is
     # longer than the gap: joined there, the left foot's end is at its tip.
-    fig, res = _holed("wave", 14)
-    s = res.skeleton
-    assert 136 in res.component_sizes and len(res.skipped_points) == 0
-    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
-    assert _end_gap(s, fig, "l_foot_end") < 2.0
+    _assert_piece_joined("wave", 14, 136, (5, 2, 0), ("l_foot_end",))
 
 
 def test_a_piece_behind_an_end_whose_last_edge_is_degenerate_is_not_attached():
@@ -184,12 +192,7 @@ def test_toes_too_short_for_an_axis_behind_an_ankle_s_end_are_its_tip():
     # taken for the continuation of the right foot's complete end, 27.8 mm away at 82
     # degrees (left foot end 14.3 % off). With no axis of their own they are the tip of the
     # nearest end within `attach_factor` r, whatever side of it they lie on.
-    fig, res = _holed("crouch", 15)
-    s = res.skeleton
-    assert 57 in res.component_sizes and len(res.skipped_points) == 0
-    assert len(s.ends()) == 5 and len(s.branch_nodes()) == 2 and s.cycle_count() == 0
-    for name in ("l_foot_end", "r_foot_end"):
-        assert _end_gap(s, fig, name) < 2.0, name
+    _assert_piece_joined("crouch", 15, 57, (5, 2, 0), ("l_foot_end", "r_foot_end"))
 
 
 def test_a_forearm_whose_upper_arm_a_hole_took_joins_where_its_axis_points():
@@ -199,11 +202,7 @@ def test_a_forearm_whose_upper_arm_a_hole_took_joins_where_its_axis_points():
     # off the forearm's axis, and the arm was left out (3 ends, right hand 50.6 % off). The
     # body point nearest its end node lies 10 degrees off the axis, at the shoulder: in
     # line, nearer than the forearm is long, so it is joined there.
-    fig, res = _holed("hand_on_hip", 14)
-    s = res.skeleton
-    assert 1242 in res.component_sizes and len(res.skipped_points) == 0
-    assert len(s.ends()) == 4 and len(s.branch_nodes()) == 3 and s.cycle_count() == 1
-    assert _end_gap(s, fig, "r_hand_end") < 2.0
+    _assert_piece_joined("hand_on_hip", 14, 1242, (4, 3, 1), ("r_hand_end",))
 
 
 def test_an_arm_stump_that_a_hole_left_facing_the_chest_closes_the_loop_again():
@@ -213,7 +212,7 @@ def test_an_arm_stump_that_a_hole_left_facing_the_chest_closes_the_loop_again():
     # (5 ends, no cycle). Joined to the chest, the figure's loop is back.
     fig, res = _holed("hand_on_hip", 7)
     s = res.skeleton
-    assert len(s.ends()) == 4 and len(s.branch_nodes()) == 3 and s.cycle_count() == 1
+    assert _topology(s) == (4, 3, 1)
     for name in ("r_hand_end", "head_end", "l_foot_end", "r_foot_end"):
         assert _end_gap(s, fig, name) < 2.0, name
 
