@@ -136,7 +136,15 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     - it is past the node's projection by at most `before` × r on either axis, and level
       with it (within `before` × r) on at least one: beside the node, not beyond it (the
       arms of a chest meet above the head) nor ahead of it on both (that is only a
-      misplaced node, which `refine_junctions` moves);
+      misplaced node, which `refine_junctions` moves). For a pair holding a handle, only
+      the handle's own axis counts: m is past the node on it by at most `before` × r (the
+      handle ends at its junction), while the limb it rests on may run past a node that the
+      collapse fused below the hip or in the crotch. Over hand on hip, seeds 1–27, all three
+      conditions (81 clouds), the hips the old test vetoed lay 0.50–0.95 r past such nodes
+      on the leg's axis and 0.59–1.25 r before them on the hand's (clean s18, s26, noise
+      s24, holes s24), and this changes the qualifying pairs of no other node; the chests
+      that a looser test for both axes split (the neck and a looped arm, clean s6, s16) have
+      the arm's own axis 0.75–1.10 r past the node;
     - no other branch's axis passes within `apart` × r of m (where a third axis passes
       too, as the trunk's does where both arms of a T-pose cross it, the whole junction
       is at m); for a pair holding a handle (one of its branches on a cycle through the
@@ -226,7 +234,11 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                         continue
                     # past the node on neither axis, level with it on one: beside the node
                     ahead_i, ahead_j = (nodes[b] - ci) @ di - ti, (nodes[b] - cj) @ dj - tj
-                    if min(ahead_i, ahead_j) < -before * r or min(abs(ahead_i), abs(ahead_j)) > before * r:
+                    if looped[fi] or looped[fj]:
+                        # a handle: its own axis alone (docstring)
+                        if min(a for a, f in ((ahead_i, fi), (ahead_j, fj)) if looped[f]) < -before * r:
+                            continue
+                    elif min(ahead_i, ahead_j) < -before * r or min(abs(ahead_i), abs(ahead_j)) > before * r:
                         continue
                     # where a third branch's axis passes too, the whole junction is at m and
                     # the node is only misplaced (`refine_junctions` moves it)

@@ -261,19 +261,25 @@ def test_junction_fused_at_a_hip_gives_its_other_branches_to_the_deeper_ball_bes
     assert (new_labels == pelvis).sum() > 0
 
 
-def _hand_on_hip(seed: int, noise: float = 0.0) -> tuple[int, float]:
-    """Branch nodes of the skeleton of the hand-on-hip humanoid (20k points, noise as a
-    fraction of its height, bench seed `seed`) and the distance of the nearest one to the
-    left hip joint, % of the height."""
+def _branches(body: str, pose: str, seed: int, joint: str, noise: float = 0.0,
+              missing: float = 0.0) -> tuple[int, float]:
+    """Branch nodes of the skeleton of the figure (`sim.figures`, 20k points, noise as a
+    fraction of its height, `missing` of its surface in patches, bench seed `seed`) and the
+    distance of the nearest one to the joint `joint`, % of the height."""
     from sim.figures import make_figure, sample_cloud
     from skeleton.extract import run_extraction
 
-    fig = make_figure("humanoid", "hand_on_hip")
-    pts, _ = sample_cloud(fig, 20000, noise_mm=noise * fig.height_mm, seed=seed)
+    fig = make_figure(body, pose)
+    pts, _ = sample_cloud(fig, 20000, noise_mm=noise * fig.height_mm, missing_fraction=missing, seed=seed)
     sk = run_extraction(pts).skeleton
     deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
-    hip = fig.joints[fig.joint_names.index("l_hip")]
-    return int((deg > 2).sum()), float(np.linalg.norm(sk.nodes[deg > 2] - hip, axis=1).min() / fig.height_mm * 100)
+    target = fig.joints[fig.joint_names.index(joint)]
+    return int((deg > 2).sum()), float(np.linalg.norm(sk.nodes[deg > 2] - target, axis=1).min() / fig.height_mm * 100)
+
+
+def _hand_on_hip(seed: int, noise: float = 0.0, missing: float = 0.0) -> tuple[int, float]:
+    """`_branches` of the hand-on-hip humanoid at its left hip."""
+    return _branches("humanoid", "hand_on_hip", seed, "l_hip", noise, missing)
 
 
 def test_hip_beside_the_pelvis_that_went_into_its_ball_goes_back():
@@ -413,30 +419,36 @@ def test_junction_is_not_moved_to_where_its_branch_lines_meet_outside_the_shape(
     assert np.array_equal(refine_junctions(nodes, edges, radii, points=pts)[0], nodes[0])
 
 
-def _branch_gap(body: str, pose: str, seed: int, joint: str) -> float:
-    """The figure (`sim.figures`) sampled clean with 20k points (bench seed `seed`) and
-    extracted: distance of its branch node nearest to the joint `joint`, % of the height."""
-    from sim.figures import make_figure, sample_cloud
-    from skeleton.extract import run_extraction
-
-    fig = make_figure(body, pose)
-    sk = run_extraction(sample_cloud(fig, 20000, seed=seed)[0]).skeleton
-    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
-    target = fig.joints[fig.joint_names.index(joint)]
-    return float(100 * np.linalg.norm(sk.nodes[deg > 2] - target, axis=1).min() / fig.height_mm)
-
-
 def test_pelvis_in_the_crotch_goes_into_the_pelvis_not_the_top_of_a_thigh():
     # walk, clean, seed 11: the pelvis node lay in the crotch, 0.30 r deep, and its depth
     # climbs to a peak at the top of the left thigh (11.5 mm, 0.97 r; 0.55 % of the height
     # from the hip joint), shallower than the pelvis's ball that the skeleton passes
     # through. Taken as the junction's ball (before the depth bound), it held the node in
     # the crotch, 7.96 % from the pelvis joint.
-    assert _branch_gap("humanoid", "walk", 11, "pelvis") < 2.0
+    assert _branches("humanoid", "walk", 11, "pelvis")[1] < 2.0
 
 
 def test_quadruped_hips_stay_inside_where_their_branch_lines_meet_under_the_belly():
     # clean, seed 18: refine_junctions moved the hips node 1.2 mm under the belly, where
     # centre_junctions finds no ball (hips 12.4 % of the height from the joint); with the
     # points it stays inside (2.24 %, the hips' floor is 2.6 %)
-    assert _branch_gap("quadruped", "rest", 18, "hips") < 3.0
+    assert _branches("quadruped", "rest", 18, "hips")[1] < 3.0
+
+
+def test_handle_is_split_off_a_node_fused_below_the_hip_where_the_leg_runs_past_it():
+    # clean, seed 18: the collapse fused the pelvis and the hip into one node in the crotch,
+    # 0.34 r deep, below the hip; the hand's and the left leg's axes meet at the hip, 1.26 r
+    # away, 1.25 r before the node on the hand's axis but 0.88 r past it on the leg's, which
+    # the test for a node's own pair (past it on neither axis) vetoed: two branch nodes, the
+    # hip 6.7 % from the nearest
+    count, hip = _hand_on_hip(18)
+    assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_hip_is_split_off_once_a_join_closes_the_hands_loop():
+    # 10 % missing, seed 9: a hole at the left shoulder cut the arm from the chest, so the
+    # hand's branch was on no cycle when the fused pelvis node was tested, and the stricter
+    # tests of a pair without a handle kept it; join_stumps then joined the arm to the chest
+    # (the loop back) with the hip still in the pelvis: two branch nodes, the hip 7.2 % off
+    count, hip = _hand_on_hip(9, missing=0.1)
+    assert count == 3 and hip < 2.0, (count, hip)
