@@ -66,7 +66,10 @@ reading a figure as met. Seeds 1-6 have shaped the extraction's rules (1-3 to de
 gave topology 53 of 63 cases where 1-3 and 4-6 gave 62 each with the same code. Judge a
 change on seeds it was not developed on, and move to fresh ones once a set has steered a
 rule. Session 6 developed on 7-15 and held 16-21 out (topology 111 -> 118 of 126 there,
-no case worse); all of 1-21 have now been seen, so validate new rules on 22 and up.
+no case worse). Session 7 developed on 1-21 and held 22-27 out (topology 112 -> 113 of 126
+there: the rules of one session rarely reach the next seeds' faults); then 22-27 and 28-33
+(hand on hip; 28-30 whole) checked one more rule. Holes fall on the same places of the body
+for every pose at one seed, so count fixed seeds as well as cases; validate on 34 and up.
 """
 from __future__ import annotations
 
