@@ -56,7 +56,7 @@ from skeleton.neighbourhood import default_k, local_delaunay_one_rings
 from skeleton.ends import refine_ends
 from skeleton.junctions import centre_junctions, merge_close_branch_nodes, refine_junctions, split_junctions
 from skeleton.simplification import (RING_MARGIN, SimplificationParams, adjacency_sets, cluster_contracted,
-                                     collapse_to_skeleton, narrow_cycle_nodes, node_means,
+                                     collapse_to_skeleton, cycle_count, narrow_cycle_nodes, node_means,
                                      point_to_skeleton_distances, prune_short_branches, refine_embedding,
                                      walk_branch, zip_spurious_cycles)
 
@@ -305,7 +305,7 @@ def centre_joined_junctions(points: np.ndarray, node_of: np.ndarray, nodes: np.n
     after the joins moves (wave with 10 % missing, seeds 10, 17, 20: pelvis 5.6–8.5 % of the
     height from its joint).
 
-    When the joins closed a cycle (`_cycle_count` of all edges against the body's, which
+    When the joins closed a cycle (`cycle_count` of all edges against the body's, which
     come first), `split_junctions` runs again first: at the body's own split the looped
     branch was on no cycle, so its pair was judged without the handle's tests (hand on hip
     with 10 % missing, seed 9: a hole at the left shoulder cut the arm from the chest,
@@ -322,22 +322,18 @@ def centre_joined_junctions(points: np.ndarray, node_of: np.ndarray, nodes: np.n
     -------
     node_of, nodes, edges, radii : as given, with nodes merged by `centre_junctions` dropped
     """
-    if _cycle_count(len(nodes), edges) > _cycle_count(len(nodes), edges[:int(body_deg.sum()) // 2]):
-        has = node_of >= 0
-        labels, nodes, edges = split_junctions(points[has], node_of[has], nodes, edges, radii)
-        node_of = node_of.copy()
-        node_of[has] = labels
-        radii = np.concatenate([radii, _radii(points[has], labels, nodes, edges, len(nodes))[len(radii):]])
+    has = node_of >= 0
+    held, labels = points[has], node_of[has]
+    if cycle_count(len(nodes), edges) > cycle_count(len(nodes), edges[:int(body_deg.sum()) // 2]):
+        labels, nodes, edges = split_junctions(held, labels, nodes, edges, radii)
+        radii = np.concatenate([radii, _radii(held, labels, nodes, edges, len(nodes))[len(radii):]])
     deg = np.bincount(edges.ravel(), minlength=len(nodes))
     before = np.zeros(len(nodes), np.int64)
     before[:len(body_deg)] = body_deg
     joined = np.nonzero((deg > 2) & (deg != before))[0]
-    if len(joined) == 0:
-        return node_of, nodes, edges, radii
-    has = node_of >= 0
-    labels, nodes, edges, radii = centre_junctions(points[has], node_of[has], nodes, edges, radii,
-                                                   sparams.junction_reach, sparams.junction_tolerance,
-                                                   only=joined)
+    if len(joined):
+        labels, nodes, edges, radii = centre_junctions(held, labels, nodes, edges, radii, sparams.junction_reach,
+                                                       sparams.junction_tolerance, only=joined)
     node_of = node_of.copy()
     node_of[has] = labels
     return node_of, nodes, edges, radii
@@ -868,12 +864,6 @@ def _stump(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, v: int, ti
             axis, length = _end_axis(nodes, adj, radii, e)
             return length if (tip - nodes[e]) @ axis > 0 else 0.0
     return 0.0
-
-
-def _cycle_count(count: int, edges: np.ndarray) -> int:
-    """Independent cycles of the graph of `count` nodes and `edges` (E, 2): E − V + components."""
-    g = sp.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(count, count))
-    return int(len(edges) - count + connected_components(g, directed=False)[0])
 
 
 def _is_path(count: int, edges: np.ndarray) -> bool:

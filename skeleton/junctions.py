@@ -17,7 +17,7 @@ from scipy import ndimage
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from skeleton.simplification import adjacency_sets, path_length, resolve_owners, walk_branch
+from skeleton.simplification import adjacency_sets, cycle_count, path_length, resolve_owners, walk_branch
 
 
 def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
@@ -234,7 +234,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                         continue
                     # past the node on neither axis, level with it on one: beside the node
                     ahead_i, ahead_j = (nodes[b] - ci) @ di - ti, (nodes[b] - cj) @ dj - tj
-                    if looped[fi] or looped[fj]:
+                    handle = looped[fi] or looped[fj]
+                    if handle:
                         # a handle: its own axis alone (docstring)
                         if min(a for a, f in ((ahead_i, fi), (ahead_j, fj)) if looped[f]) < -before * r:
                             continue
@@ -243,12 +244,12 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     # where a third branch's axis passes too, the whole junction is at m and
                     # the node is only misplaced (`refine_junctions` moves it)
                     passing = [_off_axis(m, ck, dk) < apart * r for k, (_, ck, dk) in enumerate(axes) if k not in (i, j)]
-                    if (all(passing) if looped[fi] or looped[fj] else any(passing)):
+                    if all(passing) if handle else any(passing):
                         continue
                     depth = float(tree.query(m, rank)[0][-1])
                     # the inscribed ball at m is a limb's, smaller than the node's cross-section;
                     # two halves of one junction (a split chest) share its widest ball
-                    if looped[fi] or looped[fj]:
+                    if handle:
                         if ball is None:
                             ball = _ball_depth(tree, nodes[b], reach * r, rank)
                         if not depth_range[0] * r <= depth <= thinner * ball:
@@ -928,11 +929,7 @@ def _on_cycle(count: int, edges: np.ndarray, path: list[int]) -> bool:
 def _cycles(owner: np.ndarray, edges: np.ndarray) -> int:
     e = owner[edges]
     e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
-    used = np.unique(owner)
-    n = len(owner)
-    g = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    comps = connected_components(g, directed=False)[0] - (n - len(used))
-    return int(len(e) - len(used) + comps)
+    return cycle_count(len(owner), e)
 
 
 def _branch_hub(nodes: np.ndarray, adj: list[set[int]], b: int, reach: float) -> np.ndarray:

@@ -417,6 +417,13 @@ def adjacency_sets(count: int, edges: np.ndarray) -> list[set[int]]:
     return adj
 
 
+def cycle_count(count: int, edges: np.ndarray) -> int:
+    """Independent cycles of the graph of `count` nodes and `edges` (E, 2): E − V + its
+    connected components (isolated nodes count)."""
+    g = sp.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(count, count))
+    return int(len(edges) - count + connected_components(g, directed=False)[0])
+
+
 def walk_branch(adj: list[set[int]], start: int, first: int) -> list[int]:
     """The branch that leaves node `start` by its neighbour `first`: the nodes from `start`
     through nodes of valence 2 to the first node of valence ≠ 2 (`start` first, that node
