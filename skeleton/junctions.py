@@ -119,8 +119,8 @@ def _branch_axes(nodes: np.ndarray, adj: list[set[int]], b: int, lo: float,
 def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
                     radii: np.ndarray, near: float = 1.0, far: float = 4.0, apart: float = 0.75,
                     reach: float = 2.0, before: float = 0.5, rank: int = 4,
-                    depth_range: tuple[float, float] = (0.5, 0.95), thinner: float = 0.85
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    depth_range: tuple[float, float] = (0.5, 0.95), thinner: float = 0.85,
+                    through: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split off a junction that the collapse fused into a neighbouring one.
 
     Where a handle of the shape rests on a limb next to a junction (a hand on the hip, an
@@ -154,7 +154,22 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
       limb's); two halves of one junction (a split chest) share its widest ball. For a
       pair holding a handle, at least `depth_range[0]` × r and at most `thinner` × the
       depth of the ball that the depth's steepest ascent from the node reaches within
-      `reach` × r (`_ball_depth`).
+      `reach` × r (`_ball_depth`);
+    - each branch of the pair that is on no cycle through the node (the limb a handle
+      rests on, or both of a pair without one) reaches m through its own tube: the least
+      depth on the straight way from its axis's centre to m (at 21 points) is at least
+      `through` × the depth at that centre. Less is a waist, and m lies in another part
+      of the body than that branch: hand on hip with 10 % missing, seeds 16 and 18, where
+      the looped arm's and the head's axes met in the neck, 1.31 and 0.94 r from the
+      chest node, 0.53 and 0.85 r deep, and the chest was split in two (four branch
+      nodes); the head's axis runs through the head, 1.18–1.24 r deep, and its way to m
+      narrows to 0.42 of that in the neck. Over hand on hip, seeds 1–33, all three
+      conditions (99 clouds), the left leg's way to the hip is 0.64–1.00 (the least with
+      noise); of the 9 pairs without a handle that pass the other tests on the 252 clouds
+      of seeds 1–12 (all seven figures and conditions), three have a way below half, all
+      at chests (rest and wave with holes, seeds 3 and 4, meeting within `apart` × r of
+      the node, which split nothing; crouch with noise, seed 7: its chest 2.31 → 2.36 %
+      from the joint, failing before).
 
     Of the qualifying pairs, the one whose meeting point is deepest is peeled off: a new
     node at m takes the pair's two branches and those of the node's points nearer to m
@@ -203,6 +218,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     edges : (E, 2) ; radii : (N,) mm
     thinner : float, for a handle's pair, the largest depth at m relative to the depth of
         the ball beside the node
+    through : float, the least depth on a branch's way from its axis to m, relative to
+        the depth on its axis
 
     Returns
     -------
@@ -255,6 +272,11 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                         if not depth_range[0] * r <= depth <= thinner * ball:
                             continue
                     elif not depth_range[0] * r <= depth <= depth_range[1] * r:
+                        continue
+                    # a limb off the handle's cycle reaches m through its own tube, not
+                    # through a waist from another part (the head, over the neck)
+                    if any(_narrowing(tree, c, m, rank, 21) < through * float(tree.query(c, rank)[0][-1])
+                           for f, c in ((fi, ci), (fj, cj)) if not looped[f]):
                         continue
                     moving, at = {fi, fj}, m
                     if dist < apart * r:

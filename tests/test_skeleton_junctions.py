@@ -452,3 +452,13 @@ def test_hip_is_split_off_once_a_join_closes_the_hands_loop():
     # (the loop back) with the hip still in the pelvis: two branch nodes, the hip 7.2 % off
     count, hip = _hand_on_hip(9, missing=0.1)
     assert count == 3 and hip < 2.0, (count, hip)
+
+
+@pytest.mark.parametrize("seed", [16, 18])
+def test_looped_arm_and_neck_meeting_in_the_neck_do_not_split_the_chest(seed):
+    # 10 % missing, seeds 16 and 18: the looped arm's and the head's axes met in the neck,
+    # beside the chest node, and the chest was split in two (four branch nodes); the head's
+    # axis runs through the head, and its way to that meeting point narrows in the neck to
+    # 0.42 of the head's depth
+    count, chest = _branches("humanoid", "hand_on_hip", seed, "chest", missing=0.1)
+    assert count == 3 and chest < 3.0, (count, chest)
