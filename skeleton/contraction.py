@@ -79,6 +79,22 @@ class ContractionParams:
         is discarded and ends the contraction: collapsing the last thin cross-sections
         barely changes it (≥ 0.98 on tubes, tori and the figures), shortening the curves
         themselves (a ring shrinking, limbs retracting) does.
+    max_spread : float
+        Once Σ A_t / Σ A_0 < collapsed_ratio, an iteration that grows the RMS distance of
+        the points to their centroid beyond this factor is discarded and ends the
+        contraction. Collapsing cross-sections moves the points inwards, not outwards;
+        growth of the spread means collapsed parts are being pushed along themselves.
+        The waving humanoid with noise (seeds 17, 23) had its limbs collapsed after five
+        iterations and the torso still open; the sixth grew the spread by 4.6 and 4.9 %
+        while the torso was dragged 25 mm up the raised arm and the small head was carried
+        to the junction: 4 ends. From helper-42's diagnosis.
+        Bench, 20k points, seeds 1-9, 16-18, 22-27, 31-39 without hand on hip's cases
+        before 31 (531 cases): topology 510 -> 518 (those heads, s17 s23 s24; wave with
+        holes s9 and s24 and the dog with holes s7, which kept a limb that the drag had
+        merged), node p95 487 -> 497, junctions 337 -> 339, ends 477 -> 484; no case lost a
+        target. The margin is thin: iterations that grow the spread by 3.9 % (the waving
+        humanoid with noise, seed 2) and 3.3 % (the dog with holes, seed 3) are kept and
+        needed; at 1.03 the dog lost its tail.
     collapsed_ratio, slowdown : float
         Stop once Σ A_t / Σ A_0 < collapsed_ratio and an iteration shrank it by less than a
         factor slowdown: the cross-sections have collapsed and further steps would only
@@ -121,6 +137,8 @@ class ContractionParams:
         3.4 %, discarded: the raised arm, which a hole cut off, was then joined to the
         head's tip); seeds 7-9, never measured before, topology 53 -> 54, p95 57 -> 58,
         ends 54 -> 55, nothing worse. 2 % lost that head as well (a 2.0 % iteration).
+        Lowered from 3 % to 2.5 % with max_spread: the waving humanoid with noise, seed 24,
+        drifted 1-2.9 % per iteration in iterations 6-9 and lost its head the same way.
     """
 
     wl0_scale: float = 5.0e-4
@@ -134,7 +152,8 @@ class ContractionParams:
     collapsed_ratio: float = 0.5
     slowdown: float = 0.8
     stall: float = 0.95
-    max_drift: float = 0.03
+    max_drift: float = 0.025
+    max_spread: float = 1.04
 
 
 @dataclass
@@ -220,6 +239,10 @@ def contract(points: np.ndarray, triangles: np.ndarray,
         drifts.append(drift)
         if ratio < params.collapsed_ratio and spread < params.min_spread * prev_spread:
             reason = "shrank_lengthwise"
+            it -= 1
+            break
+        if ratio < params.collapsed_ratio and spread > params.max_spread * prev_spread:
+            reason = "spread_grew"
             it -= 1
             break
         if ratio < params.collapsed_ratio and ratio > params.stall * prev:

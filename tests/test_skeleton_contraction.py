@@ -61,3 +61,23 @@ def test_an_iteration_that_carries_the_cloud_along_is_discarded():
     assert res.stop_reason == "drifted"
     torso = (pts[:, 2] > 120) & (pts[:, 2] < 170)
     assert abs(np.mean(res.positions[torso, 2] - pts[torso, 2])) < 15.0
+
+
+def test_an_iteration_that_spreads_the_collapsed_cloud_is_discarded():
+    # The waving humanoid with noise (seed 17): its limbs are curves after five iterations
+    # while the torso is still open; the sixth grows the RMS distance to the centroid by
+    # 4.6 % (collapsed iterations grow it by at most 2-3 % elsewhere) as the torso is
+    # dragged up the raised arm, and the small head then ends up at the junction (4 ends).
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+
+    fig = make_figure("humanoid", "wave")
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=17)
+    res = run_extraction(pts)
+    assert [c.stop_reason for c in res.contraction] == ["spread_grew"]
+    sk = res.skeleton
+    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
+    head = fig.joints[fig.joint_names.index("head_end")]
+    ends = sk.nodes[deg == 1]
+    assert len(ends) == 5
+    assert np.linalg.norm(ends - head, axis=1).min() < 0.02 * fig.height_mm
