@@ -120,7 +120,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     radii: np.ndarray, near: float = 1.0, far: float = 4.0, apart: float = 0.75,
                     reach: float = 2.0, before: float = 0.5, rank: int = 4,
                     depth_range: tuple[float, float] = (0.5, 0.95), thinner: float = 0.85,
-                    through: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    through: float = 0.5, shallower: float = 0.8
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split off a junction that the collapse fused into a neighbouring one.
 
     Where a handle of the shape rests on a limb next to a junction (a hand on the hip, an
@@ -197,7 +198,19 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     `apart` × r that passes the other tests: that hand on hip and three chests (human rest
     and wave with holes, seeds 3 and 4, the quadruped's with holes, seed 6); only at rest s3
     does the depth grow out of the window too (the chest node sits 1 r above the chest's
-    ball), and there the neck's axis runs 0.31 r from the ball's peak.
+    ball), and there the neck's axis runs 0.31 r from the ball's peak. A node less deep
+    than `shallower` × the depth where its pair meets is not that pair's junction, though:
+    it lies off their axes' junction, towards the shape's surface, and the pair is split
+    off at m as one meeting beside the node (a node at the pair's junction is as deep as
+    m, give or take the sampling). Hand on hip, 0.3 % noise, seed 23: the node of the spine,
+    both legs and the hand, 0.48 r deep and 3.7 % of the height from the pelvis joint,
+    whose hand's and left leg's axes meet 0.74 r from it, 0.72 r deep, 1.0 % from the hip
+    joint; taken for the pair's own, with no ball beside it, the hip stayed fused (two
+    branch nodes, the hip 6.58 % from the nearest); now 1.74 %. The other pairs meeting
+    within `apart` × r that pass the other tests on the 252 clouds of seeds 1–12 (all
+    seven figures and conditions; the hand on hip's noise s6 above, two chests of the
+    humanoid and one of the quadruped) lie at nodes 0.93–1.23 r deep, deeper than their
+    meeting points (0.59–0.93 r): the ratio is 0.67 at seed 23, 1.15–1.60 at the others.
 
     The handle's pairs are judged on their own because, on fresh seeds (7–15, 20k points,
     before the distinction), the hip was lost into the pelvis in 10 of the 27 hand-on-hip
@@ -220,6 +233,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         the ball beside the node
     through : float, the least depth on a branch's way from its axis to m, relative to
         the depth on its axis
+    shallower : float, a node less deep than this × the depth at a meeting point within
+        `apart` × r of it is not that pair's junction
 
     Returns
     -------
@@ -237,7 +252,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
             r = float(radii[b])
             axes = _branch_axes(nodes, adj, b, near * r, far * r)
             looped = {f: _on_cycle(len(nodes), edges, [b, f]) for f, _, _ in axes}
-            ball = None
+            ball = here = None
             for i in range(len(axes)):
                 for j in range(i + 1, len(axes)):
                     (fi, ci, di), (fj, cj, dj) = axes[i], axes[j]
@@ -279,7 +294,9 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                            for f, c in ((fi, ci), (fj, cj)) if not looped[f]):
                         continue
                     moving, at = {fi, fj}, m
-                    if dist < apart * r:
+                    if here is None:
+                        here = float(tree.query(nodes[b], rank)[0][-1])
+                    if dist < apart * r and here >= shallower * depth:
                         # the pair meets at the node: the node is their junction, and the
                         # other branches' is a deeper ball beside it, if there is one
                         at = _ball_beside(tree, nodes[b], r, rank)

@@ -462,3 +462,12 @@ def test_looped_arm_and_neck_meeting_in_the_neck_do_not_split_the_chest(seed):
     # 0.42 of the head's depth
     count, chest = _branches("humanoid", "hand_on_hip", seed, "chest", missing=0.1)
     assert count == 3 and chest < 3.0, (count, chest)
+
+
+def test_handle_meeting_its_limb_beside_a_shallow_fused_node_is_split_off_there():
+    # 0.3 % noise, seed 23: the hand's and the left leg's axes met at the hip 0.74 r from
+    # the fused pelvis node, under the 0.75 r that makes the node the pair's own junction,
+    # but 0.72 r deep where the node was 0.48 r: the node lay off their junction, and with
+    # no ball beside it the hip stayed fused (two branch nodes, the hip 6.6 % off)
+    count, hip = _hand_on_hip(23, 0.003)
+    assert count == 3 and hip < 2.0, (count, hip)
