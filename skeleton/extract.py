@@ -77,6 +77,9 @@ ATTACH_CONE = np.radians(30.0)
 #: points facing it across the gap, for a limb cut off at its root (`join_limb`).
 LIMB_CONE = np.radians(60.0)
 
+#: Body points whose plane is the surface where a limb's axis meets the body (`_grazes`).
+GRAZE_NEIGHBOURS = 10
+
 #: Passes of `centre_branch_nodes`.
 BRANCH_PASSES = 2
 
@@ -557,8 +560,10 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
       case took them; end error 8.8 -> 1.2 %; before the shin was joined they faced the
       right foot's end at 20 degrees, 23.8 mm away, but lay behind it, 2.6 mm). In both,
       the body may be read where the axis points as well: the body point nearest the end
-      node within `ATTACH_CONE` of the axis. Across a wide hole the centroid of the facing
-      points says little: those within gap + r of the end's points are a handful at the
+      node, when it lies within `ATTACH_CONE` of the axis, or else the nearest body point
+      within that cone (`_axis_hit`), when the gap from the end's points to it (then the
+      gap to compare) is at least `attach_factor` × r. Across a wide hole the centroid of
+      the facing points says little: those within gap + r of the end's points are a handful at the
       edge of the gap, off to the side the end's points reach (10 % missing: hand_on_hip
       seed 14, the right forearm cut off at the elbow with its upper arm gone, 32.3 mm =
       5.2 r from the body, the centroid 38 degrees off its axis, the point nearest its end
@@ -568,7 +573,33 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
       that point: the point nearest the gap may lie on another limb beside it (shins cut
       below the knee, 10 % missing: rest seed 5, wave seeds 6 and 12, where the gap's
       nearest point is on the other leg while the axis points at the knee's stump; joined
-      there, the leg got a third branch, 6 ends).
+      there, the leg got a third branch, 6 ends). The axis can also point past a part of
+      the body beside the end, which is then the nearest: a hole across a knee leaves the
+      thigh a stump shorter than `prune_factor` radii of the pelvis, which pruning removes
+      (`prune_short_branches`), and the shin's upper end sees the other knee beside it
+      (10 % missing: rest and tpose seed 22, the right shin, 1599 and 1436 points, its
+      thigh's stump 0.77 and 1.97 r long, the other knee 25.1 and 21.1 mm away, 99 and 97
+      degrees off, the thigh's points 33.4 mm up the axis, 5.05 and 4.69 r; wave seed 24
+      before c088339's contraction, which keeps its thigh to the knee, the left shin,
+      23.8 mm, 3.69 r; each left out, the pelvis no junction, 18.9-22.9 % off, and a
+      foot's end lost), or a forearm whose upper arm a hole took sees the
+      chest's side (rest seed 14, 33.6 mm at 66 degrees, the shoulder 41.7 mm = 6.61 r up
+      the axis; walk seed 26, 33.8 mm at 63 degrees, 39.1 mm = 6.22 r; hand end 51 and 55 %
+      off). Nearer than `attach_factor` r, a part in line is the first case's to read: the
+      walk's upper arm (427 points, 0.9 r beside the chest, 131 degrees off) faces the end
+      of its forearm, joined across the gap, only along its axis, 18.5 mm = 2.65 r away; it
+      is a piece of the limb that the join spans, and joined it made a sixth end. No
+      reading of this case joins an end of the body that the piece does not continue
+      (`_takes_end`): an end is a limb's tip, and a limb joined to it from the side takes
+      that tip away (wave seed 8, the left arm cut off at the shoulder, whose axis points up
+      past the neck at the head, 43.5 mm = 6.48 r: joined there, the head's end was lost
+      for the hand's; the walk's upper arm, whose other end's axis meets the head 29.6 mm
+      away, shorter than its 29.7 mm). Nor does a point where the cone's rim grazes a
+      surface alongside the axis count as where it points (`_grazes`): a separate capsule
+      parallel to the trunk, 2 r beside it (the tests' "beside"), met the trunk's side at
+      29.9 degrees, 73 mm away, shorter than itself, the surface there 81-90 degrees off
+      square to the axis; the thigh stumps above are met 10.5-15.9 degrees in, the
+      shoulders 24.1 and 28.9 degrees in on surfaces 25-32 degrees off square.
 
     A piece beside the body and parallel to it sees the body at ≈ 90 degrees from its
     axis; one off the end of a limb's axis farther than its own length and `attach_factor`
@@ -616,6 +647,7 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     adj = adjacency_sets(len(nodes), edges)
     main, tree = _body(points, node_of) if body is None else body
     length = float(np.linalg.norm(np.diff(piece_nodes[piece_edges], axis=1), axis=2).sum())
+    deg = np.bincount(edges.ravel(), minlength=len(nodes))
     best = None
     for p, r, gaps, near in _end_gaps(padj, piece_radii, piece_labels, piece_points, tree):
         gap = float(gaps.min())
@@ -625,9 +657,16 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         b0 = int(node_of[main[near[int(np.argmin(gaps))]]])
         if not (gap < attach_factor * r and cos >= np.cos(LIMB_CONE)):
             hit = main[tree.query(piece_nodes[p])[1]]
-            readings = [(cos, b0), (_cos(axis, points[hit] - piece_nodes[p]), int(node_of[hit]))]
-            b0 = next((b for c, b in readings if c >= np.cos(ATTACH_CONE)
-                       and gap < max(length, _stump(nodes, adj, radii, b, piece_nodes[p]))), -1)
+            readings = [(cos, b0, gap), (_cos(axis, points[hit] - piece_nodes[p]), int(node_of[hit]), gap)]
+            ahead = _axis_hit(points[main], tree, piece_nodes[p], axis)
+            if ahead is not None:
+                own = piece_points[np.isin(piece_labels, [p, *padj[p]])]
+                wide = float(np.linalg.norm(own - points[main[ahead]], axis=1).min())
+                if wide >= attach_factor * r:
+                    readings.append((1.0, int(node_of[main[ahead]]), wide))
+            b0 = next((b for c, b, g in readings if c >= np.cos(ATTACH_CONE)
+                       and g < max(length, _stump(nodes, adj, radii, b, piece_nodes[p]))
+                       and not _takes_end(nodes, adj, deg, radii, b, piece_nodes[p])), -1)
             if b0 < 0:
                 continue
         if best is None or gap / r < best[0]:
@@ -635,8 +674,49 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     if best is None:
         return None
     _, b0, p, gap = best
-    deg = np.bincount(edges.ravel(), minlength=len(nodes))
     return Link(_snap(nodes, deg, radii, b0), p, gap)
+
+
+def _axis_hit(body: np.ndarray, tree: cKDTree, end: np.ndarray, axis: np.ndarray) -> int | None:
+    """Row of `body` (m, 3) mm (`tree` over it) nearest the point `end` (3,) mm among those
+    within `ATTACH_CONE` of `axis` (3,) from it: where a limb's axis meets the body; None
+    when no body point lies in that cone, or when that point is where the cone's rim
+    grazes a surface that runs alongside the axis (`_grazes`)."""
+    way = body - end
+    dist = np.linalg.norm(way, axis=1)
+    inside = np.nonzero(way @ axis >= np.cos(ATTACH_CONE) * dist * np.linalg.norm(axis))[0]
+    if len(inside) == 0:
+        return None
+    hit = int(inside[np.argmin(dist[inside])])
+    return None if _grazes(body, tree, hit, end, axis) else hit
+
+
+def _grazes(body: np.ndarray, tree: cKDTree, hit: int, end: np.ndarray, axis: np.ndarray) -> bool:
+    """Whether the body point `hit` nearest `end` within `ATTACH_CONE` of `axis` lies where
+    the cone's rim meets a surface alongside the axis: the surface there (the plane of its
+    `GRAZE_NEIGHBOURS` nearest points) is more than `LIMB_CONE` off square to the axis, and
+    the point lies within one point spacing there (their median distance) of the rim. A
+    surface alongside the axis is met at the rim whatever the cone's width: the body runs
+    beside the piece there, the axis does not point at it. A stump round the axis (what a
+    hole left of the piece's own limb) is met inside the cone, a surface across the axis
+    faces it."""
+    dist, near = tree.query(body[hit], GRAZE_NEIGHBOURS)
+    patch = body[near] - body[near].mean(0)
+    normal = np.linalg.eigh(patch.T @ patch)[1][:, 0]
+    way = body[hit] - end
+    reach = float(np.linalg.norm(way))
+    angle = np.arccos(np.clip(_cos(way, axis), -1.0, 1.0))
+    return bool(abs(_cos(normal, axis)) < np.cos(LIMB_CONE)
+                and angle >= ATTACH_CONE - float(np.median(dist[1:])) / max(reach, 1e-12))
+
+
+def _takes_end(nodes: np.ndarray, adj: list[set[int]], deg: np.ndarray, radii: np.ndarray, b0: int,
+               tip: np.ndarray) -> bool:
+    """Whether a limb joined at node b0 would be joined to an end of the body (`_snap`) that
+    it does not continue: `tip` (mm), the limb's end, not beyond that end on its axis
+    (`_stump`). Such a join takes the end's limb for the root of the new one."""
+    b = _snap(nodes, deg, radii, b0)
+    return bool(deg[b] == 1 and not _stump(nodes, adj, radii, b, tip) > 0)
 
 
 def _snap(nodes: np.ndarray, deg: np.ndarray, radii: np.ndarray, b0: int, mine: set[int] = frozenset()) -> int:

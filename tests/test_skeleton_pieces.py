@@ -227,3 +227,46 @@ def test_a_leg_cut_off_at_the_hip_makes_its_pelvis_in_the_pelvis():
     pelvis = fig.joints[fig.joint_names.index("pelvis")]
     gap = np.linalg.norm(s.nodes[s.branch_nodes()] - pelvis, axis=1).min()
     assert 100 * gap / fig.height_mm < 2.0, 100 * gap / fig.height_mm
+
+
+def _junction_gap(s, fig, name: str) -> float:
+    """Distance of the skeleton's branch node nearest to the figure's joint `name`, % of its
+    height."""
+    joint = fig.joints[fig.joint_names.index(name)]
+    return float(100 * np.linalg.norm(s.nodes[s.branch_nodes()] - joint, axis=1).min() / fig.height_mm)
+
+
+def test_a_shin_whose_thigh_stump_was_pruned_joins_where_its_axis_points():
+    # Humanoid at rest, 10 % missing (seed 22): a hole across the right knee leaves the
+    # thigh a 14.7 mm stump (0.77 r), which pruning removes, and the shin and foot a piece
+    # (1599 points) whose upper end sees the other knee 25.1 mm away, 99 degrees off its
+    # axis: left out, the pelvis was no junction (22.9 % off) and the right foot had no end.
+    # The body its axis points at, the thigh's points, lies 35.5 mm up: joined there.
+    fig, res = _holed("rest", 22)
+    s = res.skeleton
+    assert 1599 in res.component_sizes
+    assert _topology(s) == (5, 2, 0)
+    assert _end_gap(s, fig, "r_foot_end") < 2.0
+    assert _junction_gap(s, fig, "pelvis") < 2.0
+
+
+def test_an_upper_arm_beside_the_chest_behind_its_joined_forearm_is_left_out():
+    # Walking humanoid, 10 % missing (seed 26): holes cut the left arm at the shoulder and
+    # above the elbow. The forearm (1254 points) sees the chest 33.8 mm away, 63 degrees
+    # off its axis, and is joined where its axis points, 43.6 mm up (the left hand's end
+    # was lost, 55 %). The upper arm (427 points) lies 0.9 r beside the chest and faces
+    # the forearm's joined end only along its axis, within `attach_factor` r: a piece of
+    # the limb that the join spans, not a limb of its own (joined, a sixth end).
+    fig, res = _holed("walk", 26)
+    s = res.skeleton
+    assert {1254, 427} <= set(res.component_sizes) and len(res.skipped_points) >= 427
+    assert _topology(s) == (5, 2, 0)
+    assert _end_gap(s, fig, "l_hand_end") < 2.0
+
+
+def test_an_arm_whose_axis_points_at_the_head_does_not_take_its_end():
+    # Waving humanoid, 10 % missing (seed 8): a hole at the left shoulder cuts the hanging
+    # arm off; its axis points up past the neck at the head, 44 mm away. Joined there, the
+    # head's end would be the arm's root: a limb joins no end it does not continue.
+    fig, res = _holed("wave", 8)
+    assert _end_gap(res.skeleton, fig, "head_end") < 2.0
