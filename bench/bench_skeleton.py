@@ -69,7 +69,9 @@ rule. Session 6 developed on 7-15 and held 16-21 out (topology 111 -> 118 of 126
 no case worse). Session 7 developed on 1-21 and held 22-27 out (topology 112 -> 113 of 126
 there: the rules of one session rarely reach the next seeds' faults); then 22-27 and 28-33
 (hand on hip; 28-30 whole) checked one more rule. Holes fall on the same places of the body
-for every pose at one seed, so count fixed seeds as well as cases; validate on 34 and up.
+for every pose at one seed, so count fixed seeds as well as cases. Session 8 developed on
+1-33; its contraction change was measured on 1-39 (747 cases: topology 722 -> 730), its
+three rules of pieces and junctions were held out of 34-42. Validate on 43 and up.
 """
 from __future__ import annotations
 
