@@ -516,7 +516,7 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     adj = adjacency_sets(len(nodes), edges)
     tree = cKDTree(piece_points)
     best = None
-    for e, r, gaps, near in _end_gaps(adj, radii, node_of, points, tree):
+    for e, r, _, gaps, near in _end_gaps(adj, radii, node_of, points, tree):
         gap = float(gaps.min())
         axis, length = _end_axis(nodes, adj, radii, e)
         ahead = (piece_points[near].mean(0) - nodes[e]) @ axis > 0
@@ -649,7 +649,7 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     length = float(np.linalg.norm(np.diff(piece_nodes[piece_edges], axis=1), axis=2).sum())
     deg = np.bincount(edges.ravel(), minlength=len(nodes))
     best = None
-    for p, r, gaps, near in _end_gaps(padj, piece_radii, piece_labels, piece_points, tree):
+    for p, r, own, gaps, near in _end_gaps(padj, piece_radii, piece_labels, piece_points, tree):
         gap = float(gaps.min())
         axis, _ = _end_axis(piece_nodes, padj, piece_radii, p)
         rim = points[main[np.unique(near[gaps <= gap + r])]]
@@ -660,8 +660,7 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
             readings = [(cos, b0, gap), (_cos(axis, points[hit] - piece_nodes[p]), int(node_of[hit]), gap)]
             ahead = _axis_hit(points[main], tree, piece_nodes[p], axis)
             if ahead is not None:
-                own = piece_points[np.isin(piece_labels, [p, *padj[p]])]
-                wide = float(np.linalg.norm(own - points[main[ahead]], axis=1).min())
+                wide = float(np.linalg.norm(piece_points[own] - points[main[ahead]], axis=1).min())
                 if wide >= attach_factor * r:
                     readings.append((1.0, int(node_of[main[ahead]]), wide))
             b0 = next((b for c, b, g in readings if c >= np.cos(ATTACH_CONE)
@@ -920,11 +919,11 @@ def _fragment(points: np.ndarray, normals: np.ndarray,
 
 
 def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points: np.ndarray,
-              tree: cKDTree) -> Iterator[tuple[int, float, np.ndarray, np.ndarray]]:
+              tree: cKDTree) -> Iterator[tuple[int, float, np.ndarray, np.ndarray, np.ndarray]]:
     """Per end node e of a skeleton (`adj`, `radii`; `labels` the node of each of its
-    `points`): r, the larger radius of e and its neighbour nb, and the distance from each
-    point of e and nb to the nearest point of the other part (`tree`) with that point's index.
-    Ends without points or radius are skipped."""
+    `points`): r, the larger radius of e and its neighbour nb, the rows of `points` of e and
+    nb, and the distance from each of them to the nearest point of the other part (`tree`)
+    with that point's index. Ends without points or radius are skipped."""
     for e in [v for v in range(len(adj)) if len(adj[v]) == 1]:
         nb = next(iter(adj[e]))
         r = float(max(radii[e], radii[nb]))
@@ -932,7 +931,7 @@ def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points
         if len(own) == 0 or not r > 0:
             continue
         gaps, near = tree.query(points[own])
-        yield e, r, gaps, near
+        yield e, r, own, gaps, near
 
 
 def _stump(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, v: int, tip: np.ndarray) -> float:

@@ -217,23 +217,21 @@ def test_an_arm_stump_that_a_hole_left_facing_the_chest_closes_the_loop_again():
         assert _end_gap(s, fig, name) < 2.0, name
 
 
+def _junction_gap(s, fig, name: str) -> float:
+    """Distance of the skeleton's branch node nearest to the figure's joint `name`, % of its
+    height."""
+    joint = fig.joints[fig.joint_names.index(name)]
+    return float(100 * np.linalg.norm(s.nodes[s.branch_nodes()] - joint, axis=1).min() / fig.height_mm)
+
+
 def test_a_leg_cut_off_at_the_hip_makes_its_pelvis_in_the_pelvis():
     # wave with 10 % missing, seed 10: a hole round the right hip cuts the leg off; it
     # joins at a node of the left leg's path in the crotch, 0.16 r deep, which no step
     # after the joins moved (pelvis 5.81 % of the height from its joint) until
     # centre_joined_junctions
     fig, res = _holed("wave", 10)
-    s = res.skeleton
-    pelvis = fig.joints[fig.joint_names.index("pelvis")]
-    gap = np.linalg.norm(s.nodes[s.branch_nodes()] - pelvis, axis=1).min()
-    assert 100 * gap / fig.height_mm < 2.0, 100 * gap / fig.height_mm
-
-
-def _junction_gap(s, fig, name: str) -> float:
-    """Distance of the skeleton's branch node nearest to the figure's joint `name`, % of its
-    height."""
-    joint = fig.joints[fig.joint_names.index(name)]
-    return float(100 * np.linalg.norm(s.nodes[s.branch_nodes()] - joint, axis=1).min() / fig.height_mm)
+    gap = _junction_gap(res.skeleton, fig, "pelvis")
+    assert gap < 2.0, gap
 
 
 def test_a_shin_whose_thigh_stump_was_pruned_joins_where_its_axis_points():
