@@ -505,7 +505,10 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     heads (4 -> 5 ends, end error 26.5 / 26.7 -> 0.46 / 0.57 %; in seed 20 the last
     contraction iterations carried the head's points to the left shoulder, where it was a
     leaf 1.09 r long), walk with 10 % missing, seed 9, node p95 0.65 -> 0.59 %; nothing else
-    changes. On the 31 shapes of bench_real_shapes no leaf comes this far.
+    changes. On the 31 shapes of bench_real_shapes no leaf comes this far. Since the
+    contraction stops before the drag that shortened those necks (`ContractionParams.
+    max_spread`, c088339), seed 16 keeps its head without this rule; seed 20 does not (4
+    ends, the head end 26.7 % away).
 
     Shortest first, one at a time, until none is left; the removed nodes' points go to the
     junction. A component that is a single path is never shortened.

@@ -340,14 +340,15 @@ def test_four_way_junction_whose_branches_meet_at_one_point_is_not_split():
 
 
 def test_a_head_on_a_neck_drawn_short_by_a_raised_arm_keeps_its_end():
-    # wave with 0.3 % noise, seed 16: the head is one leaf node 1.27 r from a junction the
-    # raised arm drew up to the neck; prune_short_branches' end-radius rule (given the
-    # points by extract._prune) keeps it (4 ends and the head end 26.5 % of the height
-    # away without it)
+    # wave with 0.3 % noise, seed 20: the raised arm drew the junction up to the neck and
+    # the head is a short leaf of it; prune_short_branches' end-radius rule (given the
+    # points by extract._prune) keeps it (4 ends and the head end 26.7 % of the height
+    # away without it). Seed 16, where the rule was found, keeps its head without it since
+    # the contraction stops on spread_grew (c088339)
     from sim.figures import make_figure, sample_cloud
     from skeleton.extract import run_extraction
     fig = make_figure("humanoid", "wave")
-    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=16)
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=20)
     sk = run_extraction(pts).skeleton
     ends = sk.nodes[np.bincount(sk.edges.ravel(), minlength=len(sk.nodes)) == 1]
     head = fig.joints[fig.joint_names.index("head_end")]
