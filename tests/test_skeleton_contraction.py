@@ -35,17 +35,25 @@ def test_contraction_does_not_depend_on_the_unit():
 
 
 def test_an_iteration_that_shrinks_the_area_by_under_5_percent_is_discarded():
-    # The crouched humanoid with noise (seed 3): its seventh iteration shrinks the total
-    # one-ring area by 1.7 % while the torso sags 28 mm towards the feet; kept, the contracted
-    # cloud's centroid ends 21.7 mm (9 % of the height) off the input's, discarded 6.2 mm.
+    # Hand on hip with 10 % missing (seed 2): the body's fourth iteration shrinks the total
+    # one-ring area by 3.3 % only (0.2265 -> 0.2190 of the start), carrying the centroid
+    # 0.53 % of the diagonal and growing the spread 1.2 %, within max_drift and max_spread;
+    # kept, the collapse fuses the left hip, where the hand rests, into the pelvis (two
+    # branch nodes, the hip 6.7 % of the height from the nearest); discarded, the hip has a
+    # node of its own, 1.4 % from the joint. The crouch with noise (seed 3), on which the rule
+    # was found, no longer needs it: max_drift (2.5 % since c088339) discards its seventh
+    # iteration too (it carries the centroid 2.7 % of the height off the input's either way).
     from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
 
-    fig = make_figure("humanoid", "crouch")
-    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=3)
-    res = contract(pts, local_delaunay_one_rings(pts, 12).triangles)
-    assert res.stop_reason == "stalled"
-    drift = np.linalg.norm((res.positions - pts).mean(0))
-    assert drift < 0.04 * fig.height_mm
+    fig = make_figure("humanoid", "hand_on_hip")
+    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=2)
+    res = run_extraction(pts)
+    sk = res.skeleton
+    assert len(sk.branch_nodes()) == 3 and sk.cycle_count() == 1
+    hip = fig.joints[fig.joint_names.index("l_hip")]
+    assert np.linalg.norm(sk.nodes[sk.branch_nodes()] - hip, axis=1).min() < 0.02 * fig.height_mm
+    assert res.contraction[0].stop_reason == "stalled"
 
 
 def test_an_iteration_that_carries_the_cloud_along_is_discarded():
@@ -58,9 +66,9 @@ def test_an_iteration_that_carries_the_cloud_along_is_discarded():
     fig = make_figure("humanoid", "crouch")
     pts, _ = sample_cloud(fig, 20000, noise_mm=0.5, seed=3)
     res = contract(pts, local_delaunay_one_rings(pts, 12).triangles)
-    assert res.stop_reason == "drifted"
     torso = (pts[:, 2] > 120) & (pts[:, 2] < 170)
-    assert abs(np.mean(res.positions[torso, 2] - pts[torso, 2])) < 15.0
+    assert abs(np.mean(res.positions[torso, 2] - pts[torso, 2])) < 15.0     # 29.5 mm kept
+    assert res.stop_reason == "drifted"
 
 
 def test_an_iteration_that_spreads_the_collapsed_cloud_is_discarded():
@@ -74,10 +82,10 @@ def test_an_iteration_that_spreads_the_collapsed_cloud_is_discarded():
     fig = make_figure("humanoid", "wave")
     pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=17)
     res = run_extraction(pts)
-    assert [c.stop_reason for c in res.contraction] == ["spread_grew"]
     sk = res.skeleton
     deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
     head = fig.joints[fig.joint_names.index("head_end")]
     ends = sk.nodes[deg == 1]
-    assert len(ends) == 5
+    assert len(ends) == 5                                          # 4 kept (head end 26.6 %)
     assert np.linalg.norm(ends - head, axis=1).min() < 0.02 * fig.height_mm
+    assert [c.stop_reason for c in res.contraction] == ["spread_grew"]
