@@ -121,18 +121,20 @@ def test_hand_on_hip_keeps_its_loop():
 
 
 def test_noisy_hand_on_hip_ends_within_2_percent():
-    # With noise the top of the head comes out as a small node of a few dozen points and a
-    # radius of 6 mm; the end is placed with its neighbour's radius (16 mm), which the
-    # head's cap needs (it was 2.7 % of the height off, 8 mm too high).
+    # With noise (seed 6) the top of the head comes out as a small node of 16 points and a
+    # radius of 4.2 mm; the end is placed with its neighbour's radius (11.7 mm), which the
+    # head's cap needs (with its own, the end is 3.0 % of the height off; 0.3 %). At seed 1,
+    # where the rule was found (2.7 %), the end is as good with either radius since the
+    # cap's normal lines place it.
     fig = make_figure("humanoid", "hand_on_hip")
-    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=1)
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=6)
     skel = run_extraction(pts).skeleton
     assert skel.cycle_count() == 1 and len(skel.ends()) == 4
     _, ends, branches = _truth(fig)
     gap = np.linalg.norm(fig.joints[ends][:, None] - skel.nodes[skel.ends()][None], axis=2).min(1)
     assert (gap < 0.02 * fig.height_mm).all(), gap / fig.height_mm
-    # the hand's branch was fused into the pelvis (one node of valence 4, the hip 6 % off);
-    # split_junctions gives the hip its own node on the left leg
+    # the collapse fuses the hand's branch and the pelvis into one node of valence 4 (two
+    # branch nodes without split_junctions); split_junctions gives the hip its own node
     assert len(skel.branch_nodes()) == len(branches) == 3
     hip = fig.joints[fig.joint_names.index("l_hip")]
     assert np.linalg.norm(skel.nodes[skel.branch_nodes()] - hip, axis=1).min() < 0.04 * fig.height_mm
