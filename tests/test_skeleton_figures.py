@@ -87,9 +87,12 @@ def test_noisy_humanoid_at_20k_points_has_its_pelvis_in_the_pelvis(humanoid_rest
 def test_crouching_humanoid_ends_at_its_toes():
     # Crouched, the shins slope back towards the heels; each foot collapses into one end
     # node, and the tip of the branch is followed along the surface to the toe (in space
-    # the heel is the farther from the shin; the end was 10 % of the height off there).
+    # the heel can be the farther from the shin). With noise, seed 5: the left foot's end
+    # is 0.49 % of the height from the toe, 12.9 % with the tip taken farthest in space.
+    # Seed 1, where the rule was found (10 % off), ends at its toes either way now that the
+    # cap's normal lines place the end.
     fig = make_figure("humanoid", "crouch")
-    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=1)
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=5)
     skel = run_extraction(pts).skeleton
     assert len(skel.ends()) == 5 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
     _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.03, end=0.02)
