@@ -104,6 +104,9 @@ def test_crouched_humanoid_with_noise_keeps_its_legs_and_pelvis(seed):
     # shrunk by a factor 0.86 only, the cross-sections already gone) drew both legs into the
     # torso's sheet: one branch node, four ends. Seed 4: the pelvis node, 7 mm deep (r 17 mm),
     # moved 36 mm down the right thigh, whose tube is 8.6 mm deep, 36 mm from the pelvis.
+    # Two rules of centre_junctions keep it now, each enough alone: a node in no ball moves
+    # only into a ball at least `ball` r deep (9261ad4), and a shallow node takes the ball
+    # its depth climbs to (3097143); with both off the node is 36.3 mm off again.
     fig = make_figure("humanoid", "crouch")
     pts, _ = sample_cloud(fig, 20000, noise_mm=0.5, seed=seed)
     skel = run_extraction(pts).skeleton
