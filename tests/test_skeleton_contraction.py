@@ -35,22 +35,22 @@ def test_contraction_does_not_depend_on_the_unit():
 
 
 def test_an_iteration_that_shrinks_the_area_by_under_5_percent_is_discarded():
-    # Hand on hip with 10 % missing (seed 2): the body's fourth iteration shrinks the total
-    # one-ring area by 3.3 % only (0.2265 -> 0.2190 of the start), carrying the centroid
-    # 0.53 % of the diagonal and growing the spread 1.2 %, within max_drift and max_spread;
-    # kept, the collapse fuses the left hip, where the hand rests, into the pelvis (two
-    # branch nodes, the hip 6.7 % of the height from the nearest); discarded, the hip has a
-    # node of its own, 1.4 % from the joint. The crouch with noise (seed 3), on which the rule
-    # was found, no longer needs it: max_drift (2.5 % since c088339) discards its seventh
-    # iteration too (it carries the centroid 2.7 % of the height off the input's either way).
+    # Hand on hip with 0.3 % noise (seed 5): the fifth iteration shrinks the total one-ring
+    # area by 4.5 % only (0.1309 -> 0.1250 of the start), carrying the centroid 0.51 % of the
+    # diagonal and changing the spread by 0.6 %, within max_drift and max_spread; kept, the
+    # collapse leaves a fourth branch node; discarded, the figure's three (the left hip 0.72 %
+    # of the height from its joint). Likewise with 10 % missing, seed 2 (area 3.3 % down in
+    # the body's fourth iteration; kept, the left hip fuses into the pelvis, 6.7 % off). The
+    # crouch with noise (seed 3), on which the rule was found, no longer needs it: max_drift
+    # (2.5 % since c088339) discards the same iteration.
     from sim.figures import make_figure, sample_cloud
     from skeleton.extract import run_extraction
 
     fig = make_figure("humanoid", "hand_on_hip")
-    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=2)
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=5)
     res = run_extraction(pts)
     sk = res.skeleton
-    assert len(sk.branch_nodes()) == 3 and sk.cycle_count() == 1
+    assert len(sk.branch_nodes()) == 3 and sk.cycle_count() == 1 and len(sk.ends()) == 4
     hip = fig.joints[fig.joint_names.index("l_hip")]
     assert np.linalg.norm(sk.nodes[sk.branch_nodes()] - hip, axis=1).min() < 0.02 * fig.height_mm
     assert res.contraction[0].stop_reason == "stalled"
