@@ -118,6 +118,11 @@ class ContractionParams:
         seed 4 end 2.18 -> 3.88 % (off target before). Discarding every iteration that stops
         on `slowdown` (shrinking the area by 5-20 %) instead lost the quadruped's tail with
         10 % missing (seed 3) and fused hand_on_hip missing seed 3's left hip into the pelvis.
+        Since `max_drift` is 2.5 % (c088339) it discards the crouch's seventh iteration as
+        well; where the stall alone decides (session 9, clean and noisy clouds of seeds 3-8:
+        21 of 84 stall, 2 change topology without it) is hand on hip with 0.3 % noise, seed
+        5 (fifth iteration 4.5 % down, drift 0.51 %; kept, a fourth branch node), the test's
+        cloud.
     max_drift : float
         Once Σ A_t / Σ A_0 < collapsed_ratio, an iteration that moves the cloud's centroid
         by more than this fraction of the bounding-box diagonal is discarded and ends the

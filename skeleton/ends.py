@@ -31,10 +31,15 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     1. The tip direction. The axis points from the end node to the tip: the point of the end
        node and its neighbour farthest along the surface graph D (`surface_edges`), within
        the points of the branch's last ≈ 2 r (r the larger radius of the end node and its
-       neighbour, as a small node at the very tip holds few points), from the points of the
+       neighbour, as a small node at the very tip holds few points: hand on hip with noise,
+       seed 6, a 16-point tip node of 4.2 mm beside its neighbour's 11.7 mm, head end 0.29 %
+       of the height with the larger, 3.01 % with the node's own), from the points of the
        node ≈ 2 r back; without D, the point farthest in space from that node. Along the
        surface a foot bent at the ankle is followed to the toe even when the shin slopes back
-       towards the heel (a crouch), where the heel is the farther in space. The distance is
+       towards the heel (a crouch), where the heel is the farther in space (the crouch with
+       noise, seed 5: left foot end 0.49 % of the height, 12.93 % at the point farthest in
+       space; the one end that the choice takes across 2 % on the 97 clouds surveyed: the
+       seven figures clean and noisy, seeds 1-6, and the crouch with 0.5 mm noise, 0-12). The distance is
        measured from 2 r back rather than from the neighbour because the collapse may leave
        the end node and its neighbour side by side over the same part (the crouched humanoid
        with 10 % missing: two nodes 1.4 mm apart each spanning the whole foot, whose toe a
