@@ -192,17 +192,24 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     from the nearest branch node). Such a pair qualifies by the tests above but the first
     when the depth grows from the node out of a window of r round it and peaks within 2 r
     (`_ball_beside`; there the pelvis's ball, 1.43 r away, 1.30 r deep where the node is
-    0.93 r) and neither of the pair's axes passes within `apart` × r of that peak (they end
-    at the node): then the node's other branches are peeled off, to a new node at the
-    peak. Of the 126 cases of seeds 1–6 (20k points), four have a pair meeting within
-    `apart` × r that passes the other tests: that hand on hip and three chests (human rest
-    and wave with holes, seeds 3 and 4, the quadruped's with holes, seed 6); only at rest s3
-    does the depth grow out of the window too (the chest node sits 1 r above the chest's
-    ball), and there the neck's axis runs 0.31 r from the ball's peak. A node less deep
-    than `shallower` × the depth where its pair meets is not that pair's junction, though:
-    it lies off their axes' junction, towards the shape's surface, and the pair is split
-    off at m as one meeting beside the node (a node at the pair's junction is as deep as
-    m, give or take the sampling). Hand on hip, 0.3 % noise, seed 23: the node of the spine,
+    0.93 r), or peaks inside that window but farther from the node than m (the node lies
+    nearer the pair's junction than the ball's), and neither of the pair's axes passes
+    within `apart` × r of that peak (they end at the node): then the node's other branches
+    are peeled off, to a new node at the peak. Hand on hip, 0.3 % noise, seed 36: the node
+    of the spine, both legs and the hand, 2.2 % of the height from the hip joint, where the
+    hand's and the left leg's axes meet 0.54 r from it, 0.85 r deep; the pelvis's ball
+    peaks 0.83 r from it, 1.16 r deep, inside the window, and the hip had stayed fused (two
+    branch nodes, the hip 6.73 % from the nearest); now 0.41 %. Over hand on hip, seeds
+    1–42, all three conditions (126 clouds), the peak inside the window changes that
+    cloud's skeleton only. Of the 126 cases of seeds 1–6 (20k points), four have a pair
+    meeting within `apart` × r that passes the other tests: that hand on hip and three
+    chests (human rest and wave with holes, seeds 3 and 4, the quadruped's with holes,
+    seed 6); only at rest s3 does the depth grow out of the window too (the chest node
+    sits 1 r above the chest's ball), and there the neck's axis runs 0.31 r from the
+    ball's peak. A node less deep than `shallower` × the depth where its pair meets is not
+    that pair's junction, though: it lies off their axes' junction, towards the shape's
+    surface, and the pair is split off at m as one meeting beside the node (a node at the
+    pair's junction is as deep as m, give or take the sampling). Hand on hip, 0.3 % noise, seed 23: the node of the spine,
     both legs and the hand, 0.48 r deep and 3.7 % of the height from the pelvis joint,
     whose hand's and left leg's axes meet 0.74 r from it, 0.72 r deep, 1.0 % from the hip
     joint; taken for the pair's own, with no ball beside it, the hip stayed fused (two
@@ -278,7 +285,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     passing = [_off_axis(m, ck, dk) < apart * r for k, (_, ck, dk) in enumerate(axes) if k not in (i, j)]
                     if all(passing) if handle else any(passing):
                         continue
-                    depth = float(tree.query(m, rank)[0][-1])
+                    depth = _depth(tree, m, rank)
                     # the inscribed ball at m is a limb's, smaller than the node's cross-section;
                     # two halves of one junction (a split chest) share its widest ball
                     if handle:
@@ -290,16 +297,16 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                         continue
                     # a limb off the handle's cycle reaches m through its own tube, not
                     # through a waist from another part (the head, over the neck)
-                    if any(_narrowing(tree, c, m, rank, 21) < through * float(tree.query(c, rank)[0][-1])
-                           for f, c in ((fi, ci), (fj, cj)) if not looped[f]):
+                    if any(_waist_on_the_way(tree, c, m, rank, through) for f, c in ((fi, ci), (fj, cj))
+                           if not looped[f]):
                         continue
                     moving, at = {fi, fj}, m
                     if here is None:
-                        here = float(tree.query(nodes[b], rank)[0][-1])
+                        here = _depth(tree, nodes[b], rank)
                     if dist < apart * r and here >= shallower * depth:
                         # the pair meets at the node: the node is their junction, and the
                         # other branches' is a deeper ball beside it, if there is one
-                        at = _ball_beside(tree, nodes[b], r, rank)
+                        at = _ball_beside(tree, nodes[b], r, rank, beyond=dist)
                         moving = adj[b] - moving
                         # the pair ends at the node: the ball is on neither's axis
                         if at is None or min(_off_axis(at, ci, di), _off_axis(at, cj, dj)) <= apart * r:
@@ -320,6 +327,19 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         rewired = [[new if (a == b and c in moving) else a, new if (c == b and a in moving) else c]
                    for a, c in edges.tolist()]
         edges = np.array(rewired + [[b, new]], np.int64)
+
+
+def _depth(tree: cKDTree, x: np.ndarray, rank: int) -> float:
+    """Depth (mm) at `x` (3,) mm: its distance to the `rank`-th nearest point of `tree`."""
+    return float(tree.query(x, rank)[0][-1])
+
+
+def _waist_on_the_way(tree: cKDTree, a: np.ndarray, b: np.ndarray, rank: int, through: float,
+                      samples: int = 21) -> bool:
+    """Whether the depth on the straight way from `a` to `b` (3,) mm (at `samples` points, a
+    first) falls below `through` × the depth at a."""
+    way = tree.query(a + np.linspace(0.0, 1.0, samples)[:, None] * (b - a), rank)[0][:, -1]
+    return bool(way.min() < through * way[0])
 
 
 def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
@@ -555,7 +575,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
         keep = (path[row] <= limit) & (np.linalg.norm(cand - nodes[b], axis=1) <= limit)
         own = np.concatenate([[True], (path[row] <= path.min(0))[keep]])
         on_edge = tree.query(cand, rank)[0][:, -1].reshape(samples + 1, len(pick))
-        depth0 = float(tree.query(nodes[b], rank)[0][-1])
+        depth0 = _depth(tree, nodes[b], rank)
         window = 0.5 * float(radii[b])
         start = (path[row] <= window).reshape(on_edge.shape)
         # how deep the shape is at the node: the deepest point within r/2 of it (a node in a
@@ -584,31 +604,11 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             anywhere &= depth >= ball * float(radii[b])
         inside = anywhere & level
         ok = np.nonzero(peak & anywhere)[0]
-        target = None          # (centre, depth) of the junction's ball
-        climbed = None
-        if depth0 < shallow * float(radii[b]):
-            climbed = _climb_to_ball(tree, nodes[b], float(radii[b]), rank)
-        if climbed is not None and climbed[1] >= max(ball * float(radii[b]),
-                                                     (1.0 - tolerance) * depth[ok].max(initial=0.0)):
-            # a node off the medial axis: its junction's ball is where its depth climbs to,
-            # whether or not the skeleton passes through it; not a limb's tube, less deep
-            # than the deepest ball the skeleton reaches
-            inside = anywhere & (np.linalg.norm(cand - climbed[0], axis=1) <= float(radii[b]))
-            target = climbed
-        elif len(ok) > 1:
-            # balls of the peaks, and the one nearest where the branches come together
-            hub = _branch_hub(nodes, adj, b, 2.0 * float(radii[b]))
-            balls = [_ball_top(tree, cand[i], float(radii[b]), top, rank, depth[i]) for i in ok]
-            ball_depth = np.array([bd for _, bd in balls])
-            centres = np.array([c for c, _ in balls])
-            contenders = np.nonzero(ball_depth >= (1.0 - top) * ball_depth.max())[0]
-            ci = contenders[np.argmin(np.linalg.norm(cand[ok[contenders]] - hub, axis=1))]
-            apart = [k for k in contenders if k != ci
-                     and _narrowing(tree, centres[ci], centres[k], rank) < (1.0 - waist) * min(ball_depth[ci], ball_depth[k])]
-            if apart:
-                # two parts of the body: the junction's is the one its branches come to
-                inside = anywhere & (np.linalg.norm(cand - centres[ci], axis=1) <= float(radii[b]))
-                target = (centres[ci], float(ball_depth[ci]))
+        # (centre, depth) of the junction's ball, when a rule names one
+        target = _junction_ball(tree, nodes, adj, b, float(radii[b]), cand, depth, ok, rank, shallow, ball,
+                                tolerance, top, waist)
+        if target is not None:
+            inside = anywhere & (np.linalg.norm(cand - target[0], axis=1) <= float(radii[b]))
         ok = np.nonzero(peak & inside)[0]
         best = None
         if target is not None:
@@ -646,7 +646,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             if (v > b and deg[v] > 2 and placed & {b, v}
                     and np.linalg.norm(out[v] - out[b]) < gap * float(max(radii[b], radii[v]))):
                 mid = 0.5 * (out[b] + out[v])
-                deep = float(tree.query(mid, rank)[0][-1])
+                deep = _depth(tree, mid, rank)
                 beside = [x for x in (b, v) if crossed[x] and np.linalg.norm(nodes[x] - mid) > deep]
                 for x in beside:
                     out[x] = nodes[x]
@@ -656,7 +656,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     # nearest junction along the skeleton; but not one outside the shape, which the
     # contraction carried out of the body with its branches
     for b in branch.tolist():
-        if b in placed and owner[b] == b and deg[b] > 2 and tree.query(out[b], rank)[0][-1] < shallow * float(radii[b]):
+        if b in placed and owner[b] == b and deg[b] > 2 and _depth(tree, out[b], rank) < shallow * float(radii[b]):
             if _climb_to_ball(tree, out[b], float(radii[b]), rank) is None:
                 continue
             path = _path_to_junction(b, out, adj)
@@ -672,6 +672,39 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     e = owner[edges]
     e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
     return remap[owner[labels]], out[kept], remap[e], radii[kept]
+
+
+def _junction_ball(tree: cKDTree, nodes: np.ndarray, adj: list[set[int]], b: int, r: float,
+                   cand: np.ndarray, depth: np.ndarray, ok: np.ndarray, rank: int, shallow: float,
+                   ball: float, tolerance: float, top: float,
+                   waist: float) -> tuple[np.ndarray, float] | None:
+    """The ball that `centre_junctions` takes for branch node `b`'s junction when the
+    skeleton's deepest samples do not settle it (its docstring): the ball a node less than
+    `shallow` × r deep climbs to, or, of the balls of several peaks parted by a waist, the
+    one nearest where the branches come together. `cand` (M, 3) mm are the node (first) and
+    the skeleton's samples round it, `depth` (M,) mm their depths, `ok` the rows of the
+    peaks that count, r (mm) the node's radius. Returns the ball's centre (3,) mm and depth
+    (mm), or None."""
+    if depth[0] < shallow * r:
+        climbed = _climb_to_ball(tree, nodes[b], r, rank)
+        if climbed is not None and climbed[1] >= max(ball * r, (1.0 - tolerance) * depth[ok].max(initial=0.0)):
+            # a node off the medial axis: its junction's ball is where its depth climbs to,
+            # whether or not the skeleton passes through it; not a limb's tube, less deep
+            # than the deepest ball the skeleton reaches
+            return climbed
+    if len(ok) > 1:
+        # balls of the peaks, and the one nearest where the branches come together
+        hub = _branch_hub(nodes, adj, b, 2.0 * r)
+        balls = [_ball_top(tree, cand[i], r, top, rank, depth[i]) for i in ok]
+        ball_depth = np.array([bd for _, bd in balls])
+        centres = np.array([c for c, _ in balls])
+        contenders = np.nonzero(ball_depth >= (1.0 - top) * ball_depth.max())[0]
+        ci = contenders[np.argmin(np.linalg.norm(cand[ok[contenders]] - hub, axis=1))]
+        if any(_narrowing(tree, centres[ci], centres[k], rank) < (1.0 - waist) * min(ball_depth[ci], ball_depth[k])
+               for k in contenders if k != ci):
+            # two parts of the body: the junction's is the one its branches come to
+            return centres[ci], float(ball_depth[ci])
+    return None
 
 
 def ball_centre(tree: cKDTree, x: np.ndarray, r: float, tolerance: float = 0.1, rank: int = 4,
@@ -781,13 +814,18 @@ def _off_axis(x: np.ndarray, c: np.ndarray, d: np.ndarray) -> float:
 
 
 def _ball_beside(tree: cKDTree, x: np.ndarray, r: float, rank: int = 4, steps: int = 6,
-                 grow: float = 2.0) -> np.ndarray | None:
+                 grow: float = 2.0, beyond: float = np.inf) -> np.ndarray | None:
     """Peak of a deeper ball beside `x` (3,) mm: where the steepest ascent of the depth (as
     in `ball_centre`) from x stops in a window of half-size `grow` × `r` mm, when it leaves
     the window of half-size r (the depth keeps growing past r, as from a hip into the
-    pelvis) but not the larger one; else None."""
-    if _climb(_depth_grid(tree, x, r, steps, rank)[1]) is not None:
-        return None
+    pelvis) but not the larger one, or where it stops inside the window of r when that is
+    farther than `beyond` mm from x (x lies nearer something else at that distance: the
+    junction where a pair of its branches meets); else None."""
+    grid, depth = _depth_grid(tree, x, r, steps, rank)
+    at = _climb(depth)
+    if at is not None:
+        peak = grid[np.ravel_multi_index(at, depth.shape)]
+        return peak if np.linalg.norm(peak - x) > beyond else None
     grid, depth = _depth_grid(tree, x, grow * r, int(round(grow * steps)), rank)
     at = _climb(depth)
     return None if at is None else grid[np.ravel_multi_index(at, depth.shape)]
@@ -994,7 +1032,7 @@ def _ball_top(tree: cKDTree, x: np.ndarray, r: float, top: float, rank: int,
     """Centre of the top of the ball at `x` (`ball_centre`) and the depth there (mm), or x
     and `fallback` when it has no enclosed top."""
     c = ball_centre(tree, x, r, top, rank)
-    return (x, fallback) if c is None else (c, float(tree.query(c, rank)[0][-1]))
+    return (x, fallback) if c is None else (c, _depth(tree, c, rank))
 
 
 def _narrowing(tree: cKDTree, a: np.ndarray, b: np.ndarray, rank: int, samples: int = 11) -> float:

@@ -292,6 +292,15 @@ def test_hip_beside_the_pelvis_that_went_into_its_ball_goes_back():
     assert count == 3 and hip < 2.0, (count, hip)
 
 
+def test_hip_nearer_the_fused_node_than_the_pelvis_ball_beside_it_is_split_off():
+    # 0.3 % noise, seed 36: one node of the spine, both legs and the hand, 0.54 r from
+    # where the hand's and the left leg's axes meet; the pelvis's ball peaks 0.83 r from it,
+    # inside the window of r, which `_ball_beside` took for the node's own ball: the hip
+    # stayed fused (two branch nodes, the hip 6.7 % from the nearest)
+    count, hip = _hand_on_hip(36, 0.003)
+    assert count == 3 and hip < 2.0, (count, hip)
+
+
 def test_pelvis_whose_branches_are_nearly_parallel_is_not_moved_by_their_axes():
     # 0.3 % noise, seed 7: once the hip was split off, the pelvis kept the spine and the
     # right leg, nearly parallel; the least-squares meeting point of their lines is only
