@@ -1,6 +1,7 @@
 """Curve skeleton of a point cloud: the paper's section 4 end to end.
 
-    points ─► checks, duplicate merge, components
+    points ─► checks, duplicate merge
+           ─► helper points in the holes (`skeleton.holes.fill_points`), components
            ─► k-NN + local one-ring Delaunay triangulations, global triangulation D
            ─► Laplacian contraction (cotangent Laplacian of the one-rings)
            ─► simplification of D over the contracted points (QEM collapse)
@@ -17,6 +18,10 @@ Input rules
 - Duplicate points (closer than 10⁻⁶ of the bounding-box diagonal) are merged: the
   skeleton is computed on one copy, and every copy's id is listed with the node of that
   copy, so each input id appears in exactly one node.
+- Holes in the scan are filled first with helper points on a Poisson surface of the cloud
+  (`skeleton.holes`; none where no hole is found, so a cloud without holes gives the
+  skeleton it gave without this step). They are skeletonised with the cloud but belong to
+  no node: node point ids refer to input points only.
 - A cloud whose graph D falls apart into several connected components is handled by
   `components`: ``"largest"`` (default) skeletonises the largest and reports the others
   (their ids belong to no node), except the pieces that continue one of its ends across
@@ -54,6 +59,7 @@ from skeleton.errors import ComponentsError, InputError
 from skeleton.model import Skeleton
 from skeleton.neighbourhood import default_k, local_delaunay_one_rings
 from skeleton.ends import refine_ends
+from skeleton.holes import fill_points
 from skeleton.junctions import centre_junctions, merge_close_branch_nodes, refine_junctions, split_junctions
 from skeleton.simplification import (RING_MARGIN, SimplificationParams, adjacency_sets, cluster_contracted,
                                      collapse_to_skeleton, cycle_count, narrow_cycle_nodes, node_means,
@@ -108,7 +114,11 @@ class ExtractionResult:
     duplicates_merged : int
         Input points that were copies of another and were merged into it.
     component_sizes : list of int
-        Points in each connected component of D, largest first.
+        Input points (distinct) in each connected component of D, largest first (by all its
+        points, the fill's included).
+    filled : int
+        Helper points added in the cloud's holes (`skeleton.holes.fill_points`); no node
+        lists them.
     skipped_points : (m,) int64
         Input ids that belong to no node (other components, outliers).
     contracted : (n, 3) float64, mm
@@ -127,6 +137,7 @@ class ExtractionResult:
     skipped_points: np.ndarray
     contracted: np.ndarray
     contraction: list[ContractionResult] = field(default_factory=list)
+    filled: int = 0
     counts: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
 
@@ -186,7 +197,8 @@ def extract_skeleton(points: np.ndarray, k: int | None = None, **kwargs) -> Skel
 
 def run_extraction(points: np.ndarray, k: int | None = None, *, components: str = "largest",
                    contraction: ContractionParams = ContractionParams(),
-                   simplification: SimplificationParams = SimplificationParams()) -> ExtractionResult:
+                   simplification: SimplificationParams = SimplificationParams(),
+                   fill_holes: bool = True) -> ExtractionResult:
     """Curve skeleton of a point cloud, with diagnostics.
 
     Parameters
@@ -197,6 +209,10 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
     components : {"largest", "all", "error"}
         What to do when the cloud is in several pieces (module docstring).
     contraction, simplification : parameter sets of the two stages.
+    fill_holes : bool
+        Fill the cloud's holes with helper points first (`skeleton.holes.fill_points`).
+        Over the 63 clouds with 10 % missing of bench seeds 34-42 (20k points): topology
+        58 -> 62 of 63, junctions within 2 % 32 -> 43, ends 47 -> 55 (`skeleton.holes`).
 
     Returns
     -------
@@ -217,6 +233,12 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
     if not isinstance(k, (int, np.integer)) or not 3 <= k < len(upts):
         raise InputError(f"k={k!r}: must be an integer in [3, {len(upts) - 1}]")
     timings: dict[str, float] = {}
+
+    t = time.perf_counter()
+    n_held = len(upts)
+    if fill_holes:
+        upts = np.vstack([upts, fill_points(upts)])
+    timings["fill"] = time.perf_counter() - t
 
     t = time.perf_counter()
     rings = local_delaunay_one_rings(upts, int(k))
@@ -284,19 +306,20 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
         node_of, nodes, edges, radii = centre_joined_junctions(upts, node_of, nodes, edges, radii, body_deg,
                                                                simplification)
     # back to input ids: every copy of a duplicate goes with its kept copy
-    input_node = node_of[inverse]
+    input_node = node_of[:n_held][inverse]
     skipped = np.nonzero(input_node < 0)[0]
     used = np.nonzero(input_node >= 0)[0]
     order_pts = used[np.argsort(input_node[used], kind="stable")]
     bounds = np.searchsorted(input_node[order_pts], np.arange(len(nodes) + 1))
     node_points = [order_pts[bounds[i]:bounds[i + 1]] for i in range(len(nodes))]
-    skel = Skeleton(nodes=nodes, edges=edges, root=_choose_root(nodes, edges, upts),
+    skel = Skeleton(nodes=nodes, edges=edges, root=_choose_root(nodes, edges, upts[:n_held]),
                     points=node_points, radii=radii)
     timings["total"] = time.perf_counter() - t0
     return ExtractionResult(
         skeleton=skel, k=int(k), n_input=n_input, duplicates_merged=n_input - len(uid),
-        component_sizes=[int(sizes[c]) for c in order], skipped_points=skipped,
-        contracted=contracted[inverse], contraction=results, counts=counts, timings=timings)
+        component_sizes=[int(c) for c in np.bincount(comp[:n_held], minlength=len(sizes))[order]],
+        skipped_points=skipped, filled=len(upts) - n_held,
+        contracted=contracted[:n_held][inverse], contraction=results, counts=counts, timings=timings)
 
 
 def centre_joined_junctions(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,

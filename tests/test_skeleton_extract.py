@@ -256,7 +256,7 @@ def test_a_tip_too_small_to_contract_is_joined_at_the_centre_of_its_cap():
     length = np.linalg.norm(b - a)
     along = (pts - a) @ ((b - a) / length)
     pts = pts[~((along > length - 30) & (along < length + 18) & (pts[:, 0] > 0))] + OFFSET
-    res = run_extraction(pts)
+    res = run_extraction(pts, fill_holes=False)   # filled, the tip is no component of its own
     s = res.skeleton
     assert res.component_sizes[1] < MIN_POINTS and len(res.skipped_points) == 0
     assert len(s.ends()) == 3 and len(s.branch_nodes()) == 1 and s.component_count() == 1

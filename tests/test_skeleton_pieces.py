@@ -25,10 +25,12 @@ def body_points():
 
 def _holed(pose: str, seed: int):
     """The humanoid in `pose` sampled with 20k points and 10 % of its surface missing in
-    patches (bench seed `seed`), and its extraction."""
+    patches (bench seed `seed`), and its extraction without the holes filled
+    (`skeleton.holes`): the rules for pieces are tested on the pieces as a hole leaves them
+    (the fill changes them: other component sizes, some cut limbs joined again)."""
     fig = make_figure("humanoid", pose)
     pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=seed)
-    return fig, run_extraction(pts)
+    return fig, run_extraction(pts, fill_holes=False)
 
 
 def _assert_piece_joined(pose: str, seed: int, piece: int, topology: tuple[int, int, int],
@@ -61,7 +63,7 @@ def test_an_arm_cut_off_at_the_shoulder_joins_the_chest(body_points):
     # fourth branch, and the arm's far end is its tip.
     pts = body_points
     pts = pts[~((pts[:, 0] > -60) & (pts[:, 0] < -35) & (np.abs(pts[:, 2] - 300) < 20))] + OFFSET
-    res = run_extraction(pts)
+    res = run_extraction(pts, fill_holes=False)   # the cut as the slab leaves it
     s = res.skeleton
     assert len(res.component_sizes) == 2 and res.component_sizes[1] > 0.1 * res.component_sizes[0]
     assert len(res.skipped_points) == 0

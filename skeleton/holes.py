@@ -1,0 +1,164 @@
+"""Helper points that fill the holes of a scanned surface before it is skeletonised.
+
+A hole in the scan (a patch of the surface with no points) lets the Laplacian contraction
+pull the points round its rim apart, and a hole across a limb cuts the cloud in pieces.
+`fill_points` closes the surface once, before the neighbourhoods:
+
+1. hole probes (`hole_probes`): from every point, `HOLE_SPACINGS` mean point spacings along
+   eight directions of its tangent plane; a probe farther than that less one spacing from
+   every input point is the centre of an empty disc of the surface too wide to be a gap
+   between samples (on a uniform sample the widest empty disc is about 3.6 spacings in
+   radius). No probe, no hole: the cloud is returned unfilled and the skeleton is the one
+   without this step;
+2. a screened Poisson surface (Kazhdan & Hoppe 2013, open3d) of the cloud with its normals
+   oriented over the tangent-plane graph (`oriented_normals`);
+3. of its vertices, those farther than `GAP_SPACINGS` spacings from every input point,
+   in the connected parts of the mesh (over its edges between such vertices) that reach
+   `HOLE_SPACINGS` spacings from it: the patches that close a hole, not the gaps between
+   samples; their triangles resampled at the cloud's density (`_resample`).
+
+Measured (20k points, bench seeds 34-42, the 63 clouds with 10 % missing, against the
+skeletons without the fill): topology 58 -> 62, node p95 59 -> 61, junctions within 2 % 32
+-> 43, ends within 2 % 47 -> 55, node mean 63 unchanged. Octree depth 6 (p95 59 -> 55, ends
+-> 50) and depth 8 unresampled (its vertices 4 times the cloud's density: topology -> 60,
+p95 -> 59) did less. Cost: about 2 s per holes cloud on a shared machine (normals and
+probes 0.5 s, Poisson the rest); a cloud with no probe pays only the first part.
+
+The fill points are helpers only: the caller skeletonises them with the cloud, but no
+skeleton node lists them among its points.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
+from scipy.spatial import cKDTree
+
+#: A Poisson vertex farther than this many mean point spacings from every input point lies
+#: in a hole (if its part of the mesh reaches a probe).
+GAP_SPACINGS = 2.5
+
+#: Radius of the empty disc that makes a hole, in mean point spacings.
+HOLE_SPACINGS = 6.0
+
+#: Directions of the probes in each point's tangent plane.
+PROBE_DIRECTIONS = 8
+
+#: Octree depth of the Poisson surface (its cells 1/64 of the cloud's extent; the fill is
+#: resampled to the cloud's density, `_resample`).
+POISSON_DEPTH = 7
+
+#: Edge of the fill's triangular grid, in mean point spacings: a uniform random sample whose
+#: mean nearest-neighbour distance is s has 1 / (4 s²) points per unit area, a triangular
+#: grid of edge g has 2 / (√3 g²), equal at g = √(8 / √3) s = 2.15 s.
+GRID_SPACINGS = 2.15
+
+#: Neighbours of the normal estimate and of the orientation graph.
+NORMAL_NEIGHBOURS = 16
+
+
+def fill_points(points: np.ndarray) -> np.ndarray:
+    """Points on the closed surface of `points` ((n, 3) float64, mm) where the cloud has
+    holes: (m, 3) float64, mm, same frame; empty when no hole is found. Distances are in
+    units of the mean distance from a point to its nearest neighbour (the spacing)."""
+    centred = points - points.mean(0)
+    extent = np.linalg.svd(centred, compute_uv=False)
+    if extent[1] <= 1e-9 * extent[0]:
+        return np.empty((0, 3))  # collinear: no surface, no hole
+    tree = cKDTree(points)
+    spacing = float(tree.query(points, 2)[0][:, 1].mean())
+    normals, frames = oriented_normals(points, tree)
+    probes = hole_probes(points, frames, tree, spacing)
+    if len(probes) == 0:
+        return np.empty((0, 3))
+    verts, tris = _poisson(points, normals)
+    keep = _deep_parts(tris, tree.query(verts)[0], spacing)
+    return _resample(verts, tris[keep[tris].all(axis=1)], spacing)
+
+
+def hole_probes(points: np.ndarray, frames: np.ndarray, tree: cKDTree, spacing: float) -> np.ndarray:
+    """Probe positions (h, 3) mm that lie in holes: `HOLE_SPACINGS` spacings from a point along
+    a direction of its tangent plane (`frames` (n, 2, 3): two unit tangents per point), and
+    farther than that less one spacing from every point."""
+    angles = np.linspace(0.0, 2 * np.pi, PROBE_DIRECTIONS, endpoint=False)
+    dirs = np.cos(angles)[None, :, None] * frames[:, None, 0] + np.sin(angles)[None, :, None] * frames[:, None, 1]
+    probes = (points[:, None, :] + HOLE_SPACINGS * spacing * dirs).reshape(-1, 3)
+    empty = tree.query(probes, distance_upper_bound=(HOLE_SPACINGS - 1.0) * spacing)[0] == np.inf
+    return probes[empty]
+
+
+def oriented_normals(points: np.ndarray, tree: cKDTree, k: int = NORMAL_NEIGHBOURS
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (n, 3) of `points`, oriented consistently (Hoppe 1992) and outward, and
+    the two unit tangents (n, 2, 3) of each point's plane.
+
+    PCA of the k nearest neighbours; the normals' signs are propagated over the minimum
+    spanning tree of the k-NN graph weighted 1 − |n_i · n_j|, and each connected component
+    of that graph is turned outward as a whole (most normals pointing away from its own
+    centroid). Per component: a limb that a hole cut off the body is a graph of its own, and
+    one sign for the whole cloud (open3d's orient_normals_consistent_tangent_plane, then a
+    flip) left such an arm inside out (rest, 10 % missing, seed 40: its Poisson surface a
+    sheet up to 20 mm off the body, 1633 vertices outside every hole).
+    """
+    n = len(points)
+    nb = tree.query(points, k + 1)[1]
+    q = points[nb] - points[nb].mean(1, keepdims=True)
+    axes = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))[1]
+    normals, frames = axes[:, :, 0], np.stack([axes[:, :, 2], axes[:, :, 1]], axis=1)
+    rows, cols = np.repeat(np.arange(n), k), nb[:, 1:].ravel()
+    weight = 1.0 + 1e-9 - np.abs(np.einsum("ij,ij->i", normals[rows], normals[cols]))
+    graph = sp.csr_matrix((weight, (rows, cols)), shape=(n, n))
+    tree_graph = minimum_spanning_tree(graph.maximum(graph.T))
+    tree_graph = tree_graph.maximum(tree_graph.T)
+    n_comp, comp = connected_components(tree_graph, directed=False)
+    sign = np.ones(n)
+    for c in range(n_comp):
+        order, pred = breadth_first_order(tree_graph, int(np.argmax(comp == c)), directed=False)
+        child = order[1:]
+        step = np.where(np.einsum("ij,ij->i", normals[child], normals[pred[child]]) >= 0, 1.0, -1.0)
+        for i, parent, s in zip(child.tolist(), pred[child].tolist(), step.tolist()):
+            sign[i] = sign[parent] * s
+        out = np.einsum("ij,ij->i", normals[order] * sign[order, None], points[order] - points[order].mean(0))
+        if np.sum(out > 0) < 0.5 * len(order):
+            sign[order] = -sign[order]
+    return normals * sign[:, None], frames
+
+
+def _poisson(points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V, 3) mm and triangles (T, 3) of the screened Poisson surface of `points`."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.normals = o3d.utility.Vector3dVector(normals)
+    # One thread: on more, two meshes of one cloud differ.
+    mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=POISSON_DEPTH, n_threads=1)
+    return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+
+
+def _resample(verts: np.ndarray, tris: np.ndarray, spacing: float) -> np.ndarray:
+    """Points (m, 3) mm on the triangles `tris` of `verts` at about the cloud's density: the
+    nodes of a regular barycentric grid of each triangle, m steps a side with m the mean edge
+    length over `GRID_SPACINGS` spacings (rounded, at least 1), shared nodes once."""
+    if len(tris) == 0:
+        return np.empty((0, 3))
+    a, b, c = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
+    edge = float(np.mean(np.linalg.norm(np.vstack([b - a, c - b, a - c]), axis=1)))
+    steps = max(1, int(round(edge / (GRID_SPACINGS * spacing))))
+    grid = np.array([(i, j, steps - i - j) for i in range(steps + 1) for j in range(steps + 1 - i)], float) / steps
+    pts = np.einsum("gk,tkd->tgd", grid, np.stack([a, b, c], axis=1)).reshape(-1, 3)
+    return np.unique(np.round(pts, 6), axis=0)
+
+
+def _deep_parts(tris: np.ndarray, dist: np.ndarray, spacing: float) -> np.ndarray:
+    """(V,) bool: the vertices farther than `GAP_SPACINGS` spacings from the cloud (`dist`
+    (V,) mm) whose connected part of the mesh (over edges between such vertices) has a vertex
+    farther than `HOLE_SPACINGS` spacings: a hole, not a gap between samples."""
+    far = dist > GAP_SPACINGS * spacing
+    e = np.vstack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    e = e[far[e[:, 0]] & far[e[:, 1]]]
+    nv = len(dist)
+    _, part = connected_components(sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv)),
+                                   directed=False)
+    deep = np.zeros(part.max() + 1, bool)
+    deep[part[dist > HOLE_SPACINGS * spacing]] = True
+    return far & deep[part]
