@@ -6,9 +6,10 @@ pull the points round its rim apart, and a hole across a limb cuts the cloud in 
 
 1. hole probes (`hole_probes`): from every point, `HOLE_SPACINGS` mean point spacings along
    eight directions of its tangent plane; a probe farther than that less one spacing from
-   every input point is the centre of an empty disc of the surface too wide to be a gap
-   between samples (on a uniform sample the widest empty disc is about 3.6 spacings in
-   radius). No probe, no hole: the cloud is returned unfilled and the skeleton is the one
+   every input point, and on the plane of its nearest points, is the centre of an empty disc
+   of the surface too wide to be a gap between samples (on a uniform sample of 20k points
+   the widest empty disc is about 3.6 spacings in radius). Fewer than `PROBE_MIN` probes, no
+   hole: the cloud is returned unfilled and the skeleton is the one
    without this step;
 2. a screened Poisson surface (Kazhdan & Hoppe 2013, open3d) of the cloud with its normals
    oriented over the tangent-plane graph (`oriented_normals`);
@@ -22,7 +23,8 @@ skeletons without the fill): topology 58 -> 62, node p95 59 -> 61, junctions wit
 -> 43, ends within 2 % 47 -> 55, node mean 63 unchanged. Octree depth 6 (p95 59 -> 55, ends
 -> 50) and depth 8 unresampled (its vertices 4 times the cloud's density: topology -> 60,
 p95 -> 59) did less. Cost: about 2 s per holes cloud on a shared machine (normals and
-probes 0.5 s, Poisson the rest); a cloud with no probe pays only the first part.
+probes 0.5-0.8 s, Poisson the rest); a cloud with fewer than `PROBE_MIN` probes (every clean
+and noisy bench cloud of seeds 34-42) pays only the first part.
 
 The fill points are helpers only: the caller skeletonises them with the cloud, but no
 skeleton node lists them among its points.
@@ -43,6 +45,14 @@ HOLE_SPACINGS = 6.0
 
 #: Directions of the probes in each point's tangent plane.
 PROBE_DIRECTIONS = 8
+
+#: Fewest probes that make a hole: the rim of an empty disc `HOLE_SPACINGS` spacings wide
+#: gives dozens (bench clouds with 10 % missing, seeds 1-2 and 34-42: 32-92 per cloud); the
+#: noisy ones of 34-42 give 0-4, the clean ones none.
+PROBE_MIN = 8
+
+#: Largest distance of a probe from the plane of its nearest points, in spacings.
+PROBE_PLANE = 0.5
 
 #: Octree depth of the Poisson surface (its cells 1/64 of the cloud's extent; the fill is
 #: resampled to the cloud's density, `_resample`).
@@ -68,8 +78,7 @@ def fill_points(points: np.ndarray) -> np.ndarray:
     tree = cKDTree(points)
     spacing = float(tree.query(points, 2)[0][:, 1].mean())
     normals, frames = oriented_normals(points, tree)
-    probes = hole_probes(points, frames, tree, spacing)
-    if len(probes) == 0:
+    if len(hole_probes(points, frames, tree, spacing)) < PROBE_MIN:
         return np.empty((0, 3))
     verts, tris = _poisson(points, normals)
     keep = _deep_parts(tris, tree.query(verts)[0], spacing)
@@ -78,13 +87,24 @@ def fill_points(points: np.ndarray) -> np.ndarray:
 
 def hole_probes(points: np.ndarray, frames: np.ndarray, tree: cKDTree, spacing: float) -> np.ndarray:
     """Probe positions (h, 3) mm that lie in holes: `HOLE_SPACINGS` spacings from a point along
-    a direction of its tangent plane (`frames` (n, 2, 3): two unit tangents per point), and
-    farther than that less one spacing from every point."""
+    a direction of its tangent plane (`frames` (n, 2, 3): two unit tangents per point),
+    farther than that less one spacing from every point, and on the surface: within
+    `PROBE_PLANE` spacings of the plane of its `NORMAL_NEIGHBOURS` nearest points. A probe
+    that is empty only because it left the surface (a tangent plane tilted by noise, or
+    running past a thin part) is none. Bench clouds of seeds 1-2 (42): empty probes clean
+    0-16 per cloud, with 0.3 % noise 12-243, with 10 % missing 270-739; of them on the
+    surface 0, 0-1 and 37-92."""
     angles = np.linspace(0.0, 2 * np.pi, PROBE_DIRECTIONS, endpoint=False)
     dirs = np.cos(angles)[None, :, None] * frames[:, None, 0] + np.sin(angles)[None, :, None] * frames[:, None, 1]
     probes = (points[:, None, :] + HOLE_SPACINGS * spacing * dirs).reshape(-1, 3)
-    empty = tree.query(probes, distance_upper_bound=(HOLE_SPACINGS - 1.0) * spacing)[0] == np.inf
-    return probes[empty]
+    probes = probes[tree.query(probes, distance_upper_bound=(HOLE_SPACINGS - 1.0) * spacing)[0] == np.inf]
+    if len(probes) == 0:
+        return probes
+    near = points[tree.query(probes, NORMAL_NEIGHBOURS)[1]]
+    centre = near.mean(1)
+    q = near - centre[:, None]
+    normal = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))[1][:, :, 0]
+    return probes[np.abs(np.einsum("ij,ij->i", probes - centre, normal)) < PROBE_PLANE * spacing]
 
 
 def oriented_normals(points: np.ndarray, tree: cKDTree, k: int = NORMAL_NEIGHBOURS

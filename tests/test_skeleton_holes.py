@@ -8,6 +8,7 @@ from scipy.spatial import cKDTree
 from sim.figures import make_figure, sample_cloud
 from sim.figures.sampling import _holes
 from sim.figures.surface import vertex_normals
+from skeleton import holes
 from skeleton.extract import run_extraction
 from skeleton.holes import fill_points, oriented_normals
 
@@ -20,13 +21,29 @@ def _hole_balls(fig, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.003])
-def test_a_cloud_without_holes_gets_no_fill(noise):
-    # Clean, the widest gaps between samples stay under the hole depth; with noise of 0.3 %
-    # of the height, the Poisson surface runs inside the noise's band. Either way nothing
-    # is added, so the skeleton is the one without the fill.
+def test_a_cloud_without_holes_gets_no_fill(noise, monkeypatch):
+    # Past the probes' gate (PROBE_MIN = 0: the Poisson surface is made): clean, the widest
+    # gaps between samples stay under the hole depth; with noise of 0.3 % of the height, the
+    # Poisson surface runs inside the noise's band. Either way nothing is added, so the
+    # skeleton is the one without the fill.
+    monkeypatch.setattr(holes, "PROBE_MIN", 0)
     fig = make_figure("humanoid", "wave")
     pts, _ = sample_cloud(fig, 20000, noise_mm=noise * fig.height_mm, seed=40)
     assert len(fill_points(pts)) == 0
+
+
+def test_probes_are_found_in_holes_and_not_off_a_noisy_surface():
+    # Wave seed 40: clean no probe; with 0.3 % noise none either (its 270 empty probes all
+    # leave the surface, along tangent planes tilted by the noise); with 10 % missing more
+    # than PROBE_MIN: the Poisson surface is made for the holes cloud alone.
+    fig = make_figure("humanoid", "wave")
+    found = []
+    for noise, missing in ((0.0, 0.0), (0.003, 0.0), (0.0, 0.1)):
+        pts, _ = sample_cloud(fig, 20000, noise_mm=noise * fig.height_mm, missing_fraction=missing, seed=40)
+        tree = cKDTree(pts)
+        spacing = float(tree.query(pts, 2)[0][:, 1].mean())
+        found.append(len(holes.hole_probes(pts, oriented_normals(pts, tree)[1], tree, spacing)))
+    assert found[0] == 0 and found[1] < holes.PROBE_MIN <= found[2]
 
 
 def test_the_fill_lies_in_the_holes():
