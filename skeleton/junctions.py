@@ -156,6 +156,19 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
       pair holding a handle, at least `depth_range[0]` × r and at most `thinner` × the
       depth of the ball that the depth's steepest ascent from the node reaches within
       `reach` × r (`_ball_depth`);
+    - a pair without a handle is two limbs: each of its branches leads from the node to
+      an end (valence 1). A branch that leads on to another junction (a chest's spine, to
+      the pelvis) ends at the node, and a meeting point on it only cuts the node's junction
+      in two: an arm's axis, fitted past the shoulder, runs on into the trunk and meets the
+      spine's below or beside the chest node (wave, clean, seed 36: 0.88 r from the node,
+      0.83 r deep, and a second chest node 19 mm below the first, three branch nodes; wave
+      with noise, seed 11, likewise, 0.89 r from the node). The hips split off without a
+      handle, where a hole cut it (hand on hip with holes, seeds 1–42: s6, s7, s17, s29,
+      s36), are a hand's stump and the left leg, both ending; every other split without a
+      handle on seeds 1–33 (crouch with noise s2 and holes s16, walk with noise s10, rest
+      with noise s25, wave with noise s11, at 7fd70eb) was a chest's. The crouch's two
+      were merged back by the later steps; now their chests are 2.51 and 1.95 % from the
+      joint (2.34 and 1.82 before); walk with noise, seed 42, 1.90 → 1.67 %;
     - each branch of the pair that is on no cycle through the node (the limb a handle
       rests on, or both of a pair without one) reaches m through its own tube: the least
       depth on the straight way from its axis's centre to m (at 21 points) is at least
@@ -259,6 +272,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
             r = float(radii[b])
             axes = _branch_axes(nodes, adj, b, near * r, far * r)
             looped = {f: _on_cycle(len(nodes), edges, [b, f]) for f, _, _ in axes}
+            limb = {f: len(adj[walk_branch(adj, b, f)[-1]]) == 1 for f, _, _ in axes}
             ball = here = None
             for i in range(len(axes)):
                 for j in range(i + 1, len(axes)):
@@ -279,6 +293,10 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                         if min(a for a, f in ((ahead_i, fi), (ahead_j, fj)) if looped[f]) < -before * r:
                             continue
                     elif min(ahead_i, ahead_j) < -before * r or min(abs(ahead_i), abs(ahead_j)) > before * r:
+                        continue
+                    elif not (limb[fi] and limb[fj]):
+                        # without a handle, a junction beside the node is two limbs'; a branch
+                        # leading on to another junction (a chest's spine) ends at the node
                         continue
                     # where a third branch's axis passes too, the whole junction is at m and
                     # the node is only misplaced (`refine_junctions` moves it)

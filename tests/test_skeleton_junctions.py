@@ -282,6 +282,15 @@ def _hand_on_hip(seed: int, noise: float = 0.0, missing: float = 0.0) -> tuple[i
     return _branches("humanoid", "hand_on_hip", seed, "l_hip", noise, missing)
 
 
+def test_chest_is_not_cut_in_two_where_an_arm_axis_meets_the_spine():
+    # wave, clean, seed 36: the raised arm's axis, fitted past the shoulder, runs on into
+    # the trunk and meets the spine's 0.88 r below the chest node, 0.83 r deep, with no
+    # other axis within 0.75 r; the spine leads on to the pelvis, and the split made a
+    # second chest node 19 mm below the first (three branch nodes)
+    count, chest = _branches("humanoid", "wave", 36, "chest")
+    assert count == 2 and chest < 2.0, (count, chest)
+
+
 def test_hip_beside_the_pelvis_that_went_into_its_ball_goes_back():
     # 0.3 % noise, seed 15 (a dev seed of session 6): the collapse gave the hip where the
     # hand rests a node of its own (the hand's and the left leg's axes cross at it, 1.4 %
