@@ -12,7 +12,7 @@ pull the points round its rim apart, and a hole across a limb cuts the cloud in 
    hole: the cloud is returned unfilled and the skeleton is the one
    without this step;
 2. a screened Poisson surface (Kazhdan & Hoppe 2013, open3d) of the cloud with its normals
-   oriented over the tangent-plane graph (`oriented_normals`);
+   oriented over the tangent-plane graph (`_orient`);
 3. of its vertices, those farther than `GAP_SPACINGS` spacings from every input point,
    in the connected parts of the mesh (over its edges between such vertices) that reach
    `HOLE_SPACINGS` spacings from it: the patches that close a hole, not the gaps between
@@ -23,8 +23,8 @@ skeletons without the fill): topology 58 -> 62, node p95 59 -> 61, junctions wit
 -> 43, ends within 2 % 47 -> 55, node mean 63 unchanged. Octree depth 6 (p95 59 -> 55, ends
 -> 50) and depth 8 unresampled (its vertices 4 times the cloud's density: topology -> 60,
 p95 -> 59) did less. Cost: about 2 s per holes cloud on a shared machine (normals and
-probes 0.5-0.8 s, Poisson the rest); a cloud with fewer than `PROBE_MIN` probes (every clean
-and noisy bench cloud of seeds 34-42) pays only the first part.
+probes 0.3 s, orientation 0.2 s, Poisson the rest); a cloud with fewer than `PROBE_MIN`
+probes (every clean and noisy bench cloud of seeds 34-42) pays only the probes.
 
 The fill points are helpers only: the caller skeletonises them with the cloud, but no
 skeleton node lists them among its points.
@@ -77,10 +77,10 @@ def fill_points(points: np.ndarray) -> np.ndarray:
         return np.empty((0, 3))  # collinear: no surface, no hole
     tree = cKDTree(points)
     spacing = float(tree.query(points, 2)[0][:, 1].mean())
-    normals, frames = oriented_normals(points, tree)
+    neighbours, normals, frames = _plane_frames(points, tree, NORMAL_NEIGHBOURS)
     if len(hole_probes(points, frames, tree, spacing)) < PROBE_MIN:
         return np.empty((0, 3))
-    verts, tris = _poisson(points, normals)
+    verts, tris = _poisson(points, _orient(points, neighbours, normals))
     keep = _deep_parts(tris, tree.query(verts)[0], spacing)
     return _resample(verts, tris[keep[tris].all(axis=1)], spacing)
 
@@ -110,21 +110,29 @@ def hole_probes(points: np.ndarray, frames: np.ndarray, tree: cKDTree, spacing: 
 def oriented_normals(points: np.ndarray, tree: cKDTree, k: int = NORMAL_NEIGHBOURS
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals (n, 3) of `points`, oriented consistently (Hoppe 1992) and outward, and
-    the two unit tangents (n, 2, 3) of each point's plane.
+    the two unit tangents (n, 2, 3) of each point's plane (`_plane_frames`, `_orient`)."""
+    neighbours, normals, frames = _plane_frames(points, tree, k)
+    return _orient(points, neighbours, normals), frames
 
-    PCA of the k nearest neighbours; the normals' signs are propagated over the minimum
-    spanning tree of the k-NN graph weighted 1 − |n_i · n_j|, and each connected component
-    of that graph is turned outward as a whole (most normals pointing away from its own
-    centroid). Per component: a limb that a hole cut off the body is a graph of its own, and
-    one sign for the whole cloud (open3d's orient_normals_consistent_tangent_plane, then a
-    flip) left such an arm inside out (rest, 10 % missing, seed 40: its Poisson surface a
-    sheet up to 20 mm off the body, 1633 vertices outside every hole).
-    """
-    n = len(points)
+
+def _plane_frames(points: np.ndarray, tree: cKDTree, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The k nearest neighbours (n, k + 1) of each point (itself first), and by PCA of them
+    its unit normal (n, 3), sign arbitrary, and two unit tangents (n, 2, 3)."""
     nb = tree.query(points, k + 1)[1]
     q = points[nb] - points[nb].mean(1, keepdims=True)
     axes = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))[1]
-    normals, frames = axes[:, :, 0], np.stack([axes[:, :, 2], axes[:, :, 1]], axis=1)
+    return nb, axes[:, :, 0], np.stack([axes[:, :, 2], axes[:, :, 1]], axis=1)
+
+
+def _orient(points: np.ndarray, nb: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """`normals` (n, 3) with signs propagated over the minimum spanning tree of the k-NN
+    graph (`nb` (n, k + 1)) weighted 1 − |n_i · n_j|, and each connected component of that
+    graph turned outward as a whole (most normals pointing away from its own centroid).
+    Per component: a limb that a hole cut off the body is a graph of its own, and one sign
+    for the whole cloud (open3d's orient_normals_consistent_tangent_plane, then a flip) left
+    such an arm inside out (rest, 10 % missing, seed 40: its Poisson surface a sheet up to
+    20 mm off the body, 1633 vertices outside every hole)."""
+    n, k = len(points), nb.shape[1] - 1
     rows, cols = np.repeat(np.arange(n), k), nb[:, 1:].ravel()
     weight = 1.0 + 1e-9 - np.abs(np.einsum("ij,ij->i", normals[rows], normals[cols]))
     graph = sp.csr_matrix((weight, (rows, cols)), shape=(n, n))
@@ -141,7 +149,7 @@ def oriented_normals(points: np.ndarray, tree: cKDTree, k: int = NORMAL_NEIGHBOU
         out = np.einsum("ij,ij->i", normals[order] * sign[order, None], points[order] - points[order].mean(0))
         if np.sum(out > 0) < 0.5 * len(order):
             sign[order] = -sign[order]
-    return normals * sign[:, None], frames
+    return normals * sign[:, None]
 
 
 def _poisson(points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
