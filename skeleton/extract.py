@@ -1,7 +1,8 @@
 """Curve skeleton of a point cloud: the paper's section 4 end to end.
 
     points ─► checks, duplicate merge
-           ─► helper points in the holes (`skeleton.holes.fill_points`), components
+           ─► with fill_holes, helper points in the holes (`skeleton.holes.fill_points`)
+           ─► components
            ─► k-NN + local one-ring Delaunay triangulations, global triangulation D
            ─► Laplacian contraction (cotangent Laplacian of the one-rings)
            ─► simplification of D over the contracted points (QEM collapse)
@@ -18,10 +19,10 @@ Input rules
 - Duplicate points (closer than 10⁻⁶ of the bounding-box diagonal) are merged: the
   skeleton is computed on one copy, and every copy's id is listed with the node of that
   copy, so each input id appears in exactly one node.
-- Holes in the scan are filled first with helper points on a Poisson surface of the cloud
-  (`skeleton.holes`; none where no hole is found, so a cloud without holes gives the
-  skeleton it gave without this step). They are skeletonised with the cloud but belong to
-  no node: node point ids refer to input points only.
+- With ``fill_holes=True`` holes in the scan are filled first with helper points on a
+  Poisson surface of the cloud (`skeleton.holes`; none where no hole is found, so a cloud
+  without holes gives the skeleton it gave without this step). They are skeletonised with
+  the cloud but belong to no node: node point ids refer to input points only.
 - A cloud whose graph D falls apart into several connected components is handled by
   `components`: ``"largest"`` (default) skeletonises the largest and reports the others
   (their ids belong to no node), except the pieces that continue one of its ends across
@@ -198,7 +199,7 @@ def extract_skeleton(points: np.ndarray, k: int | None = None, **kwargs) -> Skel
 def run_extraction(points: np.ndarray, k: int | None = None, *, components: str = "largest",
                    contraction: ContractionParams = ContractionParams(),
                    simplification: SimplificationParams = SimplificationParams(),
-                   fill_holes: bool = True) -> ExtractionResult:
+                   fill_holes: bool = False) -> ExtractionResult:
     """Curve skeleton of a point cloud, with diagnostics.
 
     Parameters
@@ -212,7 +213,12 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
     fill_holes : bool
         Fill the cloud's holes with helper points first (`skeleton.holes.fill_points`).
         Over the 63 clouds with 10 % missing of bench seeds 34-42 (20k points): topology
-        58 -> 62 of 63, junctions within 2 % 32 -> 43, ends 47 -> 55 (`skeleton.holes`).
+        58 -> 62 of 63, junctions within 2 % 32 -> 43, ends 47 -> 55 (`skeleton.holes`);
+        seeds 25-33: 56 -> 60, 35 -> 42, 52 -> 55. Off by default: its thresholds are in
+        units of the mean spacing, so a cloud of uneven density has "holes" where it is
+        sparse (TOSCA dog0's vertices, nearest-neighbour distances 0.13-1.28 mm from the
+        5th to the 95th percentile: 527 fill points and a cycle), and hand on hip holes s18
+        splits its chest (4 branch nodes).
 
     Returns
     -------

@@ -87,7 +87,7 @@ def test_a_filled_hole_gives_the_raised_arm_back_and_nodes_list_input_points_onl
     # 5 ends, 2 branch nodes, every end within 2 %. The fill's points are in no node.
     fig = make_figure("humanoid", "wave")
     pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=34)
-    res = run_extraction(pts)
+    res = run_extraction(pts, fill_holes=True)
     s = res.skeleton
     assert res.filled > 0
     assert (len(s.ends()), len(s.branch_nodes()), s.cycle_count()) == (5, 2, 0)
