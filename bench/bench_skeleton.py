@@ -58,7 +58,9 @@ shared/PEERS.md). Its weights are tuned for metre-scale input and it drops contr
 points near the origin, so it is given the cloud scaled to a 1.8 m tall figure (the scale
 at which the issue measured it) and shifted by 2 m on each axis; its nodes are mapped back.
 
-Run: ``.venv/bin/python bench/bench_skeleton.py [--n 20000] [--quick] [--no-peer] [--seeds 1,2,3]``.
+Run: ``.venv/bin/python bench/bench_skeleton.py [--n 20000] [--quick] [--no-peer] [--seeds 1,2,3]
+[--fill-holes]`` (``--fill-holes`` measures the optional hole fill of `skeleton.holes`, off by
+default; the scaling figures are always without it).
 Prints one JSON object per line, and how many cases meet each of the issue's targets
 (``skeleton/all/cases_meeting/...``). Seed 1 alone is optimistic: run several seeds before
 reading a figure as met. Seeds 1-6 have shaped the extraction's rules (1-3 to develop them,
@@ -301,7 +303,7 @@ def quality(args: argparse.Namespace) -> None:
             run_peer(pts, fig.height_mm)
             continue
         t = time.perf_counter()
-        res = run_extraction(pts)
+        res = run_extraction(pts, fill_holes=args.fill_holes)
         ours_t = time.perf_counter() - t
         ours = score(fig, res.skeleton.nodes, res.skeleton.edges)
         ours["seconds"] = ours_t
@@ -375,6 +377,8 @@ def main() -> None:
     ap.add_argument("--no-peer", dest="peer", action="store_false", help="skip pc-skeletor")
     ap.add_argument("--only", choices=("quality", "scaling"), default=None)
     ap.add_argument("--peer-only", action="store_true", help="only fill the peer cache")
+    ap.add_argument("--fill-holes", action="store_true",
+                    help="run_extraction(fill_holes=True): fill the clouds' holes first (skeleton.holes)")
     ap.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], default=[1],
                     help="sampling seeds, comma separated (default 1); case names get /seed=S when several")
     args = ap.parse_args()
