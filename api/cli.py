@@ -215,7 +215,7 @@ def cmd_skeleton(args: argparse.Namespace) -> int:
     from skeleton.extract import run_extraction
     from skeleton.preview import render_preview
     pts = _read_cloud(args.cloud)
-    result = run_extraction(pts, args.k, components=args.components)
+    result = run_extraction(pts, args.k, components=args.components, fill_holes=args.fill_holes)
     skel = result.skeleton
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     skel.save(args.out)
@@ -223,7 +223,7 @@ def cmd_skeleton(args: argparse.Namespace) -> int:
         render_preview(pts, skel, args.preview)
     print(json.dumps({"out": args.out, "nodes": len(skel.nodes), "ends": len(skel.ends()),
                       "branch_nodes": len(skel.branch_nodes()), "cycles": skel.cycle_count(),
-                      "seconds": round(result.timings["total"], 2)}))
+                      "filled": result.filled, "seconds": round(result.timings["total"], 2)}))
     return 0
 
 
@@ -404,6 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--out", required=True, help="SKELETON.json")
     k.add_argument("--k", type=int, help="neighbours (default 0.02 n clamped to [8, 12])")
     k.add_argument("--components", default="largest", choices=["largest", "all", "error"])
+    k.add_argument("--fill-holes", action="store_true",
+                   help="fill the scan's holes with helper points first (skeleton.holes; for evenly sampled clouds)")
     k.add_argument("--preview", help="PNG drawing the skeleton over the cloud")
     k.set_defaults(run=cmd_skeleton)
 

@@ -114,6 +114,8 @@ class SkeletonParams(JobParams):
     cloud: ArtefactRef
     k: int | None = Field(None, ge=4, le=64, description="kNN size; default 0.02 n clamped to [8, 12]")
     components: Literal["largest", "all", "error"] = "largest"
+    fill_holes: bool = Field(False, description="fill the scan's holes with helper points first "
+                             "(skeleton.holes; thresholds in mean spacings, for evenly sampled clouds)")
     max_points: int | None = Field(None, ge=100, description="extract from at most this many points, "
                                    "drawn at random (a merged scan often has 10x what a skeleton needs)")
     seed: int = Field(0, ge=0, description="of the random subsample")
@@ -123,7 +125,7 @@ class SkeletonParams(JobParams):
 def run_skeleton(ctx: JobContext, p: SkeletonParams) -> Artefact:
     from api.ply import read_ply_points
     try:
-        from skeleton.extract import extract_skeleton
+        from skeleton.extract import run_extraction
     except ImportError as e:
         raise JobFailed(f"skeleton extraction not available: {e}") from None
     from skeleton.errors import SkeletonError
@@ -135,14 +137,16 @@ def run_skeleton(ctx: JobContext, p: SkeletonParams) -> Artefact:
         points = points[chosen]
     ctx.progress(0.1, f"extracting the skeleton of {len(points)} points")
     try:
-        sk = extract_skeleton(points, p.k, components=p.components)
+        result = run_extraction(points, p.k, components=p.components, fill_holes=p.fill_holes)
     except SkeletonError as e:
         raise JobFailed(str(e)) from None
+    sk = result.skeleton
     if chosen is not None:  # node point ids refer to the stored cloud, not to the subsample
         sk.points = [chosen[ids] for ids in sk.points]
     ctx.progress(0.95, "storing the skeleton")
     return ctx.store.put_json(sk.to_json(), "skeleton", f"skeleton-{p.cloud[:12]}.json",
-                              {"nodes": len(sk.nodes), "edges": len(sk.edges), "source": p.cloud})
+                              {"nodes": len(sk.nodes), "edges": len(sk.edges), "source": p.cloud,
+                               "filled": result.filled})
 
 
 # -- match: two skeletons -> node and branch pairs (Algorithm 1) ------------------------------

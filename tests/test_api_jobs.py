@@ -153,6 +153,23 @@ def test_skeleton_job_on_an_uploaded_cloud(service, tmp_path):
     assert m["state"] == "succeeded", m["error"]
 
 
+def test_skeleton_job_fills_holes_without_listing_the_fill(service, tmp_path):
+    from sim.figures import make_figure
+    from sim.figures.sampling import sample_cloud
+    c, _ = service
+    pts = sample_cloud(make_figure("humanoid", "rest", resolution_mm=4), 4000, missing_fraction=0.1, seed=2)[0]
+    cloud = c.post("/api/v1/clouds", content=write_ply(tmp_path / "h.ply", pts).read_bytes()).json()["id"]
+    job = _done(c, c.post("/api/v1/jobs", json={"kind": "skeleton", "cloud": cloud, "fill_holes": True}).json()["id"], 60)
+    assert job["state"] == "succeeded", job["error"]
+    sk = c.get(job["result_url"]).json()
+    # The cloud gets ~500 helper points in its holes; node ids still index the upload only.
+    ids = np.concatenate([n["points"] for n in sk["nodes"]])
+    assert len(np.unique(ids)) == len(ids) and ids.max() < 4000
+    assert np.sum(np.bincount(np.ravel(sk["edges"])) == 1) == 5
+    art = c.get(f"/api/v1/artefacts/{job['result']}").json()
+    assert art["meta"]["filled"] > 100
+
+
 def test_a_job_that_cannot_succeed_fails_with_the_reason(service, tmp_path):
     c, _ = service
     tiny = c.post("/api/v1/clouds", content=write_ply(tmp_path / "t.ply", np.eye(3) * 10).read_bytes()).json()["id"]

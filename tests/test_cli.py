@@ -57,7 +57,7 @@ def test_skeleton_match_and_joints(capsys, tmp_path, figures):
     o3d.io.write_point_cloud(str(tmp_path / "cloud.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
     code, out, _ = run(capsys, "skeleton", tmp_path / "cloud.ply", "--out", tmp_path / "s.json",
                        "--preview", tmp_path / "s.png")
-    assert code == 0 and out["ends"] == 5 and (tmp_path / "s.png").stat().st_size > 1000
+    assert code == 0 and out["ends"] == 5 and out["filled"] == 0 and (tmp_path / "s.png").stat().st_size > 1000
     code, out, _ = run(capsys, "match", figures / "rest" / "skeleton.json", figures / "walk" / "skeleton.json",
                        "--out", tmp_path / "m.json")
     m = json.loads((tmp_path / "m.json").read_text())
@@ -67,6 +67,18 @@ def test_skeleton_match_and_joints(capsys, tmp_path, figures):
     j = json.loads((tmp_path / "j.json").read_text())
     assert code == 0 and j["format"] == "scanrig.joints/v1" and len(j["joints"]) >= 4
     assert (tmp_path / "j.png").stat().st_size > 1000
+
+
+def test_skeleton_fills_the_holes_of_a_scan_on_request(capsys, tmp_path):
+    import open3d as o3d
+    from sim.figures import make_figure, sample_cloud
+    pts, _ = sample_cloud(make_figure("humanoid", "rest", resolution_mm=4), 4000, missing_fraction=0.1, seed=2)
+    o3d.io.write_point_cloud(str(tmp_path / "holes.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+    code, out, _ = run(capsys, "skeleton", tmp_path / "holes.ply", "--out", tmp_path / "s.json", "--fill-holes")
+    assert code == 0 and out["filled"] > 100 and out["ends"] == 5
+    nodes = json.loads((tmp_path / "s.json").read_text())["nodes"]
+    ids = np.concatenate([n["points"] for n in nodes])
+    assert len(np.unique(ids)) == len(ids) and ids.max() < 4000
 
 
 def test_transfer_to_bvh_and_glb(capsys, tmp_path, figures):
