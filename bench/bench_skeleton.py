@@ -73,7 +73,10 @@ there: the rules of one session rarely reach the next seeds' faults); then 22-27
 (hand on hip; 28-30 whole) checked one more rule. Holes fall on the same places of the body
 for every pose at one seed, so count fixed seeds as well as cases. Session 8 developed on
 1-33; its contraction change was measured on 1-39 (747 cases: topology 722 -> 730), its
-three rules of pieces and junctions were held out of 34-42. Validate on 43 and up.
+three rules of pieces and junctions were held out of 34-42. Session 9 developed on 1-42
+and held out 43-60 (topology 357 -> 361 of 378; the optional hole fill, 43-48: 117 -> 121
+of 126) and hand on hip 61-75 (37 -> 38 of 45). Validate on 61 and up (hand on hip alone:
+76 and up).
 """
 from __future__ import annotations
 
