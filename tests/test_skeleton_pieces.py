@@ -106,6 +106,16 @@ def test_a_figure_whose_arm_a_hole_cut_off_has_its_five_ends():
     assert _end_gap(s, fig, "r_hand_end") < 2.0
 
 
+def test_a_foot_cut_off_below_the_ankle_continues_the_leg_s_end():
+    # Humanoid in T pose, 10 % missing (seed 4): a hole below the left ankle cuts the foot
+    # off (696 points); the leg's skeleton ends at the hole's edge and the foot lies beyond
+    # it, 20.1 mm across, where `attach_piece` reads a continuation of that end. `join_limb`
+    # offers no link for it: without `attach_piece` the foot was left out (the left foot's
+    # end 11.35 % of the height from the nearest skeleton end). The Y-tip test of
+    # test_skeleton_extract.py is joined by `join_limb` too, so it does not tell.
+    _assert_piece_joined("tpose", 4, 696, (5, 2, 0), ("l_foot_end",))
+
+
 def test_toes_cut_off_in_front_of_an_ankle_continue_the_leg_s_end():
     # Crouched humanoid, 10 % missing (seed 5): the right foot's toes (82 points) are cut
     # off in front of the ankle, where the leg's skeleton ends; they lie at right angles
