@@ -217,6 +217,18 @@ def test_a_forearm_whose_upper_arm_a_hole_took_joins_where_its_axis_points():
     _assert_piece_joined("hand_on_hip", 14, 1242, (4, 3, 1), ("r_hand_end",))
 
 
+def test_a_forearm_cut_at_the_elbow_on_the_hand_s_loop_is_joined_to_the_upper_arm():
+    # Hand on hip, 10 % missing (seed 6): a hole at the left elbow cuts the looped arm, but
+    # the cloud stays one piece (the hand rests on the hip), so no piece is joined. The
+    # forearm's end (68, 10, 187) faces the upper arm's end at the elbow (87, 10, 204),
+    # 25.1 mm away: `join_facing_ends` joins them and the loop is closed again (4 ends,
+    # 3 branch nodes, 1 cycle); switched off, 6 ends and no cycle. The ring test of
+    # test_skeleton_extract.py is closed by `join_stumps` too, so it does not tell.
+    fig, res = _holed("hand_on_hip", 6)
+    assert res.component_sizes == [20000]
+    assert _topology(res.skeleton) == (4, 3, 1)
+
+
 def test_an_arm_stump_that_a_hole_left_facing_the_chest_closes_the_loop_again():
     # Hand on hip, 10 % missing (seed 7): a hole at the left shoulder cut the arm off the
     # chest, but the hand on the hip holds it, so the cloud stays in one piece and no piece
