@@ -229,6 +229,18 @@ def test_a_forearm_cut_at_the_elbow_on_the_hand_s_loop_is_joined_to_the_upper_ar
     assert _topology(res.skeleton) == (4, 3, 1)
 
 
+def test_a_forearm_joined_beside_the_upper_arm_s_end_is_joined_to_that_end():
+    # Hand on hip, 10 % missing (seed 2): a hole at the right elbow cuts the forearm off.
+    # `join_limb` finds its root at a node of the upper arm 3.4 mm (0.6 r) short of the
+    # upper arm's end (-49, 8, 198), 8 mm above the elbow joint; `_snap` moves the join to
+    # that end, the nearest node of valence other than 2 within 2 r. Joined where found,
+    # the end stayed a spur beside the forearm (5 ends, 4 branch nodes); with `_snap`, the
+    # figure's 4, 3, 1. crouch s5 (the toes' test) passes without `_snap`.
+    fig, res = _holed("hand_on_hip", 2)
+    assert len(res.component_sizes) > 1
+    assert _topology(res.skeleton) == (4, 3, 1)
+
+
 def test_an_arm_stump_that_a_hole_left_facing_the_chest_closes_the_loop_again():
     # Hand on hip, 10 % missing (seed 7): a hole at the left shoulder cut the arm off the
     # chest, but the hand on the hip holds it, so the cloud stays in one piece and no piece
