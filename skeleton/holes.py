@@ -36,6 +36,8 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 from scipy.spatial import cKDTree
 
+from skeleton.neighbourhood import tangent_frames
+
 #: A Poisson vertex farther than this many mean point spacings from every input point lies
 #: in a hole (if its part of the mesh reaches a probe).
 GAP_SPACINGS = 2.5
@@ -116,12 +118,12 @@ def oriented_normals(points: np.ndarray, tree: cKDTree, k: int = NORMAL_NEIGHBOU
 
 
 def _plane_frames(points: np.ndarray, tree: cKDTree, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The k nearest neighbours (n, k + 1) of each point (itself first), and by PCA of them
-    its unit normal (n, 3), sign arbitrary, and two unit tangents (n, 2, 3)."""
+    """The k nearest neighbours (n, k + 1) of each point (itself first; `points` hold no
+    duplicates), and by PCA of them (`neighbourhood.tangent_frames`) its unit normal (n, 3),
+    sign arbitrary, and two unit tangents (n, 2, 3)."""
     nb = tree.query(points, k + 1)[1]
-    q = points[nb] - points[nb].mean(1, keepdims=True)
-    axes = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))[1]
-    return nb, axes[:, :, 0], np.stack([axes[:, :, 2], axes[:, :, 1]], axis=1)
+    frames = tangent_frames(points, nb[:, 1:])
+    return nb, frames[:, 2], frames[:, :2]
 
 
 def _orient(points: np.ndarray, nb: np.ndarray, normals: np.ndarray) -> np.ndarray:

@@ -356,7 +356,7 @@ def _waist_on_the_way(tree: cKDTree, a: np.ndarray, b: np.ndarray, rank: int, th
                       samples: int = 21) -> bool:
     """Whether the depth on the straight way from `a` to `b` (3,) mm (at `samples` points, a
     first) falls below `through` × the depth at a."""
-    way = tree.query(a + np.linspace(0.0, 1.0, samples)[:, None] * (b - a), rank)[0][:, -1]
+    way = _depths_on_the_way(tree, a, b, rank, samples)
     return bool(way.min() < through * way[0])
 
 
@@ -1055,5 +1055,10 @@ def _ball_top(tree: cKDTree, x: np.ndarray, r: float, top: float, rank: int,
 
 def _narrowing(tree: cKDTree, a: np.ndarray, b: np.ndarray, rank: int, samples: int = 11) -> float:
     """Least depth (mm) on the straight segment from `a` to `b` (3,) mm, at `samples` points."""
-    seg = a + np.linspace(0.0, 1.0, samples)[:, None] * (b - a)
-    return float(tree.query(seg, rank)[0][:, -1].min())
+    return float(_depths_on_the_way(tree, a, b, rank, samples).min())
+
+
+def _depths_on_the_way(tree: cKDTree, a: np.ndarray, b: np.ndarray, rank: int, samples: int) -> np.ndarray:
+    """Depths (samples,) mm (`_depth`) at `samples` points evenly along the straight segment
+    from `a` to `b` (3,) mm, a first."""
+    return tree.query(a + np.linspace(0.0, 1.0, samples)[:, None] * (b - a), rank)[0][:, -1]
