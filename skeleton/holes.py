@@ -13,10 +13,19 @@ pull the points round its rim apart, and a hole across a limb cuts the cloud in 
    without this step;
 2. a screened Poisson surface (Kazhdan & Hoppe 2013, open3d) of the cloud with its normals
    oriented over the tangent-plane graph (`_orient`);
-3. of its vertices, those farther than `GAP_SPACINGS` spacings from every input point,
-   in the connected parts of the mesh (over its edges between such vertices) that reach
-   `HOLE_SPACINGS` spacings from it: the patches that close a hole, not the gaps between
-   samples; their triangles resampled at the cloud's density (`_resample`).
+3. of its vertices, those farther than `GAP_SPACINGS` local spacings (`local_spacing`:
+   the spacing of the input points around each vertex, so that the sparse parts of an
+   unevenly sampled surface are no holes) from every input point, in the connected parts
+   of the mesh (over its edges between such vertices) that reach `HOLE_SPACINGS` local
+   spacings from it: the patches that close a hole, not the gaps between samples; their
+   triangles resampled at the cloud's density (`_resample`).
+
+Local spacing (`local_spacing`) in place of the mean spacing in step 3, bench seeds 43-51
+(63 clouds with 10 % missing) against the skeletons without the fill: topology 55 -> 60,
+node p95 60 -> 62, junctions within 2 % 34 -> 43, ends within 2 % 49 -> 51; against the
+fill in mean spacings (seeds 43-48): topology 40 -> 39 (crouch s47 loses its head's end:
+the 22 fill points that differ lie at patch margins, none near the head), p95 40 -> 41,
+junctions 28 and node mean unchanged, ends 36 -> 35.
 
 Measured (20k points, bench seeds 34-42, the 63 clouds with 10 % missing, against the
 skeletons without the fill): topology 58 -> 62, node p95 59 -> 61, junctions within 2 % 32
@@ -38,11 +47,12 @@ from scipy.spatial import cKDTree
 
 from skeleton.neighbourhood import tangent_frames
 
-#: A Poisson vertex farther than this many mean point spacings from every input point lies
-#: in a hole (if its part of the mesh reaches a probe).
+#: A Poisson vertex farther than this many local point spacings (`local_spacing`) from
+#: every input point lies in a hole (if its part of the mesh reaches `HOLE_SPACINGS`).
 GAP_SPACINGS = 2.5
 
-#: Radius of the empty disc that makes a hole, in mean point spacings.
+#: Radius of the empty disc that makes a hole: in mean point spacings for the probes, in
+#: local spacings for the Poisson vertices.
 HOLE_SPACINGS = 6.0
 
 #: Directions of the probes in each point's tangent plane.
@@ -65,26 +75,47 @@ POISSON_DEPTH = 7
 #: grid of edge g has 2 / (√3 g²), equal at g = √(8 / √3) s = 2.15 s.
 GRID_SPACINGS = 2.15
 
+#: Input points whose mean nearest-neighbour distance is the local spacing (`local_spacing`):
+#: at the points of a uniform sample (rest, 20k, seed 40) 64 of them put it at 0.85-1.15 of
+#: the mean spacing (5th to 95th percentile), 16 at 0.72-1.29 (and with 10 % missing put a
+#: fill point outside the holes).
+LOCAL_NEIGHBOURS = 64
+
 #: Neighbours of the normal estimate and of the orientation graph.
 NORMAL_NEIGHBOURS = 16
 
 
 def fill_points(points: np.ndarray) -> np.ndarray:
     """Points on the closed surface of `points` ((n, 3) float64, mm) where the cloud has
-    holes: (m, 3) float64, mm, same frame; empty when no hole is found. Distances are in
-    units of the mean distance from a point to its nearest neighbour (the spacing)."""
+    holes: (m, 3) float64, mm, same frame; empty when no hole is found. The probes' distances
+    are in units of the mean distance from a point to its nearest neighbour (the spacing),
+    the Poisson vertices' in units of the local spacing around each (`local_spacing`)."""
     centred = points - points.mean(0)
     extent = np.linalg.svd(centred, compute_uv=False)
     if extent[1] <= 1e-9 * extent[0]:
         return np.empty((0, 3))  # collinear: no surface, no hole
     tree = cKDTree(points)
-    spacing = float(tree.query(points, 2)[0][:, 1].mean())
+    gaps = tree.query(points, 2)[0][:, 1]
+    spacing = float(gaps.mean())
     neighbours, normals, frames = _plane_frames(points, tree, NORMAL_NEIGHBOURS)
     if len(hole_probes(points, frames, tree, spacing)) < PROBE_MIN:
         return np.empty((0, 3))
     verts, tris = _poisson(points, _orient(points, neighbours, normals))
-    keep = _deep_parts(tris, tree.query(verts)[0], spacing)
+    dist = tree.query(verts)[0]
+    keep = _deep_parts(tris, dist / local_spacing(verts, tree, gaps))
     return _resample(verts, tris[keep[tris].all(axis=1)], spacing)
+
+
+def local_spacing(at: np.ndarray, tree: cKDTree, gaps: np.ndarray) -> np.ndarray:
+    """(m,) mm: the mean nearest-neighbour distance (`gaps` (n,) mm, of the points in `tree`)
+    of the `LOCAL_NEIGHBOURS` input points nearest each position of `at` (m, 3) mm. A mesh's
+    vertices are not a uniform sample (TOSCA's, 20k of them: nearest-neighbour distances
+    0.13-1.28 mm from the 5th to the 95th percentile in dog0): in units of the mean spacing
+    the Poisson surface between its sparse vertices was "deep" in a hole; in the local unit
+    the fill of the four david poses goes from 7981-15972 points to 2065-5406, of the four
+    victoria poses from 461-5605 to 95-3443 (an ellipsoid sampled 0.18-2.71 of the mean
+    spacing apart, no hole: 700 fill points to none, tests/test_skeleton_holes.py)."""
+    return gaps[tree.query(at, LOCAL_NEIGHBOURS)[1]].mean(axis=1)
 
 
 def hole_probes(points: np.ndarray, frames: np.ndarray, tree: cKDTree, spacing: float) -> np.ndarray:
@@ -179,16 +210,16 @@ def _resample(verts: np.ndarray, tris: np.ndarray, spacing: float) -> np.ndarray
     return np.unique(np.round(pts, 6), axis=0)
 
 
-def _deep_parts(tris: np.ndarray, dist: np.ndarray, spacing: float) -> np.ndarray:
-    """(V,) bool: the vertices farther than `GAP_SPACINGS` spacings from the cloud (`dist`
-    (V,) mm) whose connected part of the mesh (over edges between such vertices) has a vertex
-    farther than `HOLE_SPACINGS` spacings: a hole, not a gap between samples."""
-    far = dist > GAP_SPACINGS * spacing
+def _deep_parts(tris: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """(V,) bool: the vertices farther than `GAP_SPACINGS` from the cloud (`depth` (V,): their
+    distance in local spacings) whose connected part of the mesh (over edges between such
+    vertices) has a vertex farther than `HOLE_SPACINGS`: a hole, not a gap between samples."""
+    far = depth > GAP_SPACINGS
     e = np.vstack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
     e = e[far[e[:, 0]] & far[e[:, 1]]]
-    nv = len(dist)
+    nv = len(depth)
     _, part = connected_components(sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv)),
                                    directed=False)
     deep = np.zeros(part.max() + 1, bool)
-    deep[part[dist > HOLE_SPACINGS * spacing]] = True
+    deep[part[depth > HOLE_SPACINGS]] = True
     return far & deep[part]

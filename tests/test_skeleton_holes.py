@@ -97,3 +97,26 @@ def test_a_filled_hole_gives_the_raised_arm_back_and_nodes_list_input_points_onl
     ids = np.concatenate(s.points + [res.skipped_points])
     assert np.array_equal(np.sort(ids), np.arange(len(pts)))
     assert sum(res.component_sizes) == len(pts)
+
+
+def _uneven_ellipsoid(n: int = 5000) -> np.ndarray:
+    """(n, 3) mm: an ellipsoid (semi-axes 40, 40, 80 mm) sampled with a density that falls
+    as exp(2 (z / 80 − 1)) from its top down: nearest-neighbour distances 0.18-2.71 of
+    their mean (5th to 95th percentile), a closed surface without a hole."""
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(20 * n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    v = v[rng.random(len(v)) < np.exp(2.0 * (v[:, 2] - 1.0))][:n]
+    return v * np.array([40.0, 40.0, 80.0])
+
+
+def test_sparse_regions_of_an_uneven_sample_are_no_holes(monkeypatch):
+    # Past the probes' gate (PROBE_MIN = 0). In units of the mean spacing the Poisson
+    # surface between the sparse points at the bottom lies "deep" in a hole (700 fill
+    # points); in units of the local spacing around each vertex it is nowhere deep.
+    monkeypatch.setattr(holes, "PROBE_MIN", 0)
+    pts = _uneven_ellipsoid()
+    assert len(fill_points(pts)) == 0
+    monkeypatch.setattr(holes, "local_spacing", lambda at, tree, gaps: np.full(len(at), gaps.mean()))
+    assert len(fill_points(pts)) > 300
+
