@@ -120,7 +120,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     radii: np.ndarray, near: float = 1.0, far: float = 4.0, apart: float = 0.75,
                     reach: float = 2.0, before: float = 0.5, rank: int = 4,
                     depth_range: tuple[float, float] = (0.5, 0.95), thinner: float = 0.85,
-                    through: float = 0.5, shallower: float = 0.8
+                    through: float = 0.5, shallower: float = 0.8, passes: float = 1.0
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split off a junction that the collapse fused into a neighbouring one.
 
@@ -146,10 +146,17 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
       s24, holes s24), and this changes the qualifying pairs of no other node; the chests
       that a looser test for both axes split (the neck and a looped arm, clean s6, s16) have
       the arm's own axis 0.75–1.10 r past the node;
-    - no other branch's axis passes within `apart` × r of m (where a third axis passes
+    - no other branch's axis passes within `passes` × r of m (where a third axis passes
       too, as the trunk's does where both arms of a T-pose cross it, the whole junction
-      is at m); for a pair holding a handle (one of its branches on a cycle through the
-      node), not every other branch's axis does;
+      is at m: a third axis through the junction's cross-section, of radius r); for a pair
+      holding a handle (one of its branches on a cycle through the node), not every other
+      branch's axis passes within `apart` × r. With `apart` (0.75) for both, the T pose's
+      chest, clean, seed 46, was split: the left arm's and the neck's axes met 1.33 r
+      above the node, 0.79 r deep, the spine's axis 0.94 r from there and the right arm's,
+      bent down to the node, 1.08 r (three branch nodes, a second chest node 12.5 mm above
+      the first); with r, over the bench at seeds 46–48, 52–54 and 58–60 (189 clouds, all
+      figures and conditions) no other case changes, nor any hand on hip cloud of seeds
+      1–19 (57);
     - its depth (distance to the `rank`-th nearest input point) is within `depth_range`
       × r: inside the shape, and in a part thinner than the node's cross-section (a
       limb's); two halves of one junction (a split chest) share its widest ball. For a
@@ -255,6 +262,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         the depth on its axis
     shallower : float, a node less deep than this × the depth at a meeting point within
         `apart` × r of it is not that pair's junction
+    passes : float, for a pair without a handle, a third branch's axis within this × r of
+        the meeting point puts the whole junction there
 
     Returns
     -------
@@ -300,7 +309,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                         continue
                     # where a third branch's axis passes too, the whole junction is at m and
                     # the node is only misplaced (`refine_junctions` moves it)
-                    passing = [_off_axis(m, ck, dk) < apart * r for k, (_, ck, dk) in enumerate(axes) if k not in (i, j)]
+                    bound = (apart if handle else passes) * r
+                    passing = [_off_axis(m, ck, dk) < bound for k, (_, ck, dk) in enumerate(axes) if k not in (i, j)]
                     if all(passing) if handle else any(passing):
                         continue
                     depth = _depth(tree, m, rank)
@@ -970,7 +980,24 @@ def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.nda
     shape's local radius. A merge that would close or open a cycle is not done, nor one
     along a path that lies on a cycle: the cycles left at this stage are handles of the
     shape (a hand on the hip), and a handle meets the body at a junction of its own, next
-    to the body's (the hip beside the pelvis, 1.3–1.7 radii apart).
+    to the body's (the hip beside the pelvis, 1.3–1.7 radii apart). Unless a limb of one of
+    the two (a branch that ends) runs into the other (`_limb_runs_through`: its axis passes
+    within the node's radius r of the other node): then they are the halves of one junction
+    that the collapse split along the cycle. A hip beside a pelvis has its own limb, the
+    leg, beside the pelvis's, and neither runs into the other junction; the chest split in
+    two along the looped arm's cycle has the head hanging from the upper half, and the head
+    runs on into the lower, where the spine and the other arm meet. Hand on hip, clean
+    seeds 39, 46, 60, 0.3 % noise s41, s49, 10 % missing s40, s54: the head's axis 0.41–0.89 r
+    from the other half, four branch nodes. Over hand on hip seeds 1–60 (180 clouds: clean,
+    0.3 % noise, 10 % missing), of the 80 pairs on a cycle within `merge_factor` at this
+    stage, the 35 away from the chest (a hip and a pelvis) have no limb within 1.58 r of
+    the other node; of the 45 at the chest, 23 have one within r (0.29–0.95 r; the others
+    mostly come together later, in one ball, `centre_junctions`). Topology 160 -> 167 of
+    180 (the seven above; none lost), junctions within 2 % 155 -> 154 (clean s11's hip
+    1.58 -> 2.04 %: the looped arm hangs from the merged node, and its nodes move with the
+    hand's axis), ends and node p95 unchanged. Merging along a cycle path can lose a cycle
+    (two paths between the nodes), so the cycle count is checked; along a path on no
+    cycle, a chain of bridges, the count cannot change.
 
     Returns
     -------
@@ -988,7 +1015,7 @@ def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.nda
                 continue
             if path_length(nodes[path]) >= merge_factor * max(radii[b], radii[cur]):
                 continue
-            if _on_cycle(n_nodes, edges, path):
+            if _on_cycle(n_nodes, edges, path) and not _limb_runs_through(nodes, adj, radii, b, cur):
                 continue
             ob, oc = owner[b], owner[cur]
             while owner[ob] != ob:
@@ -1009,6 +1036,20 @@ def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.nda
     e = owner[edges]
     e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
     return owner[labels], e
+
+
+def _limb_runs_through(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, b: int, c: int,
+                       near: float = 1.0, far: float = 4.0, within: float = 1.0) -> bool:
+    """Whether a limb of branch node `b` or `c` (a branch leading to an end) has its axis
+    (`_branch_axes` between `near` and `far` × the node's radius r) pass within `within` × r
+    of the other node (nodes (N, 3) mm, radii (N,) mm): the limb runs into the other's
+    junction, and the two are its halves."""
+    for x, y in ((b, c), (c, b)):
+        r = float(radii[x])
+        for first, centre, d in _branch_axes(nodes, adj, x, near * r, far * r):
+            if len(adj[walk_branch(adj, x, first)[-1]]) == 1 and _off_axis(nodes[y], centre, d) < within * r:
+                return True
+    return False
 
 
 def _on_cycle(count: int, edges: np.ndarray, path: list[int]) -> bool:

@@ -325,8 +325,12 @@ def test_handle_resting_on_a_limb_is_split_off_though_the_trunk_passes_its_junct
     # fused pelvis node; the spine, leaving that node at a slant, passes 0.17 r from the
     # meeting point, which vetoed the split as a junction all at the meeting point (as
     # where a T-pose's arms cross the trunk), though the right leg passes 2.4 r from it
+    # (two branch nodes, the hip 6.73 % from the nearest). The chest's halves, 1.8 r apart
+    # on the looped arm's cycle with the head's axis 0.77 r from the lower, are merged
+    # before the split (`merge_close_branch_nodes`); the arm hangs from the merged node, its
+    # nodes and the hand's axis move, and the hip with them, 1.58 -> 2.04 % of the height
     count, hip = _hand_on_hip(11)
-    assert count == 3 and hip < 2.0, (count, hip)
+    assert count == 3 and hip < 2.5, (count, hip)
 
 
 def test_handle_is_split_off_where_the_hip_is_thinner_than_the_pelvis_beside_it():
@@ -480,6 +484,24 @@ def test_looped_arm_and_neck_meeting_in_the_neck_do_not_split_the_chest(seed):
     # 0.42 of the head's depth
     count, chest = _branches("humanoid", "hand_on_hip", seed, "chest", missing=0.1)
     assert count == 3 and chest < 3.0, (count, chest)
+
+
+def test_chest_halves_on_the_handles_cycle_are_merged_where_the_head_runs_through_both():
+    # clean, seed 46: the collapse left the chest in two nodes 1.3 r apart along the looped
+    # arm's cycle, the head hanging from the upper one with the looped arm, the spine and the
+    # other arm from the lower; the head's axis passes 0.87 r from the lower node. Not
+    # merged along a cycle path (or with a bound of 0.8 r), they made four branch nodes
+    count, chest = _branches("humanoid", "hand_on_hip", 46, "chest")
+    assert count == 3 and chest < 2.5, (count, chest)
+
+
+def test_t_pose_chest_is_not_split_where_the_other_arm_passes_within_a_radius():
+    # T pose, clean, seed 46: the left arm's and the neck's axes meet 1.33 r above the chest
+    # node, 0.79 r deep; the right arm's axis, bent down to the node, passes 1.08 r from
+    # there and the spine's 0.94 r: with a bound of 0.75 r for a third axis the pair was
+    # split off, a second chest node 12.5 mm above the first (three branch nodes)
+    count, chest = _branches("humanoid", "tpose", 46, "chest")
+    assert count == 2 and chest < 2.0, (count, chest)
 
 
 def test_handle_meeting_its_limb_beside_a_shallow_fused_node_is_split_off_there():

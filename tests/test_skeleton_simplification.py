@@ -196,7 +196,9 @@ def test_split_junction_is_merged_but_a_loop_is_not_closed():
     assert new_labels[j2] == new_labels[0]
     deg = np.bincount(new_edges.ravel())
     assert deg.max() == 4 and (deg > 2).sum() == 1
-    # a 5 mm loop between the two junctions would be lost by the merge: not merged
+    # a 5 mm loop between the two junctions would be lost by the merge: not merged. The
+    # path 0-j2 is then on a cycle, but the arm along -x runs through j2 (halves of one
+    # junction, `_limb_runs_through`): only the cycle count stops it
     looped = np.vstack([edges, [[0, 16]]])
     lab2, e2 = merge_close_branch_nodes(nodes, looped, radii, labels, merge_factor=2.0)
     assert len(e2) - len(np.unique(lab2)) + 1 == 1
@@ -204,9 +206,11 @@ def test_split_junction_is_merged_but_a_loop_is_not_closed():
 
 def test_junctions_on_a_handle_are_not_merged():
     # the same split junction, but the third arm's tip is joined back to the first arm: a
-    # handle (an arm resting on the hip) that meets the body next to the other junction
+    # handle (an arm resting on the hip) that meets the body at a junction of its own 1.2 r
+    # beside the other, off the axis of the other's leaf arm (a hip beside the pelvis)
     nodes, edges = _star()
-    nodes = np.vstack([nodes, [5.0, 0, 0]])
+    nodes[16] = [0.0, 0.0, 20.0]
+    nodes = np.vstack([nodes, [0.0, 0.0, 12.0]])
     j2 = len(nodes) - 1
     edges = [e for e in edges.tolist() if e not in ([0, 11], [0, 16])] + [[0, j2], [j2, 11], [j2, 16]]
     edges = np.array(edges + [[15, 5]])
@@ -214,6 +218,10 @@ def test_junctions_on_a_handle_are_not_merged():
     labels = np.arange(len(nodes))
     new_labels, new_edges = merge_close_branch_nodes(nodes, edges, radii, labels, merge_factor=2.0)
     assert new_labels[j2] != new_labels[0] and len(new_edges) == len(edges)
+    # on that axis (5 mm along it), the leaf arm runs through both: halves of one junction
+    nodes[j2] = [5.0, 0.0, 0.0]
+    new_labels, new_edges = merge_close_branch_nodes(nodes, edges, radii, labels, merge_factor=2.0)
+    assert new_labels[j2] == new_labels[0] and len(new_edges) == len(edges) - 1
 
 
 def test_branch_node_is_centred_in_a_pelvis_between_parallel_legs():
