@@ -28,7 +28,8 @@ Input rules
   (their ids belong to no node), except the pieces that continue one of its ends across
   a hole (a foot's toes cut off by a gap in the scan), whose skeletons are joined to that
   end (`attach_piece`), and the limbs that a hole cut off at their root (an arm at the
-  shoulder), joined to the body's skeleton as a branch (`join_limb`), and two ends
+  shoulder), joined to the body's skeleton as a branch (`join_limb`), or, with no axis
+  of their own, at the body's nearest node (`join_blob`: a head cut off at the neck), and two ends
   facing each other across a hole through a limb on a loop are joined (`join_facing_ends`,
   after the pieces), and so is an end that such a hole left facing the body
   (`join_stumps`); the branch nodes the joins made are then centred in their junctions'
@@ -456,13 +457,16 @@ def _next_link(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges
     right ankle's end (10.6 mm, 104 degrees off the shin, so no continuation of it), lay
     beside the left foot's end (24.4 mm, 89 degrees off) and were taken for its
     continuation (the left foot's end lost: 14.5 %); as a limb they join the right ankle's
-    end, 10.6 mm away (end error 1.8 %)."""
+    end, 10.6 mm away (end error 1.8 %). A piece with no axis (`join_blob`) is asked last,
+    only when neither offers a link for it."""
     best = None
     body = _body(points, node_of)
     for c, (ids, (pn, pe, pr, pl, _)) in pieces.items():
-        for link in (attach_piece(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, attach_factor),
-                     join_limb(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, pr, attach_factor,
-                               body)):
+        tip = attach_piece(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, attach_factor)
+        limb = join_limb(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, pr, attach_factor, body)
+        blob = join_blob(node_of, nodes, edges, radii, points[ids], pn, pe, pr, attach_factor, body) \
+            if tip is None and limb is None else None
+        for link in (tip, limb, blob):
             if link is not None and (best is None or link.gap < best[1].gap):
                 best = (c, link)
     return best
@@ -577,7 +581,14 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
 
     - is below `attach_factor` × r, and the main skeleton's points facing the end (those
       within gap + r of the end's points) lie in front of it: their centroid within
-      `LIMB_CONE` of the piece's axis (from the node ≈ 2 r back to the end), or
+      `LIMB_CONE` of the piece's axis (from the node ≈ 2 r back to the end), or of the
+      axis read without the end node, from its neighbour (`_inner_cos`): the collapse can
+      leave a piece's end on a sliver of the cut's rim, whose last edge bends the axis
+      (T pose with 10 % missing, seed 50: the left arm cut off at the shoulder, 2337
+      points, its end node holding 19 points 11.5 mm beside the neighbour's line, which
+      holds 224; the axis to it 40 degrees off the arm, the chest's facing points 106
+      degrees off it, 8.8 mm = 1.22 r away; read from the neighbour they lie in front, the
+      arm joins the chest and the left hand's end is at its tip, 55.5 -> 0.09 %), or
     - is shorter than the piece (its path's length), with that centroid within
       `ATTACH_CONE` of the axis: a wide hole across the root of a straight limb, as in
       `attach_piece`; or shorter than the branch of the main skeleton's end that the
@@ -684,7 +695,8 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         rim = points[main[np.unique(near[gaps <= gap + r])]]
         cos = _cos(axis, rim.mean(0) - piece_nodes[p])
         b0 = int(node_of[main[near[int(np.argmin(gaps))]]])
-        if not (gap < attach_factor * r and cos >= np.cos(LIMB_CONE)):
+        inner = _inner_cos(piece_nodes, padj, piece_radii, p, rim.mean(0))
+        if not (gap < attach_factor * r and max(cos, inner) >= np.cos(LIMB_CONE)):
             hit = main[tree.query(piece_nodes[p])[1]]
             readings = [(cos, b0, gap), (_cos(axis, points[hit] - piece_nodes[p]), int(node_of[hit]), gap)]
             ahead = _axis_hit(points[main], tree, piece_nodes[p], axis)
@@ -703,6 +715,78 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         return None
     _, b0, p, gap = best
     return Link(_snap(nodes, deg, radii, b0), p, gap)
+
+
+def join_blob(node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
+              piece_points: np.ndarray, piece_nodes: np.ndarray, piece_edges: np.ndarray,
+              piece_radii: np.ndarray, attach_factor: float, body: tuple[np.ndarray, cKDTree]) -> Link | None:
+    """Where a piece with no axis of its own, that neither continues an end nor joins as a
+    limb, joins the main skeleton: the tip of a limb whose whole stalk a hole took.
+
+    A piece whose skeleton is a path shorter than its radius r (the larger radius of an end
+    node and its neighbour) has no axis to face the body with, so `join_limb` cannot read
+    what it faces, and `attach_piece` takes it only within `attach_factor` r of an end
+    (that end's lost tip). When a hole takes a limb's stalk down to the root, no end is
+    left to continue: the piece is joined to the main node that owns the body point
+    nearest its points (snapped to a node of valence ≠ 2 within twice that node's radius,
+    `_snap`: the junction of the limbs that meet there) when that gap is below
+    `attach_factor` r, at the piece's end node nearest that point. Asked only when
+    neither of the others offers a link for the piece: the nearest body point may lie on
+    another limb (T pose with 10 % missing, seed 48: a 110-point piece of the left shin,
+    4 mm long, lies 20.8 mm from the right shin and 21.1 mm below the left thigh's end,
+    whose tip `attach_piece` reads it as; joined to the right shin, 6 ends).
+
+    Measured (bench figures, 20k points, 10 % missing): wave seed 50, a hole round the
+    neck cut the head off (1869 points, two nodes 6 mm apart across it, r = 17.4 mm), the
+    chest's points 14.1 mm (0.81 r) away, the body's neck stub gone: left out, 4 ends and
+    the head's end 26.5 % of the height off; joined at the chest, 5 ends, 2 branch nodes,
+    head end 3.0 % (the top of the head is in the hole too: its nearest point 3.4 %).
+
+    Parameters
+    ----------
+    node_of : (n,) main skeleton node of each point (−1 none)
+    nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm, the main skeleton
+    piece_points : (m, 3) mm ; piece_nodes : (M, 3) mm ; piece_edges : (F, 2) ;
+    piece_radii : (M,) mm, the piece's skeleton
+    attach_factor : float, largest gap in units of r
+    body : the rows of `points` with a node and their k-d tree (`_body`)
+
+    Returns
+    -------
+    Link (main node, piece end node, gap mm), or None.
+    """
+    m = len(piece_nodes)
+    if not _is_path(m, piece_edges) or m < 2:
+        return None
+    padj = adjacency_sets(m, piece_edges)
+    ends = [v for v in range(m) if len(padj[v]) == 1]
+    r = float(max(max(piece_radii[e], piece_radii[next(iter(padj[e]))]) for e in ends))
+    length = float(np.linalg.norm(np.diff(piece_nodes[piece_edges], axis=1), axis=2).sum())
+    main, tree = body
+    gaps, near = tree.query(piece_points)
+    i = int(np.argmin(gaps))
+    if not (length < r and gaps[i] < attach_factor * r):
+        return None
+    nearest = tree.data[near[i]]
+    p = min(ends, key=lambda e: float(np.linalg.norm(piece_nodes[e] - nearest)))
+    deg = np.bincount(edges.ravel(), minlength=len(nodes))
+    return Link(_snap(nodes, deg, radii, int(node_of[main[near[i]]])), p, float(gaps[i]))
+
+
+def _inner_cos(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, end: int,
+               target: np.ndarray) -> float:
+    """Cosine of the angle between the axis of an end node's branch read without the end node
+    (from the node ≈ 2 r back of its neighbour q to q, `_end_axis` on the branch cut at q)
+    and the way from q to `target` (3,) mm; −1 when q is the branch's only other node or
+    has other neighbours."""
+    q = next(iter(adj[end]))
+    if len(adj[q]) != 2:
+        return -1.0
+    cut = [set(a) for a in adj]
+    cut[q].discard(end)
+    cut[end] = set()
+    axis, _ = _end_axis(nodes, cut, radii, q)
+    return _cos(axis, target - nodes[q])
 
 
 def _axis_hit(body: np.ndarray, tree: cKDTree, end: np.ndarray, axis: np.ndarray) -> int | None:
@@ -861,7 +945,13 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     of any node off e's branch (end to the first node of valence ≠ 2) is below
     `attach_factor` × r (r the larger radius of e and its neighbour), and those points
     within gap + r of e's lie in front of it, their centroid within `LIMB_CONE` of e's axis
-    (from the node ≈ 2 r back). e is joined to the node owning the point nearest the gap, or
+    (from the node ≈ 2 r back); or, as in `attach_piece`'s and `join_limb`'s second case
+    (a wide hole across a straight limb), the gap is shorter than e's branch and that
+    centroid lies within `ATTACH_CONE` of the axis (hand_on_hip with 10 % missing, seed
+    47: a hole took the left forearm's lower half, the hand still on the hip; the forearm's
+    end faced the trunk at the hip 24.8 mm = 3.70 r away, 5 degrees off its axis, on a
+    112 mm branch: 5 ends and no cycle; joined, 4 ends and the loop, the hip still fused
+    into the pelvis). e is joined to the node owning the point nearest the gap, or
     to the nearest node of valence ≠ 2 within twice its radius (`_snap`): the chest's
     junction, or the end across the cut. Ends are taken in order; an end joined to is no
     end any more.
@@ -905,7 +995,8 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         if len(own) == 0 or not r > 0:
             continue
         mine = set(walk_branch(adj, e, nb)[:-1])
-        reach = float(np.linalg.norm(points[own] - nodes[e], axis=1).max()) + attach_factor * r
+        axis, length = _end_axis(nodes, adj, radii, e)
+        reach = float(np.linalg.norm(points[own] - nodes[e], axis=1).max()) + max(attach_factor * r, length)
         other = rows[np.asarray(tree.query_ball_point(nodes[e], reach), np.int64)]
         other = other[~np.isin(labels[other], list(mine))]
         if len(other) == 0:
@@ -913,8 +1004,9 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         gaps, near = cKDTree(points[other]).query(points[own])
         gap = float(gaps.min())
         rim = points[other[np.unique(near[gaps <= gap + r])]]
-        axis, _ = _end_axis(nodes, adj, radii, e)
-        if gap >= attach_factor * r or _cos(axis, rim.mean(0) - nodes[e]) < np.cos(LIMB_CONE):
+        cos = _cos(axis, rim.mean(0) - nodes[e])
+        if not (gap < attach_factor * r and cos >= np.cos(LIMB_CONE)
+                or gap < length and cos >= np.cos(ATTACH_CONE)):
             continue
         deg = np.array([len(a) for a in adj])
         b = _snap(nodes, deg, radii, int(labels[other[near[int(np.argmin(gaps))]]]), mine | {e})

@@ -172,6 +172,8 @@ def test_a_limb_tip_cut_off_by_a_hole_is_joined_to_its_end():
     # A 25 mm slab missing across one arm of the Y, 60–35 mm short of the arm's end, cuts
     # its tip off: D has a second, small component. Its skeleton continues the arm's end,
     # so the arm ends at its cap's centre (200, 0, 600) instead of at the edge of the hole.
+    # `attach_piece` joins it; without it another join does (`join_limb`), so the rule
+    # alone is tested on T pose with 10 % missing, seed 4, in test_skeleton_pieces.py.
     pts = capsule_union(Y_SHAPE, 4000, seed=5)
     a, b = np.array([0.0, 0.0, 400.0]), np.array([200.0, 0.0, 600.0])
     u = (b - a) / np.linalg.norm(b - a)
@@ -208,7 +210,9 @@ def test_branch_nodes_leave_a_far_anchor_for_their_normal_lines():
 def test_a_thin_limb_cut_across_by_a_wide_hole_is_joined_to_its_end():
     # A Y with arms of radius 12; a 60 mm slab (5 radii, more than `attach_factor`) is
     # missing across one arm, 130–70 mm short of its end. The tip lies on the arm's axis
-    # beyond the gap, which is shorter than the arm left on the body, so it is joined.
+    # beyond the gap, which is shorter than the arm left on the body, so it is joined
+    # (`attach_piece`'s wide case; the shape is joined without that case too, so the rule
+    # alone is tested on rest with 10 % missing, seed 44, in test_skeleton_pieces.py).
     shape = [((0, 0, 0), (0, 0, 300), 30.0), ((0, 0, 300), (177, 0, 477), 12.0), ((0, 0, 300), (-177, 0, 477), 12.0)]
     pts = capsule_union(shape, 8000, seed=6)
     a, b = np.array([0.0, 0.0, 300.0]), np.array([177.0, 0.0, 477.0])
@@ -226,7 +230,9 @@ def test_a_thin_limb_cut_across_by_a_wide_hole_is_joined_to_its_end():
 def test_a_ring_cut_across_by_a_hole_stays_a_ring():
     # A 50 mm slab missing across a ring (core radius 200, tube 20): D stays in one piece,
     # its skeleton is a path whose two ends face each other across the gap (about 10
-    # degrees off their axes). Joined, it is one cycle on the core circle again.
+    # degrees off their axes). Joined, it is one cycle on the core circle again
+    # (`join_facing_ends`, or `join_stumps` without it: the rule alone is tested on hand
+    # on hip with 10 % missing, seed 6, in test_skeleton_pieces.py).
     pts = torus(200.0, 20.0, 4000, seed=2)
     pts = pts[~((pts[:, 0] > 0) & (np.abs(pts[:, 1]) < 25.0))] + OFFSET
     res = run_extraction(pts)

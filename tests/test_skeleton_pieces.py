@@ -157,8 +157,22 @@ def test_toes_that_face_an_ankle_s_end_across_a_wide_hole_continue_it():
     # (once the shin, a piece too, is joined). They point at the ankle's end (5 degrees
     # off their axis) at right angles to the shin, and are too short (1 mm) for the
     # in-line case of a limb: they were left out (end error 8.8 %). The ankle's branch is
-    # longer than the gap: joined there, the left foot's end is at its tip.
-    _assert_piece_joined("wave", 14, 136, (5, 2, 0), ("l_foot_end",))
+    # longer than the gap: joined there, the left foot's end is at its tip. They also lie
+    # 23.8 mm behind the right foot's end, where `attach_piece` takes them (the in-line
+    # case reaches only 4.3 r): without `_stump`, or with `join_limb` asked only when no
+    # end takes a piece (b7ac69d), they became that end's continuation, the right foot's
+    # end lost (9.8 % of the height off).
+    _assert_piece_joined("wave", 14, 136, (5, 2, 0), ("l_foot_end", "r_foot_end"))
+
+
+def test_a_hand_cut_off_across_a_wide_hole_continues_the_forearm_s_end():
+    # Humanoid at rest, 10 % missing (seed 44): a hole across the right wrist leaves the
+    # hand's tip a 70-point piece 23.5 mm (4.76 r) beyond the forearm's end, more than
+    # `attach_factor` r, but 4 degrees off the forearm's axis and nearer than its 127 mm
+    # branch is long: `attach_piece`'s wide case joins it (without it the right hand's end
+    # is 9.3 % of the height off). The Y of test_skeleton_extract.py cut by a 60 mm slab
+    # is joined by `join_limb` too, so it does not tell.
+    _assert_piece_joined("rest", 44, 70, (5, 2, 0), ("r_hand_end",))
 
 
 def test_a_piece_behind_an_end_whose_last_edge_is_degenerate_is_not_attached():
@@ -304,3 +318,41 @@ def test_an_arm_whose_axis_points_at_the_head_does_not_take_its_end():
     # head's end would be the arm's root: a limb joins no end it does not continue.
     fig, res = _holed("wave", 8)
     assert _end_gap(res.skeleton, fig, "head_end") < 2.0
+
+
+def test_a_head_cut_off_at_the_neck_with_no_axis_of_its_own_joins_the_chest():
+    # Waving humanoid, 10 % missing (seed 50): a hole round the neck cuts the head off
+    # (1869 points); its skeleton is two nodes 6 mm apart across it, shorter than its
+    # radius (17.4 mm), so it has no axis to face the body with, and the body has no neck
+    # stub pointing at it. It lies 14.1 mm (0.81 r) from the chest's points: joined there
+    # (the figure's 5 ends); left out, 4 ends and the head's points skipped.
+    fig, res = _holed("wave", 50)
+    assert 1869 in res.component_sizes and len(res.skipped_points) == 0
+    assert _topology(res.skeleton) == (5, 2, 0)
+    assert _junction_gap(res.skeleton, fig, "chest") < 2.0
+
+
+def test_an_arm_whose_cut_end_node_holds_a_sliver_of_the_rim_joins_the_chest():
+    # T pose, 10 % missing (seed 50): a hole at the left shoulder cuts the arm off (2337
+    # points). The collapse left its root end on a sliver of the cut's rim (19 points,
+    # 11.5 mm beside the node behind it, which holds 224), so the axis read to that end
+    # points 40 degrees off the arm and the chest's facing points lie 106 degrees off it.
+    # Read without that node the arm faces the chest (8.8 mm, 1.22 r): joined, the left
+    # hand has its end (left out, 55.5 % of the height off).
+    fig, res = _holed("tpose", 50)
+    assert 2337 in res.component_sizes and len(res.skipped_points) == 0
+    assert _topology(res.skeleton) == (5, 2, 0)
+    assert _end_gap(res.skeleton, fig, "l_hand_end") < 2.0
+
+
+def test_a_forearm_end_facing_the_hip_across_a_wide_hole_closes_the_loop():
+    # Hand on hip, 10 % missing (seed 47): a hole took the left forearm's lower half, but
+    # the hand still rests on the hip, so the cloud is one piece. The forearm's end faces
+    # the trunk at the hip 24.8 mm (3.70 r) away, more than `attach_factor` r, the facing
+    # points 5 degrees off its axis and nearer than its 112 mm branch is long: the wide
+    # case of `attach_piece` seen from a stump. Joined, the loop is back (4 ends, 1 cycle;
+    # left, 5 ends and none). The hip stays fused into the pelvis (2 branch nodes).
+    fig, res = _holed("hand_on_hip", 47)
+    s = res.skeleton
+    assert res.component_sizes == [20000]
+    assert len(s.ends()) == 4 and s.cycle_count() == 1
