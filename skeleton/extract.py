@@ -506,7 +506,9 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     56.8 mm away, 83 degrees off the neck) and 3.68 radii of the elbow's end (29.7 mm at
     20 degrees); taken by gap / r it became the head's continuation, head end 18.5 %, and
     now continues the arm; over seeds 1-15 with 10 % missing no other piece had two ends
-    to choose from whose two orders differ).
+    to choose from whose two orders differ). Wave seed 14 no longer tells them apart (the
+    later rules); hand_on_hip seed 48 does: by gap / r the right foot's end was lost
+    (13.5 % of the height off).
     "Beyond" is read on the branch's axis, not on the end's last edge: the collapse can
     leave an end on top of its neighbour (wave with 10 % missing, seed 6: the head's end),
     whose edge then points anywhere, and the raised arm that a hole had cut off at the

@@ -356,3 +356,30 @@ def test_a_forearm_end_facing_the_hip_across_a_wide_hole_closes_the_loop():
     s = res.skeleton
     assert res.component_sizes == [20000]
     assert len(s.ends()) == 4 and s.cycle_count() == 1
+
+
+def test_a_leg_cut_off_at_the_hip_joins_where_the_body_nearest_its_end_node_lies():
+    # Waving humanoid, 10 % missing (seed 48): a hole round the left hip cuts the leg off
+    # (2696 points). The body point nearest its upper end node lies within 30 degrees of
+    # its axis and the gap is shorter than the leg: read there (062182b), the leg joins
+    # the trunk above the crotch; without that reading it was left out (4 ends, 1 branch
+    # node, pelvis 20 % of the height off).
+    fig, res = _holed("wave", 48)
+    assert 2696 in res.component_sizes and len(res.skipped_points) == 0
+    assert _topology(res.skeleton) == (5, 2, 0)
+    assert _junction_gap(res.skeleton, fig, "pelvis") < 2.0
+    assert _end_gap(res.skeleton, fig, "l_foot_end") < 2.0
+
+
+def test_a_foot_fragment_joins_its_own_shin_not_the_other_foot_s_end():
+    # Hand on hip, 10 % missing (seed 48): holes cut the left leg below the knee and above
+    # the ankle; the shin (210 points) continues the thigh's end, and a 38-point fragment
+    # of the foot lies 20.8 mm in front of the shin's end, on its axis (`_stump`), and
+    # 22.0 mm from the right foot's end. It joins the shin across the smaller gap. Without
+    # `_stump`, with `join_limb` asked only when no end takes the piece, or with
+    # `attach_piece` choosing its end by gap / r (b7ac69d) it became the right foot's
+    # continuation: that foot's end lost (13.5-50.6 % of the height off).
+    fig, res = _holed("hand_on_hip", 48)
+    assert {210, 38} <= set(res.component_sizes)
+    assert _topology(res.skeleton) == (4, 3, 1)
+    assert _end_gap(res.skeleton, fig, "r_foot_end") < 2.0
