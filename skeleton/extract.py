@@ -706,9 +706,7 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
                 wide = float(np.linalg.norm(piece_points[own] - points[main[ahead]], axis=1).min())
                 if wide >= attach_factor * r:
                     readings.append((1.0, int(node_of[main[ahead]]), wide))
-            b0 = next((b for c, b, g in readings if c >= np.cos(ATTACH_CONE)
-                       and g < max(length, _stump(nodes, adj, radii, b, piece_nodes[p]))
-                       and not _takes_end(nodes, adj, deg, radii, b, piece_nodes[p])), -1)
+            b0 = _first_reading(nodes, adj, deg, radii, readings, length, piece_nodes[p])
             if b0 < 0:
                 continue
         if best is None or gap / r < best[0]:
@@ -830,7 +828,7 @@ def _takes_end(nodes: np.ndarray, adj: list[set[int]], deg: np.ndarray, radii: n
     it does not continue: `tip` (mm), the limb's end, not beyond that end on its axis
     (`_stump`). Such a join takes the end's limb for the root of the new one."""
     b = _snap(nodes, deg, radii, b0)
-    return bool(deg[b] == 1 and not _stump(nodes, adj, radii, b, tip) > 0)
+    return bool(deg[b] == 1 and not _stump(nodes, adj, radii, b, tip)[0] > 0)
 
 
 def _snap(nodes: np.ndarray, deg: np.ndarray, radii: np.ndarray, b0: int, mine: set[int] = frozenset()) -> int:
@@ -1057,15 +1055,34 @@ def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points
         yield e, r, own, gaps, near
 
 
-def _stump(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, v: int, tip: np.ndarray) -> float:
-    """Length (mm) of the branch of the end that node v is or is next to, when `tip` (mm)
-    lies beyond that end on its axis (from the node ≈ 2 r back, as `attach_piece` reads
-    it); 0 otherwise."""
+def _stump(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, v: int,
+           tip: np.ndarray) -> tuple[float, int]:
+    """Length (mm) of the branch of the end that node v is or is next to, and that end, when
+    `tip` (mm) lies beyond that end on its axis (from the node ≈ 2 r back, as `attach_piece`
+    reads it); (0, −1) otherwise."""
     for e in [v, *sorted(adj[v])]:
         if len(adj[e]) == 1:
             axis, length = _end_axis(nodes, adj, radii, e)
-            return length if (tip - nodes[e]) @ axis > 0 else 0.0
-    return 0.0
+            return (length, e) if (tip - nodes[e]) @ axis > 0 else (0.0, -1)
+    return 0.0, -1
+
+
+def _first_reading(nodes: np.ndarray, adj: list[set[int]], deg: np.ndarray, radii: np.ndarray,
+                   readings: list[tuple[float, int, float]], length: float, tip: np.ndarray) -> int:
+    """The body node where `join_limb`'s in-line case joins a piece whose end node is at
+    `tip` (mm), from the first of its `readings` (cosine to the axis, body node, gap mm)
+    within `ATTACH_CONE`, nearer than the piece is long (`length`, mm) or than the stump it
+    continues (`_stump`), and taking no end (`_takes_end`); −1 when none does. Taken
+    because it continues a stump (the gap at least the piece's length), the piece joins
+    that stump's end, as `attach_piece` joins the continuation of an end: joined at the
+    node beside it, the end stays a spur (wave with 10 % missing, seed 46: the left toes,
+    187 points, read at a shin node 14 mm above the ankle's end across 23.5 mm: 6 ends
+    and 3 branch nodes)."""
+    for c, b, g in readings:
+        stump, end = _stump(nodes, adj, radii, b, tip)
+        if c >= np.cos(ATTACH_CONE) and g < max(length, stump) and not _takes_end(nodes, adj, deg, radii, b, tip):
+            return b if g < length else end
+    return -1
 
 
 def _is_path(count: int, edges: np.ndarray) -> bool:

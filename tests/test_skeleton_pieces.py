@@ -383,3 +383,12 @@ def test_a_foot_fragment_joins_its_own_shin_not_the_other_foot_s_end():
     assert {210, 38} <= set(res.component_sizes)
     assert _topology(res.skeleton) == (4, 3, 1)
     assert _end_gap(res.skeleton, fig, "r_foot_end") < 2.0
+
+
+def test_toes_joined_as_the_continuation_of_a_stump_join_its_end_not_the_node_beside_it():
+    # Waving humanoid, 10 % missing (seed 46): the left toes (187 points) are cut off in
+    # front of the ankle, 23.5 mm from the body, more than the toes are long, and are
+    # joined because they continue the ankle's stump (`_stump`). The reading found a shin
+    # node 14 mm above the ankle's end, more than twice its radius: joined there, the end
+    # stayed a spur (6 ends, 3 branch nodes). Joined to the stump's end, the figure's 5, 2.
+    _assert_piece_joined("wave", 46, 187, (5, 2, 0), ("l_foot_end",))
