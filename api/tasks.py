@@ -115,7 +115,7 @@ class SkeletonParams(JobParams):
     k: int | None = Field(None, ge=4, le=64, description="kNN size; default 0.02 n clamped to [8, 12]")
     components: Literal["largest", "all", "error"] = "largest"
     fill_holes: bool = Field(False, description="fill the scan's holes with helper points first "
-                             "(skeleton.holes; thresholds in mean spacings, for evenly sampled clouds)")
+                             "(skeleton.holes; off by default: it can put shells round thin parts, such as ears)")
     max_points: int | None = Field(None, ge=100, description="extract from at most this many points, "
                                    "drawn at random (a merged scan often has 10x what a skeleton needs)")
     seed: int = Field(0, ge=0, description="of the random subsample")

@@ -215,11 +215,12 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
         Fill the cloud's holes with helper points first (`skeleton.holes.fill_points`).
         Over the 63 clouds with 10 % missing of bench seeds 34-42 (20k points): topology
         58 -> 62 of 63, junctions within 2 % 32 -> 43, ends 47 -> 55 (`skeleton.holes`);
-        seeds 25-33: 56 -> 60, 35 -> 42, 52 -> 55. Off by default: its thresholds are in
-        units of the mean spacing, so a cloud of uneven density has "holes" where it is
-        sparse (TOSCA dog0's vertices, nearest-neighbour distances 0.13-1.28 mm from the
-        5th to the 95th percentile: 527 fill points and a cycle), and hand on hip holes s18
-        splits its chest (4 branch nodes).
+        seeds 25-33: 56 -> 60, 35 -> 42, 52 -> 55. Off by default: the Poisson surface
+        puts shells round parts thinner than its octree cells (TOSCA dog0's ears and tail:
+        562 fill points, and the ear shells pull the head's end between the ears, 31.9 % of
+        the height from the snout), and on hand on hip holes s18 the fill smoothed across
+        the armpit's crease, up to 3.3 mm inside the surface, splits the chest (4 branch
+        nodes).
 
     Returns
     -------
