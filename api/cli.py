@@ -405,7 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--k", type=int, help="neighbours (default 0.02 n clamped to [8, 12])")
     k.add_argument("--components", default="largest", choices=["largest", "all", "error"])
     k.add_argument("--fill-holes", action="store_true",
-                   help="fill the scan's holes with helper points first (skeleton.holes; off by default: it can put shells round thin parts, such as ears)")
+                   help="fill the scan's holes with helper points first (skeleton.holes; off by "
+                        "default: it can put shells round thin parts, such as ears)")
     k.add_argument("--preview", help="PNG drawing the skeleton over the cloud")
     k.set_defaults(run=cmd_skeleton)
 
