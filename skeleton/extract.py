@@ -548,7 +548,7 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
         return None
     pdeg = np.bincount(piece_edges.ravel(), minlength=m) if len(piece_edges) else np.zeros(m, int)
     piece_ends = np.nonzero(pdeg <= 1)[0]
-    extent = float(np.linalg.norm(np.diff(piece_nodes[piece_edges], axis=1), axis=2).sum())
+    extent = _length(piece_nodes, piece_edges)
     adj = adjacency_sets(len(nodes), edges)
     tree = cKDTree(piece_points)
     best = None
@@ -689,7 +689,7 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     padj = adjacency_sets(m, piece_edges)
     adj = adjacency_sets(len(nodes), edges)
     main, tree = _body(points, node_of) if body is None else body
-    length = float(np.linalg.norm(np.diff(piece_nodes[piece_edges], axis=1), axis=2).sum())
+    length = _length(piece_nodes, piece_edges)
     deg = np.bincount(edges.ravel(), minlength=len(nodes))
     best = None
     for p, r, own, gaps, near in _end_gaps(padj, piece_radii, piece_labels, piece_points, tree):
@@ -762,7 +762,7 @@ def join_blob(node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray, radii: 
     padj = adjacency_sets(m, piece_edges)
     ends = [v for v in range(m) if len(padj[v]) == 1]
     r = float(max(max(piece_radii[e], piece_radii[next(iter(padj[e]))]) for e in ends))
-    length = float(np.linalg.norm(np.diff(piece_nodes[piece_edges], axis=1), axis=2).sum())
+    length = _length(piece_nodes, piece_edges)
     main, tree = body
     gaps, near = tree.query(piece_points)
     i = int(np.argmin(gaps))
@@ -1084,6 +1084,11 @@ def _first_reading(nodes: np.ndarray, adj: list[set[int]], deg: np.ndarray, radi
         if c >= np.cos(ATTACH_CONE) and g < max(length, stump) and not _takes_end(nodes, adj, deg, radii, b, tip):
             return b if g < length else end
     return -1
+
+
+def _length(nodes: np.ndarray, edges: np.ndarray) -> float:
+    """Total length (mm) of the edges (E, 2) between `nodes` (N, 3) mm."""
+    return float(np.linalg.norm(np.diff(nodes[edges], axis=1), axis=2).sum())
 
 
 def _is_path(count: int, edges: np.ndarray) -> bool:

@@ -281,7 +281,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
             r = float(radii[b])
             axes = _branch_axes(nodes, adj, b, near * r, far * r)
             looped = {f: _on_cycle(len(nodes), edges, [b, f]) for f, _, _ in axes}
-            limb = {f: len(adj[walk_branch(adj, b, f)[-1]]) == 1 for f, _, _ in axes}
+            limb = {f: _leads_to_end(adj, b, f) for f, _, _ in axes}
             ball = here = None
             for i in range(len(axes)):
                 for j in range(i + 1, len(axes)):
@@ -1047,9 +1047,15 @@ def _limb_runs_through(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray
     for x, y in ((b, c), (c, b)):
         r = float(radii[x])
         for first, centre, d in _branch_axes(nodes, adj, x, near * r, far * r):
-            if len(adj[walk_branch(adj, x, first)[-1]]) == 1 and _off_axis(nodes[y], centre, d) < within * r:
+            if _leads_to_end(adj, x, first) and _off_axis(nodes[y], centre, d) < within * r:
                 return True
     return False
+
+
+def _leads_to_end(adj: list[set[int]], b: int, first: int) -> bool:
+    """Whether the branch from node `b` through its neighbour `first` ends at an end node
+    (valence 1): a limb, not a way on to another junction."""
+    return len(adj[walk_branch(adj, b, first)[-1]]) == 1
 
 
 def _on_cycle(count: int, edges: np.ndarray, path: list[int]) -> bool:
