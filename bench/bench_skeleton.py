@@ -75,8 +75,9 @@ for every pose at one seed, so count fixed seeds as well as cases. Session 8 dev
 1-33; its contraction change was measured on 1-39 (747 cases: topology 722 -> 730), its
 three rules of pieces and junctions were held out of 34-42. Session 9 developed on 1-42
 and held out 43-60 (topology 357 -> 361 of 378; the optional hole fill, 43-48: 117 -> 121
-of 126) and hand on hip 61-75 (37 -> 38 of 45). Validate on 61 and up (hand on hip alone:
-76 and up).
+of 126) and hand on hip 61-75 (37 -> 38 of 45). Session 10 developed on 1-60 and held out
+61-75 (topology 302 -> 304 of 315) and hand on hip 76-90 (36 -> 41 of 45). Validate on 76
+and up (hand on hip alone: 91 and up).
 """
 from __future__ import annotations
 
