@@ -38,7 +38,9 @@ are not connected on the surface stay apart. The steps:
    a head that a hole or the noise shortened; its length plus its end's radius against
    `prune_factor` × it when its points stick out beyond the junction's), or holding fewer
    than `support_fraction` × the median points of the leaf branches, and gives its points
-   to the junction. Lengths are measured between the nodes' contracted positions (a strip
+   to the junction; then a round part holding `keep_share` of the points that lies in a
+   node beyond all its branches (a head the collapse folded into the chest junction) gets
+   a leaf of its own. Lengths are measured between the nodes' contracted positions (a strip
    of surface that the collapse left hanging sits on the axis there, but on the surface
    once refined); the local radius is the largest radius among the junction and its other
    neighbours. `zip_spurious_cycles` closes up a
@@ -137,6 +139,11 @@ class SimplificationParams:
 #: Cycles scoring below this × `cycle_factor` before pruning may be zipped after it
 #: (`prune_short_branches`' rings): the radii that pruning leaves move a score by ~10 %.
 RING_MARGIN = 1.25
+
+#: A part hidden in a node is round when the smallest principal spread (standard deviation)
+#: of its points is at least this × the largest (`_hidden_leaves`): a hemispherical shell
+#: gives 0.5, the hidden heads measured 0.61-0.76, a dog's ear 0.16.
+ROUND_SPREAD = 0.5
 
 #: Half-width of the segments from a cycle's centre to its nodes that look for the shape's
 #: wall (`ring_is_open`), in mean nearest-neighbour distances.
@@ -513,6 +520,13 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     Shortest first, one at a time, until none is left; the removed nodes' points go to the
     junction. A component that is a single path is never shortened.
 
+    Last, given the `points` and a `keep_share`, a part of the shape that no leaf stands
+    for gets one (`_hidden_leaves`): the points of a node that lie beyond it away from all
+    its branches, when they hold `keep_share` of the points and are round (a head, not an
+    ear). The collapse can fold a head into the junction below it, so that it is no leaf at
+    all (the crouch, whose head sits just above its chest), or leave it a leaf that the
+    rules above remove and whose points go to the junction (see `_hidden_leaves`).
+
     Parameters
     ----------
     nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm ; labels : (n,) node of each point
@@ -521,11 +535,12 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     rings : (N,) bool, optional, nodes on the cycles that `zip_spurious_cycles` may close
         (`narrow_cycle_nodes` with `RING_MARGIN` × `cycle_factor`); none when omitted
     points : (n, 3) mm, optional, the input points of `labels`; without them the end
-        radius rule is off
+        radius rule and the hidden leaves are off
 
     Returns
     -------
-    labels : (n,) int64, node of each point after pruning (indices into the N nodes)
+    labels : (n,) int64, node of each point after pruning (indices into the N nodes, and
+        N, N + 1, ... for the leaves `_hidden_leaves` adds)
     edges : (E', 2) int64, remaining edges
     """
     n_nodes = len(nodes)
@@ -567,9 +582,71 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
             owner[v] = junction
             mass[junction] += mass[v]
             mass[v] = 0.0
-    kept_edges = np.array(sorted({(min(a, b), max(a, b)) for a in range(n_nodes) for b in adj[a]}),
+    out = owner[labels]
+    if points is not None and keep_share > 0:
+        out = _hidden_leaves(nodes, adj, out, points, keep_share)
+    kept_edges = np.array(sorted({(min(a, b), max(a, b)) for a in range(len(adj)) for b in adj[a]}),
                           np.int64).reshape(-1, 2)
-    return owner[labels], kept_edges
+    return out, kept_edges
+
+
+def _hidden_leaves(nodes: np.ndarray, adj: list[set[int]], node_of: np.ndarray, points: np.ndarray,
+                   share: float) -> np.ndarray:
+    """Give a part that the collapse folded into a node its own leaf.
+
+    The points of node v that lie beyond it away from every one of its branches (their
+    offset from v makes an angle of at least 90 degrees with the direction to each
+    neighbour) are, where v is a junction or a bend, a few points of its cross-section on
+    either side. When they hold at least `share` of all the points and are round
+    (`_is_round`: they spread in all three directions) they are a part of the shape that no
+    branch stands for, and they become a new leaf node of v (appended to `adj`, numbered
+    from len(adj) on). A node next to an end is left alone: what lies beyond a limb's last
+    stretch is its tip, which `skeleton.ends.refine_ends` finds.
+
+    Measured on the nodes left after pruning (bench_skeleton, 20k points), the heads lost:
+    the crouch with 0.3 % noise, seeds 73 and 75, where the collapse drew the chest junction
+    into the head ball (the node holds 23 and 18 % of the points, 6.5 and 6.9 % of them
+    beyond it, round 0.63 and 0.76) and no leaf stood for the head (4 ends, head end 78 % of
+    the height away); the crouch with 10 % missing, seeds 46 and 65, and the rest pose with
+    noise, seed 62, whose head leaves the rules above removed (1.97 r and 9.5 %; two leaves
+    of 184 and 13 points; 1.9 r and 2.3 % beyond a neck node holding 15 %): 7.2, 6.1 and
+    7.6 % beyond the node, round 0.61-0.68. All five get their head end (0.8-2.2 %, 5 ends,
+    2 branch nodes). No other node of those five clouds has 3 % beyond it. Of
+    TOSCA's dog0 (20k of its vertices) an ear beside the neck holds 4.4 % (a flap, 0.16) and
+    the head beside its 17-point end node 10 % (0.68); of the horse1 point set, 5.6 % (0.42)
+    and, beside an end, 6.0 %; each of them, taken, is one end and one branch node too
+    many (dog0 8 ends, 3 branch nodes; horse1 7 ends).
+
+    Parameters
+    ----------
+    nodes : (N, 3) mm ; adj : adjacency of the N nodes, extended in place
+    node_of : (n,) node of each point ; points : (n, 3) mm ; share : float
+
+    Returns
+    -------
+    node_of : (n,) int64, with the new leaves' points relabelled
+    """
+    out = node_of.copy()
+    mass = np.bincount(node_of, minlength=len(nodes))
+    for v in np.nonzero(mass >= share * len(points))[0].tolist():
+        if len(adj[v]) < 2 or any(len(adj[x]) == 1 for x in adj[v]):
+            continue
+        ids = np.nonzero(node_of == v)[0]
+        towards = np.array([nodes[x] - nodes[v] for x in sorted(adj[v])])
+        beyond = ((points[ids] - nodes[v]) @ towards.T <= 0).all(1)
+        if beyond.sum() >= share * len(points) and not beyond.all() and _is_round(points[ids[beyond]]):
+            leaf = len(adj)
+            adj.append({v})
+            adj[v].add(leaf)
+            out[ids[beyond]] = leaf
+    return out
+
+
+def _is_round(points: np.ndarray) -> bool:
+    """Whether `points` (m, 3) spread in all three directions: the smallest principal
+    standard deviation at least `ROUND_SPREAD` × the largest."""
+    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(points.T)), 0.0))
+    return bool(spread[0] >= ROUND_SPREAD * spread[-1])
 
 
 def _sticks_out(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, path: list[int]) -> bool:

@@ -101,6 +101,73 @@ def test_a_short_leaf_holding_many_points_that_leaves_the_body_counts_its_end_ra
         assert not (prune_short_branches(nodes, edges, r, labels, *rules, points=p)[1] == head).any()
 
 
+def _crouched_chest(head: np.ndarray, leaf_arm: bool = False):
+    """A junction at the origin whose three branches all leave it downwards (the chest of a
+    crouch: two arms and the spine, 5 nodes of 10 points each, 20 mm apart) and whose own
+    points are a ring of 20 round it plus `head` (m, 3) mm; with `leaf_arm` the third branch
+    is a single end node 40 mm away instead."""
+    nodes, edges, counts = [np.zeros(3)], [], [20 + len(head)]
+    for d, k in (([1, 0, -1], 5), ([-1, 0, -1], 5), ([0, 0.3, -1], 1 if leaf_arm else 5)):
+        u = np.asarray(d, float) / np.linalg.norm(d)
+        start = len(nodes)
+        nodes += [u * (20.0 * (i + 1) if k > 1 else 40.0) for i in range(k)]
+        edges += [[0, start]] + [[start + i, start + i + 1] for i in range(k - 1)]
+        counts += [10] * k
+    nodes = np.array(nodes)
+    labels = np.repeat(np.arange(len(nodes)), counts)
+    rng = np.random.default_rng(1)
+    points = nodes[labels] + 10.0 * rng.normal(size=(len(labels), 3)) / np.sqrt(3)
+    ring = np.linspace(0, 2 * np.pi, 20, endpoint=False)
+    points[:20] = 10.0 * np.column_stack([np.cos(ring), np.sin(ring), np.zeros(20)])
+    points[20:20 + len(head)] = head
+    return nodes, np.array(edges), labels, points
+
+
+def test_a_round_part_hidden_in_a_junction_gets_its_own_leaf():
+    # crouch with 0.3 % noise, seeds 73 and 75: the collapse drew the chest junction into
+    # the head ball, whose points it holds (23 and 18 % of the cloud), and no leaf stands
+    # for the head. Here the junction holds a ball of 80 points of radius 12 mm 18 mm above
+    # it, beyond all three branches: its points beyond them become a new leaf (node N) of
+    # the junction, where pruning alone leaves the junction with its three branches
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(80, 3))
+    ball = np.array([0.0, 0.0, 18.0]) + 12.0 * d / np.linalg.norm(d, axis=1)[:, None]
+    nodes, edges, labels, points = _crouched_chest(ball)
+    radii = np.full(len(nodes), 10.0)
+    rules = (2.0, 0.1, 1.4, 0.03)
+    out, e = prune_short_branches(nodes, edges, radii, labels, *rules, points=points)
+    leaf = len(nodes)
+    assert [0, leaf] in e.tolist() and np.bincount(e.ravel())[leaf] == 1
+    assert (out == leaf).sum() >= 0.03 * len(labels) and (points[out == leaf, 2] > 6.0).all()
+    plain, e0 = prune_short_branches(nodes, edges, radii, labels, *rules)
+    assert np.array_equal(plain, labels) and len(e0) == len(edges)
+    # ... not for fewer points than keep_share, nor for a flat flap (an ear: 80 points in
+    # the plane y = 0), nor when a neighbour of the junction is an end (what lies beyond a
+    # limb's last stretch is its tip, which `refine_ends` finds)
+    flap = ball * np.array([1.0, 0.0, 1.0])
+    for head, share, leaf_arm in ((ball, 0.4, False), (flap, 0.03, False), (ball, 0.03, True)):
+        nodes, edges, labels, points = _crouched_chest(head, leaf_arm)
+        out, e = prune_short_branches(nodes, edges, np.full(len(nodes), 10.0), labels, 2.0, 0.1, 1.4, share,
+                                      points=points)
+        assert out.max() < len(nodes) and e.max() < len(nodes), (share, leaf_arm)
+
+
+def test_a_crouch_whose_chest_junction_holds_the_head_gets_its_head_end():
+    # crouch with 0.3 % noise, seed 75: the collapse put the chest junction at the head's
+    # centre (18 % of the points), the head was no leaf (4 ends, head end 77.6 % of the
+    # height away); `prune_short_branches` gives the head's points beyond the junction a
+    # leaf (`_hidden_leaves`)
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+    fig = make_figure("humanoid", "crouch")
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=75)
+    sk = run_extraction(pts).skeleton
+    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
+    head = fig.joints[fig.joint_names.index("head_end")]
+    assert (deg == 1).sum() == 5 and (deg > 2).sum() == 2
+    assert np.linalg.norm(sk.nodes[deg == 1] - head, axis=1).min() < 0.02 * fig.height_mm
+
+
 def test_narrow_cycle_nodes_are_those_the_zip_closes():
     # the head loop of the zip test below (6 mm wide on a body of radius 10) and a ring of
     # radius 40 through the same junction (node 0, at the origin)
