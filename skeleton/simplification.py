@@ -145,6 +145,11 @@ RING_MARGIN = 1.25
 #: gives 0.5, the hidden heads measured 0.61-0.76, a dog's ear 0.16.
 ROUND_SPREAD = 0.5
 
+#: A node hides a part only when its branches leave it on one side: the mean of their unit
+#: directions is at least this long (two branches at most 106 degrees apart;
+#: `_hidden_leaves`).
+ONE_SIDE = 0.6
+
 #: Half-width of the segments from a cycle's centre to its nodes that look for the shape's
 #: wall (`ring_is_open`), in mean nearest-neighbour distances.
 RING_BAND = 3.0
@@ -600,8 +605,11 @@ def _hidden_leaves(nodes: np.ndarray, adj: list[set[int]], node_of: np.ndarray, 
     either side. When they hold at least `share` of all the points and are round
     (`_is_round`: they spread in all three directions) they are a part of the shape that no
     branch stands for, and they become a new leaf node of v (appended to `adj`, numbered
-    from len(adj) on). A node next to an end is left alone: what lies beyond a limb's last
-    stretch is its tip, which `skeleton.ends.refine_ends` finds.
+    from len(adj) on). Only where v's branches leave it on one side (the mean of their unit
+    directions at least `ONE_SIDE` long), so that the space beyond is wide: the chest
+    junction drawn up into the head has its arms and spine all below it, a node in a bent
+    trunk has the trunk on two sides. A node next to an end is left alone: what lies beyond
+    a limb's last stretch is its tip, which `skeleton.ends.refine_ends` finds.
 
     Measured on the nodes left after pruning (bench_skeleton, 20k points), the heads lost:
     the crouch with 0.3 % noise, seeds 73 and 75, where the collapse drew the chest junction
@@ -610,8 +618,11 @@ def _hidden_leaves(nodes: np.ndarray, adj: list[set[int]], node_of: np.ndarray, 
     the height away); the crouch with 10 % missing, seeds 46 and 65, and the rest pose with
     noise, seed 62, whose head leaves the rules above removed (1.97 r and 9.5 %; two leaves
     of 184 and 13 points; 1.9 r and 2.3 % beyond a neck node holding 15 %): 7.2, 6.1 and
-    7.6 % beyond the node, round 0.61-0.68. All five get their head end (0.8-2.2 %, 5 ends,
-    2 branch nodes). No other node of those five clouds has 3 % beyond it. Of
+    7.6 % beyond the node, round 0.61-0.68, branches to one side 0.74-0.88. All five get
+    their head end (0.8-2.2 %, 5 ends, 2 branch nodes). No other node of those five clouds
+    has 3 % beyond it. Not taken: a trunk node below the chest of the waving humanoid with
+    10 % missing, seed 67 (3.2 %, round 0.55, its branches 117 degrees apart: 0.52), which
+    made a sixth end. Of
     TOSCA's dog0 (20k of its vertices) an ear beside the neck holds 4.4 % (a flap, 0.16) and
     the head beside its 17-point end node 10 % (0.68); of the horse1 point set, 5.6 % (0.42)
     and, beside an end, 6.0 %; each of them, taken, is one end and one branch node too
@@ -631,8 +642,11 @@ def _hidden_leaves(nodes: np.ndarray, adj: list[set[int]], node_of: np.ndarray, 
     for v in np.nonzero(mass >= share * len(points))[0].tolist():
         if len(adj[v]) < 2 or any(len(adj[x]) == 1 for x in adj[v]):
             continue
-        ids = np.nonzero(node_of == v)[0]
         towards = np.array([nodes[x] - nodes[v] for x in sorted(adj[v])])
+        unit = towards / np.maximum(np.linalg.norm(towards, axis=1), 1e-12)[:, None]
+        if np.linalg.norm(unit.mean(0)) < ONE_SIDE:
+            continue
+        ids = np.nonzero(node_of == v)[0]
         beyond = ((points[ids] - nodes[v]) @ towards.T <= 0).all(1)
         if beyond.sum() >= share * len(points) and not beyond.all() and _is_round(points[ids[beyond]]):
             leaf = len(adj)

@@ -101,13 +101,14 @@ def test_a_short_leaf_holding_many_points_that_leaves_the_body_counts_its_end_ra
         assert not (prune_short_branches(nodes, edges, r, labels, *rules, points=p)[1] == head).any()
 
 
-def _crouched_chest(head: np.ndarray, leaf_arm: bool = False):
-    """A junction at the origin whose three branches all leave it downwards (the chest of a
-    crouch: two arms and the spine, 5 nodes of 10 points each, 20 mm apart) and whose own
-    points are a ring of 20 round it plus `head` (m, 3) mm; with `leaf_arm` the third branch
-    is a single end node 40 mm away instead."""
+def _crouched_chest(head: np.ndarray, leaf_arm: bool = False, branches=([1, 0, -1], [-1, 0, -1], [0, 0.3, -1])):
+    """A junction at the origin whose branches (by default three, all leaving it downwards:
+    the chest of a crouch, two arms and the spine) have 5 nodes of 10 points each, 20 mm
+    apart, and whose own points are a ring of 20 round it plus `head` (m, 3) mm; with
+    `leaf_arm` the last branch is a single end node 40 mm away instead."""
     nodes, edges, counts = [np.zeros(3)], [], [20 + len(head)]
-    for d, k in (([1, 0, -1], 5), ([-1, 0, -1], 5), ([0, 0.3, -1], 1 if leaf_arm else 5)):
+    for i, d in enumerate(branches):
+        k = 1 if leaf_arm and i == len(branches) - 1 else 5
         u = np.asarray(d, float) / np.linalg.norm(d)
         start = len(nodes)
         nodes += [u * (20.0 * (i + 1) if k > 1 else 40.0) for i in range(k)]
@@ -143,10 +144,17 @@ def test_a_round_part_hidden_in_a_junction_gets_its_own_leaf():
     assert np.array_equal(plain, labels) and len(e0) == len(edges)
     # ... not for fewer points than keep_share, nor for a flat flap (an ear: 80 points in
     # the plane y = 0), nor when a neighbour of the junction is an end (what lies beyond a
-    # limb's last stretch is its tip, which `refine_ends` finds)
+    # limb's last stretch is its tip, which `refine_ends` finds), nor at a node whose two
+    # branches are 117 degrees apart (a bent trunk: the mean of their unit directions is
+    # 0.52 long, under ONE_SIDE) with the ball 30 mm beyond it
     flap = ball * np.array([1.0, 0.0, 1.0])
-    for head, share, leaf_arm in ((ball, 0.4, False), (flap, 0.03, False), (ball, 0.03, True)):
-        nodes, edges, labels, points = _crouched_chest(head, leaf_arm)
+    bent = ([np.cos(np.radians(31.5)), 0, np.sin(np.radians(31.5))],
+            [-np.cos(np.radians(31.5)), 0, np.sin(np.radians(31.5))])
+    low = ball - np.array([0.0, 0.0, 48.0])
+    for head, share, leaf_arm, branches in ((ball, 0.4, False, None), (flap, 0.03, False, None),
+                                            (ball, 0.03, True, None), (low, 0.03, False, bent)):
+        nodes, edges, labels, points = (_crouched_chest(head, leaf_arm) if branches is None
+                                        else _crouched_chest(head, leaf_arm, branches))
         out, e = prune_short_branches(nodes, edges, np.full(len(nodes), 10.0), labels, 2.0, 0.1, 1.4, share,
                                       points=points)
         assert out.max() < len(nodes) and e.max() < len(nodes), (share, leaf_arm)
