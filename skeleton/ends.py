@@ -8,11 +8,16 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from skeleton.simplification import adjacency_sets, refine_embedding
+from skeleton.simplification import adjacency_sets, refine_embedding, walk_branch
 
 #: The cap whose normal lines place an end: points less than this many end radii below the
 #: tip (on a round tip, those whose normals are within 60 degrees of the limb's axis).
 CAP_DEPTH = 0.5
+
+#: End nodes holding fewer than this × the median points of their branch's nodes are a spur
+#: of the surface at the tip (`_spur`): the crouch with noise, seed 67, 1 and 28 points
+#: against a median of 335.
+SPUR_SHARE = 0.1
 
 #: Relative margin within which two points are equally far along D from the node 2 r back
 #: (`refine_ends`, step 1); the one farther in space is the tip.
@@ -27,6 +32,18 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     An end node centred on its own points sits at their mean position along the branch,
     short of the end by about half its extent. The end of a limb (the centre of its end cap,
     where a rig puts the end joint) lies one cap radius ρ below the tip of the surface.
+
+    0. The end's own nodes. The collapse can leave the tip of a branch on a strip of surface:
+       the end node and the next hold a few points each on the limb's side (`_spur`: fewer
+       than `SPUR_SHARE` × the median node of the branch), beside the node that holds the
+       tip. Their points and radii (a few mm) do not show the tip: the crouch with noise,
+       seed 67, whose head ends in two nodes on the face (1 and 28 points, radii 2.3 and
+       3.2 mm; the node beyond them holds the top of the head, 412 points, 11.6 mm): its
+       head end came 4.49 % of the height from the true one. The steps below then read the
+       first node that holds its share as the end node (its position, radius and, with the
+       spur's, its points) and move the tip's node: 0.69 %. The same holds for a single
+       small tip node (hand on hip with noise, seed 6, a 16-point tip node beside its
+       neighbour's 581: head end 0.29 -> 0.23 %).
 
     1. The tip direction. The axis points from the end node to the tip: the point of the end
        node and its neighbour farthest along the surface graph D (`surface_edges`), within
@@ -122,10 +139,13 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         return np.concatenate([order[bounds[v]:bounds[v + 1]] for v in vs])
 
     out = nodes.copy()
-    for e in [v for v in range(len(nodes)) if len(adj[v]) == 1]:
-        prev, cur, dist = e, next(iter(adj[e])), 0.0
+    size = np.diff(bounds)
+    for tip in [v for v in range(len(nodes)) if len(adj[v]) == 1]:
+        spur = _spur(adj, size, tip)
+        e = spur.pop()
+        prev, cur, dist = e, next(x for x in adj[e] if x not in spur), 0.0
         first = cur
-        path = [e]
+        path = spur + [e]
         r = float(max(radii[e], radii[first]))
         while True:
             dist += float(np.linalg.norm(nodes[cur] - nodes[prev]))
@@ -134,7 +154,7 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
                 break
             nxt = [x for x in adj[cur] if x != prev][0]
             prev, cur = cur, nxt
-        ids = members([e, first])
+        ids = members(spur + [e, first])
         if not r > 0 or len(ids) == 0:
             continue
         branch = members(path)
@@ -177,8 +197,23 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
                                           end[None], anchor_weight)[0]
                 if np.linalg.norm(centre - nodes[e]) <= 4 * r:
                     end = centre
-        out[e] = end
+        out[tip] = end
     return out
+
+
+def _spur(adj: list[set[int]], size: np.ndarray, tip: int) -> list[int]:
+    """The end node `tip` and the nodes after it along its branch that each hold fewer than
+    `SPUR_SHARE` × the median points (`size`: points per node) of the branch's nodes (the
+    nodes of valence 2 from the tip on, and the tip), then the first node that does not
+    (last): a strip of surface that the collapse left at the tip. Just [tip] when the tip
+    holds its share."""
+    branch = walk_branch(adj, tip, next(iter(adj[tip])))
+    inner = branch[:-1] if len(adj[branch[-1]]) != 2 else branch
+    typical = float(np.median(size[inner]))
+    k = 0
+    while k < len(inner) - 1 and size[inner[k]] < SPUR_SHARE * typical:
+        k += 1
+    return inner[:k + 1]
 
 
 def _geodesic_tip(points: np.ndarray, surface_edges: np.ndarray, region: np.ndarray,

@@ -93,3 +93,23 @@ def test_of_two_tips_equally_far_along_the_surface_the_one_farther_in_space_is_t
             assert got == len(points) - 1                  # the zigzag's far end
         else:
             assert np.allclose(points[got], tip)
+
+
+def test_an_end_left_on_a_spur_of_the_surface_is_placed_from_the_first_node_holding_the_tip():
+    # crouch with 0.3 % noise, seed 67: the head's branch ended in two nodes on the face (1
+    # and 28 points, radii 2.3 and 3.2 mm) beyond the node holding the top of the head (412
+    # points); the end was placed from those two nodes' points and radii, 4.5 % of the height
+    # from the head's end. Here a tube of radius 10 whose round tip is centred at (0, 0, 100)
+    # ends in a spur of two nodes on its side (2 and 1 of its points, radii 3 and 2.5): the end
+    # goes to the cap's centre, placed from the node that holds the tip's points
+    pts = capsule_union([((0, 0, 0), (0, 0, 100), 10.0)], 4000, seed=2)
+    labels = np.clip(np.round((pts[:, 2] - 10) / 20), 0, 4).astype(np.int64)
+    side = np.argsort(np.linalg.norm(pts - (10.0, 0.0, 97.0), axis=1))[:3]
+    labels[side[:2]], labels[side[2]] = 5, 6
+    nodes = np.vstack([np.column_stack([np.zeros(5), np.zeros(5), [10.0, 30.0, 50.0, 70.0, 90.0]]),
+                       pts[side[:2]].mean(0), pts[side[2]]])
+    edges, radii, surface, normals = _path(pts, nodes, labels, 10.0)
+    radii[5:] = (3.0, 2.5)
+    out = refine_ends(pts, labels, nodes, edges, radii, surface, normals)
+    assert np.linalg.norm(out[6] - (0, 0, 100)) < 1.5
+    assert np.array_equal(out[1:6], nodes[1:6])
