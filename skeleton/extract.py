@@ -29,7 +29,9 @@ Input rules
   a hole (a foot's toes cut off by a gap in the scan), whose skeletons are joined to that
   end (`attach_piece`), and the limbs that a hole cut off at their root (an arm at the
   shoulder), joined to the body's skeleton as a branch (`join_limb`), or, with no axis
-  of their own, at the body's nearest node (`join_blob`: a head cut off at the neck), and two ends
+  of their own, at the body's nearest node (`join_blob`: a head cut off at the neck), or,
+  when none of these takes a piece, to the end it faces across a cut (`join_cut`: toes
+  cut off across the foot, bent off the shin), and two ends
   facing each other across a hole through a limb on a loop are joined (`join_facing_ends`,
   after the pieces), and so is an end that such a hole left facing the body
   (`join_stumps`); the branch nodes the joins made are then centred in their junctions'
@@ -84,6 +86,15 @@ ATTACH_CONE = np.radians(30.0)
 #: Largest angle between a piece's axis at its end and the way from that end to the body's
 #: points facing it across the gap, for a limb cut off at its root (`join_limb`).
 LIMB_CONE = np.radians(60.0)
+
+#: Largest mean |cosine| between the surface normals at the two sides of a gap and the way
+#: across it, for the gap to be a cut across one limb (`join_cut`): 0.5 is the mean for a
+#: way at random to the normals, neither along the surfaces nor across them.
+CUT_COS = 0.5
+
+#: Largest ratio of the radii on the two sides of a cut that `join_cut` joins: one limb
+#: has about one cross-section on either side of a hole across it.
+CUT_RADII = 1.5
 
 #: Body points whose plane is the surface where a limb's axis meets the body (`_grazes`).
 GRAZE_NEIGHBOURS = 10
@@ -299,8 +310,10 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
         # A piece joined can carry the end that the next one continues (an arm cut off at
         # the shoulder and its hand cut off at the wrist), so the others are tried again;
         # of the pieces that join, the one across the smallest gap goes first (`_next_link`).
-        while (found := _next_link(upts, node_of, nodes, edges, radii, pieces,
-                                   simplification.attach_factor)) is not None:
+        # Only when no piece joins that way is a cut read (`join_cut`).
+        while (found := _next_link(upts, node_of, nodes, edges, radii, pieces, simplification.attach_factor)
+               or _next_cut(upts, rings.normals, node_of, nodes, edges, radii, pieces,
+                            simplification.attach_factor)) is not None:
             c, link = found
             ids, (pn, pe, pr, pl, cres) = pieces.pop(c)
             results.append(cres)
@@ -471,6 +484,115 @@ def _next_link(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges
             if link is not None and (best is None or link.gap < best[1].gap):
                 best = (c, link)
     return best
+
+
+def _next_cut(points: np.ndarray, normals: np.ndarray, node_of: np.ndarray, nodes: np.ndarray,
+              edges: np.ndarray, radii: np.ndarray, pieces: dict, attach_factor: float) -> tuple[int, Link] | None:
+    """The piece to join next and where when no piece joins as `_next_link` reads it: of the
+    links of the pieces (as in `_next_link`) that `join_cut` offers, the one across the
+    smallest gap (mm). `normals` (n, 3): unit normals of `points`."""
+    best = None
+    for c, (ids, (pn, pe, pr, pl, _)) in pieces.items():
+        link = join_cut(points, normals, node_of, nodes, edges, radii, points[ids], normals[ids], pn, pe, pr,
+                        attach_factor)
+        if link is not None and (best is None or link.gap < best[1].gap):
+            best = (c, link)
+    return best
+
+
+def join_cut(points: np.ndarray, normals: np.ndarray, node_of: np.ndarray, nodes: np.ndarray,
+             edges: np.ndarray, radii: np.ndarray, piece_points: np.ndarray, piece_normals: np.ndarray,
+             piece_nodes: np.ndarray, piece_edges: np.ndarray, piece_radii: np.ndarray,
+             attach_factor: float) -> Link | None:
+    """Where a piece that no other join takes continues an end across a cut: the tip of a
+    limb bent at its last joint (toes cut off by a hole across the middle of the foot).
+
+    `attach_piece` reads a continuation along the end's axis (or within `attach_factor` r
+    in front of it), `join_limb` along the piece's; toes bent off the shin at the ankle and
+    cut off across the instep fit neither: 10.9-29.2 mm (1.6-4.2 r) from the heel's end,
+    40-118 degrees off the shin, in front of the end or behind it (the crouch), and often as
+    near the other foot, which lies beside them. What tells the heel from the other foot is
+    the gap itself. A hole across one limb leaves two rims whose surfaces run along the
+    gap, their normals across it; two parts side by side face each other, their normals
+    along the gap. So a piece whose skeleton is a path continues an end e (the points of e
+    and its neighbour, r the larger radius of the two) when the gap between them
+
+    - is shorter than e's branch (end to the first node of valence ≠ 2) and than
+      2 `attach_factor` r,
+    - is a cut (`_runs_along`): over the pairs of facing points (e's points and their
+      nearest piece points, within the gap + r) the mean |cosine| between the way across
+      and the surface normals at both sides is below `CUT_COS`,
+    - and lies between two sides of one girth: the piece's radius at its end nearest e (the
+      larger of that node's and its neighbour's) within `CUT_RADII` of r.
+
+    Of the ends it continues, the nearest (gap, mm) is joined to that end of the piece.
+
+    Asked only when no piece joins by the other rules (`_next_cut`): a cut says that the
+    two sides are one limb, not that the end is that limb's tip, which the axes tell. An arm
+    cut off at the shoulder faces the neck (its node the head end's neighbour) across a cut
+    (T pose with 10 % missing, seed 50: 8.8 mm, mean |cosine| 0.38); `join_limb` joins it at
+    the chest. The girths keep a piece of another limb from the end of a thicker part: the
+    walk's left upper arm (10 % missing, seed 26), left out beside the chest, reads 0.33 to
+    the head's end 29.6 mm away (radius 15.4 mm). Across a long gap the pairs tell nothing
+    of a cut: the same upper arm reads 0.08 to the left hand's end 89.1 mm (18 r) away, an
+    80-point piece of the rest pose (seed 22) 0.36 to the left foot's end 69.4 mm (11 r)
+    away and 0.41 to the right's, 68.3 mm.
+
+    Measured (bench figures, 20k points, 10 % missing, seeds 61-75): the toes left out read
+    0.37-0.46 to the heel's end (wave seeds 62, 65, hand on hip 65, T pose 74, crouch 67;
+    radii 1.13-1.33 apart; joined, each foot's end 0.09-0.66 % of the height from the
+    truth, from 8.6-13.1 %) and 0.71-0.78 to the other foot's. The pieces the other rules
+    join (crouch seeds 5, 11, 15, wave 14, 46, hand on hip 48, T pose 4; pairs within the
+    gap + r/2 or + r) read 0.04-0.46 to the end they join, 0.67-0.89 to the other foot's
+    or the head's.
+    Left out still: a 20-point fragment of the walk's right toes (seed 68), 0.54.
+
+    Parameters
+    ----------
+    points : (n, 3) mm ; normals : (n, 3) unit ; node_of : (n,) main skeleton node of each
+        point (−1 none)
+    nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm, the main skeleton
+    piece_points : (m, 3) mm ; piece_normals : (m, 3) unit
+    piece_nodes : (M, 3) mm ; piece_edges : (F, 2) ; piece_radii : (M,) mm, the piece's skeleton
+    attach_factor : float, the gap's bound is twice it, in units of r
+
+    Returns
+    -------
+    Link (main end node, piece end node, gap mm), or None.
+    """
+    m = len(piece_nodes)
+    if not _is_path(m, piece_edges):
+        return None
+    padj = adjacency_sets(m, piece_edges)
+    piece_ends = [v for v in range(m) if len(padj[v]) <= 1]
+    adj = adjacency_sets(len(nodes), edges)
+    best = None
+    for e, r, own, gaps, near in _end_gaps(adj, radii, node_of, points, cKDTree(piece_points)):
+        gap = float(gaps.min())
+        tip = min(piece_ends, key=lambda v: float(np.linalg.norm(piece_nodes[v] - nodes[e])))
+        girth = max([piece_radii[tip], *(piece_radii[v] for v in padj[tip])])
+        bound = min(2 * attach_factor * r, _end_axis(nodes, adj, radii, e)[1])
+        if not (max(girth, r) <= CUT_RADII * min(girth, r) and gap < bound
+                and _runs_along(points, normals, own, gaps, near, piece_points, piece_normals, gap + r)):
+            continue
+        if best is None or gap < best.gap:
+            best = Link(e, int(tip), gap)
+    return best
+
+
+def _runs_along(points: np.ndarray, normals: np.ndarray, own: np.ndarray, gaps: np.ndarray, near: np.ndarray,
+                piece_points: np.ndarray, piece_normals: np.ndarray, reach: float) -> bool:
+    """Whether the gap between an end's points (rows `own` of `points`, mm, unit `normals`)
+    and a piece's (`piece_points`, mm, unit `piece_normals`; `gaps`, `near`: each own point's
+    distance to its nearest piece point and that point) is a cut across one limb: over the
+    pairs closer than `reach` mm, the mean |cosine| between the way across and the normals
+    at both sides is below `CUT_COS`."""
+    pair = gaps <= reach
+    body, piece = own[pair], near[pair]
+    way = piece_points[piece] - points[body]
+    way /= np.maximum(np.linalg.norm(way, axis=1), 1e-12)[:, None]
+    across = np.abs(np.concatenate([(normals[body] * way).sum(1), (piece_normals[piece] * way).sum(1)]))
+    return bool(across.mean() < CUT_COS)
 
 
 def _body(points: np.ndarray, node_of: np.ndarray) -> tuple[np.ndarray, cKDTree]:

@@ -392,3 +392,28 @@ def test_toes_joined_as_the_continuation_of_a_stump_join_its_end_not_the_node_be
     # node 14 mm above the ankle's end, more than twice its radius: joined there, the end
     # stayed a spur (6 ends, 3 branch nodes). Joined to the stump's end, the figure's 5, 2.
     _assert_piece_joined("wave", 46, 187, (5, 2, 0), ("l_foot_end",))
+
+
+@pytest.mark.parametrize("pose, seed, piece, topology, foot", [
+    # Hand on hip (seed 65): the right toes (366 points, 16.8 mm long) lie 23.7 mm (3.8 r)
+    # from the right heel's end, 59 degrees off their axis and 39 off the shin's, and
+    # 22.7 mm beside the left foot's end. Left out, the right foot's end was 11.3 % off.
+    ("hand_on_hip", 65, 366, (4, 3, 1), "r_foot_end"),
+    # Crouch (seed 67): the right toes (293 points) lie 10.9 mm (1.6 r) from the heel's end
+    # but behind it (the crouched shin slopes back to the heel); the point nearest them is
+    # the shin's, 61 degrees off their axis. Left out, the right foot's end was 13.1 % off.
+    ("crouch", 67, 293, (5, 2, 0), "r_foot_end"),
+])
+def test_toes_bent_off_the_shin_and_cut_off_across_the_foot_join_the_heel_s_end(pose, seed, piece, topology,
+                                                                                 foot):
+    # A hole across the middle of the foot leaves the toes a piece that neither the end's
+    # axis nor the toes' own reads (`attach_piece`, `join_limb`): the foot is bent off the
+    # shin at the ankle. The gap to the heel is a cut (the surfaces along it, mean |cosine|
+    # 0.45 and 0.37 to the way across), the gap to the other foot is not (0.78 and 0.71:
+    # side by side, facing): `join_cut` joins the toes to the heel's end, and both feet
+    # have their ends.
+    fig, res = _holed(pose, seed)
+    assert piece in res.component_sizes and len(res.skipped_points) == 0
+    assert _topology(res.skeleton) == topology
+    for name in ("l_foot_end", "r_foot_end"):
+        assert _end_gap(res.skeleton, fig, name) < 2.0, name
