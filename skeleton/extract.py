@@ -510,7 +510,7 @@ def join_cut(points: np.ndarray, normals: np.ndarray, node_of: np.ndarray, nodes
     `attach_piece` reads a continuation along the end's axis (or within `attach_factor` r
     in front of it), `join_limb` along the piece's; toes bent off the shin at the ankle and
     cut off across the instep fit neither: 10.9-29.2 mm (1.6-4.2 r) from the heel's end,
-    40-118 degrees off the shin, in front of the end or behind it (the crouch), and often as
+    39-113 degrees off the shin, in front of the end or behind it (the crouch), and often as
     near the other foot, which lies beside them. What tells the heel from the other foot is
     the gap itself. A hole across one limb leaves two rims whose surfaces run along the
     gap, their normals across it; two parts side by side face each other, their normals
@@ -543,8 +543,9 @@ def join_cut(points: np.ndarray, normals: np.ndarray, node_of: np.ndarray, nodes
     radii 1.13-1.33 apart; joined, each foot's end 0.09-0.66 % of the height from the
     truth, from 8.6-13.1 %) and 0.71-0.78 to the other foot's. The pieces the other rules
     join (crouch seeds 5, 11, 15, wave 14, 46, hand on hip 48, T pose 4; pairs within the
-    gap + r/2 or + r) read 0.04-0.46 to the end they join, 0.67-0.89 to the other foot's
-    or the head's.
+    gap + r/2 or + r) read 0.04-0.46 to the end they join, 0.67-0.92 to the other foot's
+    or the head's, but for the crouch's (seed 15: the toes 0.42-0.45 from the other foot's
+    end too; its feet stand close, and `attach_piece` joins them by the smaller gap).
     Left out still: a 20-point fragment of the walk's right toes (seed 68), 0.54.
 
     Parameters
