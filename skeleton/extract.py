@@ -527,13 +527,14 @@ def join_cut(points: np.ndarray, normals: np.ndarray, node_of: np.ndarray, nodes
 
     Of the ends it continues, the nearest (gap, mm) is joined to that end of the piece.
 
-    Asked only when no piece joins by the other rules (`_next_cut`): a cut says that the
-    two sides are one limb, not that the end is that limb's tip, which the axes tell. An arm
-    cut off at the shoulder faces the neck (its node the head end's neighbour) across a cut
-    (T pose with 10 % missing, seed 50: 8.8 mm, mean |cosine| 0.38); `join_limb` joins it at
-    the chest. The girths keep a piece of another limb from the end of a thicker part: the
-    walk's left upper arm (10 % missing, seed 26), left out beside the chest, reads 0.33 to
-    the head's end 29.6 mm away (radius 15.4 mm). Across a long gap the pairs tell nothing
+    Asked only when no piece joins by the other rules (`_next_cut`), so it changes none of
+    their joins: a cut says that the two sides are one limb, not that the end is that
+    limb's tip, which the axes tell. An arm cut off at the shoulder faces the neck (its node
+    the head end's neighbour) across a cut (T pose with 10 % missing, seed 50: 8.8 mm, mean
+    |cosine| 0.38); `join_limb` joins it at the chest. The girths keep a piece of another
+    limb from the end of a thicker part: that arm; the walk's left upper arm (10 % missing,
+    seed 26), left out beside the chest, which reads 0.33 to the head's end 29.6 mm away
+    (radius 15.4 mm). Across a long gap the pairs tell nothing
     of a cut: the same upper arm reads 0.08 to the left hand's end 89.1 mm (18 r) away, an
     80-point piece of the rest pose (seed 22) 0.36 to the left foot's end 69.4 mm (11 r)
     away and 0.41 to the right's, 68.3 mm.
