@@ -547,7 +547,11 @@ def join_cut(points: np.ndarray, normals: np.ndarray, node_of: np.ndarray, nodes
     gap + r/2 or + r) read 0.04-0.46 to the end they join, 0.67-0.92 to the other foot's
     or the head's, but for the crouch's (seed 15: the toes 0.42-0.45 from the other foot's
     end too; its feet stand close, and `attach_piece` joins them by the smaller gap).
-    Left out still: a 20-point fragment of the walk's right toes (seed 68), 0.54.
+    Left out still: a 20-point fragment of the walk's right toes (seed 68), 0.54. Bench
+    61-75 (315 cases): those 5 cases change, no other figure of any case; ends within 2 %
+    270 -> 273, within 2 % of the truth or the retreated tip 295 -> 300. Over the holes
+    clouds of dev seeds 31-60 (210) it joins twice, each the right toes to the right heel
+    (wave seeds 41 and 54, end error 8.59 -> 1.27 and 9.59 -> 0.99 %).
 
     Parameters
     ----------
