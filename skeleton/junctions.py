@@ -87,19 +87,23 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
 
 
 def _branch_axes(nodes: np.ndarray, adj: list[set[int]], b: int, lo: float,
-                 hi: float) -> list[tuple[int, np.ndarray, np.ndarray]]:
+                 hi: float, shift: bool = False) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """Axis of each branch at branch node `b`: a PCA line through the branch's nodes between
     `lo` and `hi` mm from `b` along the skeleton (at least three past `lo` when it has them).
+    With `shift`, a branch whose first node past `lo` lies at s > lo is read from s to
+    s + hi − lo: over the same stretch of its own nodes.
 
     Returns (first node of the branch, centre (3,) mm, unit direction (3,) pointing towards
     `b`) for each branch with at least two such nodes.
     """
     axes = []
     for first in adj[b]:
-        path, prev, cur, dist = [], b, first, 0.0
+        path, prev, cur, dist, top = [], b, first, 0.0, hi
         while True:
             dist += float(np.linalg.norm(nodes[cur] - nodes[prev]))
-            if dist > hi and len(path) >= 3:
+            if shift and not path and dist > lo:
+                top = hi + dist - lo
+            if dist > top and len(path) >= 3:
                 break
             if dist >= lo:
                 path.append(cur)
@@ -129,7 +133,14 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     junction, which then has one branch too many (the pelvis with a spine, two legs and the
     hand). The handle and the limb it touches still show where their own junction is: their
     axes (`refine_junctions`' lines, fitted between `near` and `far` × the node radius r)
-    meet there, beside the node. For each node of valence ≥ 4 and each pair of its
+    meet there, beside the node. A branch whose first node past `near` × r lies farther out
+    (the collapse put the branch's near part into the fused node) is read from that node
+    over the same (`far` − `near`) × r of its own nodes (`_branch_axes`' `shift`), not over
+    the few left in the window: hand on hip, 0.3 % noise, seed 63, where the hand's first
+    node lay 3.15 r out, its three nodes within 4 r, 8.5 mm along, tilted the hand's axis
+    13° out of the body's plane (2° over 3.15–6.15 r), and its pair with the left leg passed
+    0.63 r apart at the hip (two branch nodes, the hip 6.84 % of the height from the
+    nearest; now 1.89 %). For each node of valence ≥ 4 and each pair of its
     branches whose axes cross at more than 30° and come within 0.5 r of each other, the
     meeting point m qualifies when
 
@@ -279,7 +290,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         best = None
         for b in [v for v in range(len(nodes)) if len(adj[v]) > 3]:
             r = float(radii[b])
-            axes = _branch_axes(nodes, adj, b, near * r, far * r)
+            axes = _branch_axes(nodes, adj, b, near * r, far * r, shift=True)
             looped = {f: _on_cycle(len(nodes), edges, [b, f]) for f, _, _ in axes}
             limb = {f: _leads_to_end(adj, b, f) for f, _, _ in axes}
             ball = here = None
@@ -537,7 +548,13 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     20.0, 38.5 and 51.4 mm deep on their faces) and went into the chest 2.3 and 2.7 r
     along the skeleton: one branch node of valence 5, 28.0 and 31.5 % of the height from
     the pelvis joint; now two, the topology right, the pelvis node 12.5 and 11.7 % off (it
-    finds no ball).
+    finds no ball). Unless the path to the nearest junction lies on a cycle: there
+    `merge_close_branch_nodes` did not judge the pair by its distance (a handle's own
+    junction beside the body's), and a node outside the shape is no junction of a handle,
+    which lies inside, on its branches' axes. Hand on hip, 0.3 % noise, seed 46: the
+    collapse left the chest's upper half, with the looped arm and the head, 0.21 r deep in
+    the crease between the neck and the left shoulder, 2.67 r along the cycle from the
+    lower half (four branch nodes; now three, the chest 1.83 % from its joint).
 
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
@@ -682,16 +699,18 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
                     out[b] = mid
     # a branch node left near the surface is no junction of the shape: it goes into the
     # nearest junction along the skeleton; but not one outside the shape, which the
-    # contraction carried out of the body with its branches
+    # contraction carried out of the body with its branches, unless the way lies on a cycle
     for b in branch.tolist():
         if b in placed and owner[b] == b and deg[b] > 2 and _depth(tree, out[b], rank) < shallow * float(radii[b]):
-            if _climb_to_ball(tree, out[b], float(radii[b]), rank) is None:
-                continue
             path = _path_to_junction(b, out, adj)
-            if path and path_length(out[path]) <= reach * float(radii[b]):
-                trial = [set(a) for a in adj], deg.copy(), owner.copy()
-                if all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
-                    adj, deg, owner = trial
+            if not path or path_length(out[path]) > reach * float(radii[b]):
+                continue
+            if (_climb_to_ball(tree, out[b], float(radii[b]), rank) is None
+                    and not _on_cycle(len(nodes), _adj_edges(adj), path)):
+                continue
+            trial = [set(a) for a in adj], deg.copy(), owner.copy()
+            if all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
+                adj, deg, owner = trial
     kept = np.nonzero(owner == np.arange(len(nodes)))[0]
     if len(kept) == len(nodes):
         return labels.copy(), out, edges.copy(), radii.copy()
@@ -1056,6 +1075,11 @@ def _leads_to_end(adj: list[set[int]], b: int, first: int) -> bool:
     """Whether the branch from node `b` through its neighbour `first` ends at an end node
     (valence 1): a limb, not a way on to another junction."""
     return len(adj[walk_branch(adj, b, first)[-1]]) == 1
+
+
+def _adj_edges(adj: list[set[int]]) -> np.ndarray:
+    """(E, 2) edges of an adjacency (`adjacency_sets`), each once."""
+    return np.array([(a, c) for a, near in enumerate(adj) for c in near if a < c], np.int64).reshape(-1, 2)
 
 
 def _on_cycle(count: int, edges: np.ndarray, path: list[int]) -> bool:

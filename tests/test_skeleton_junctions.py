@@ -511,3 +511,22 @@ def test_handle_meeting_its_limb_beside_a_shallow_fused_node_is_split_off_there(
     # no ball beside it the hip stayed fused (two branch nodes, the hip 6.6 % off)
     count, hip = _hand_on_hip(23, 0.003)
     assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_handle_whose_first_node_lies_far_out_is_read_over_as_many_of_its_nodes():
+    # 0.3 % noise, seed 63: the fused pelvis node took the hand's part of its branch, whose
+    # first node lies 3.15 r out, so the window of 1-4 r held only its first three nodes,
+    # 8.5 mm of it; their scatter tilted the axis 13 deg out of the body's plane (2 deg over
+    # 3-6 r), and the hand's and the left leg's axes passed 0.63 r apart (over r/2) at the
+    # hip: two branch nodes, the hip 6.84 % from the nearest
+    count, hip = _hand_on_hip(63, 0.003)
+    assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_shallow_half_of_a_chest_outside_the_shape_is_merged_across_the_handles_cycle():
+    # 0.3 % noise, seed 46: the collapse left the chest's upper half, with the looped arm and
+    # the head, 0.21 r deep in the crease between the neck and the left shoulder, where the
+    # depth climbs out of the shape; kept as a node outside the shape, it made four branch
+    # nodes
+    count, chest = _branches("humanoid", "hand_on_hip", 46, "chest", 0.003)
+    assert count == 3 and chest < 2.0, (count, chest)
