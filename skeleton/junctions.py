@@ -133,10 +133,11 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     junction, which then has one branch too many (the pelvis with a spine, two legs and the
     hand). The handle and the limb it touches still show where their own junction is: their
     axes (`refine_junctions`' lines, fitted between `near` and `far` × the node radius r)
-    meet there, beside the node. A branch whose first node past `near` × r lies farther out
-    (the collapse put the branch's near part into the fused node) is read from that node
-    over the same (`far` − `near`) × r of its own nodes (`_branch_axes`' `shift`), not over
-    the few left in the window: hand on hip, 0.3 % noise, seed 63, where the hand's first
+    meet there, beside the node. Two axes that pass more than r/2 apart are read again, each
+    branch from its first node past `near` × r over the same (`far` − `near`) × r of its own
+    nodes (`_branch_axes`' `shift`): where that node lies farther out (the collapse put the
+    branch's near part into the fused node) the window holds only a few nodes, and their
+    scatter tilts the axis. Hand on hip, 0.3 % noise, seed 63, where the hand's first
     node lay 3.15 r out, its three nodes within 4 r, 8.5 mm along, tilted the hand's axis
     13° out of the body's plane (2° over 3.15–6.15 r), and its pair with the left leg passed
     0.63 r apart at the hip (two branch nodes, the hip 6.84 % of the height from the
@@ -290,7 +291,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         best = None
         for b in [v for v in range(len(nodes)) if len(adj[v]) > 3]:
             r = float(radii[b])
-            axes = _branch_axes(nodes, adj, b, near * r, far * r, shift=True)
+            axes = _branch_axes(nodes, adj, b, near * r, far * r)
+            own = {f: (c, d) for f, c, d in _branch_axes(nodes, adj, b, near * r, far * r, shift=True)}
             looped = {f: _on_cycle(len(nodes), edges, [b, f]) for f, _, _ in axes}
             limb = {f: _leads_to_end(adj, b, f) for f, _, _ in axes}
             ball = here = None
@@ -298,6 +300,10 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                 for j in range(i + 1, len(axes)):
                     (fi, ci, di), (fj, cj, dj) = axes[i], axes[j]
                     meeting = _meeting(ci, di, cj, dj)
+                    if meeting is not None and np.linalg.norm(meeting[0] - meeting[1]) > 0.5 * r:
+                        # axes that miss each other: read again over the branches' own nodes
+                        (ci, di), (cj, dj) = own[fi], own[fj]
+                        meeting = _meeting(ci, di, cj, dj)
                     if meeting is None:
                         continue
                     pi, pj, ti, tj = meeting
