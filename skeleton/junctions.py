@@ -141,7 +141,11 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     node lay 3.15 r out, its three nodes within 4 r, 8.5 mm along, tilted the hand's axis
     13° out of the body's plane (2° over 3.15–6.15 r), and its pair with the left leg passed
     0.63 r apart at the hip (two branch nodes, the hip 6.84 % of the height from the
-    nearest; now 1.89 %). For each node of valence ≥ 4 and each pair of its
+    nearest; now 1.89 %). Over hand on hip, seeds 1–60 (180 clouds), no other cloud
+    changes. Read so for every pair, the axes lost two hips that had been split (noise s2:
+    the hand's truer axis met the left leg's, tilted by its top node, 0.39 r deep; noise
+    s51: the two arms' met 0.54 r deep beside the chest, a fourth branch node) in 1–54.
+    For each node of valence ≥ 4 and each pair of its
     branches whose axes cross at more than 30° and come within 0.5 r of each other, the
     meeting point m qualifies when
 
@@ -560,7 +564,8 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     which lies inside, on its branches' axes. Hand on hip, 0.3 % noise, seed 46: the
     collapse left the chest's upper half, with the looped arm and the head, 0.21 r deep in
     the crease between the neck and the left shoulder, 2.67 r along the cycle from the
-    lower half (four branch nodes; now three, the chest 1.83 % from its joint).
+    lower half (four branch nodes; now three, the chest 1.83 % from its joint). Over hand
+    on hip, seeds 1–60 (180 clouds), that cloud alone changes.
 
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
