@@ -76,8 +76,10 @@ for every pose at one seed, so count fixed seeds as well as cases. Session 8 dev
 three rules of pieces and junctions were held out of 34-42. Session 9 developed on 1-42
 and held out 43-60 (topology 357 -> 361 of 378; the optional hole fill, 43-48: 117 -> 121
 of 126) and hand on hip 61-75 (37 -> 38 of 45). Session 10 developed on 1-60 and held out
-61-75 (topology 302 -> 304 of 315) and hand on hip 76-90 (36 -> 41 of 45). Validate on 76
-and up (hand on hip alone: 91 and up).
+61-75 (topology 302 -> 304 of 315) and hand on hip 76-90 (36 -> 41 of 45). Session 11
+developed on 1-75 and held out 76-84 (topology 182 -> 184 of 189, ends within 2 % of the
+truth or the retreated tip 184 -> 189) and hand on hip 91-105 (39 -> 39 of 45). Validate on
+85 and up (hand on hip alone: 106 and up).
 """
 from __future__ import annotations
 
