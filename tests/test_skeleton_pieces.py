@@ -417,3 +417,42 @@ def test_toes_bent_off_the_shin_and_cut_off_across_the_foot_join_the_heel_s_end(
     assert _topology(res.skeleton) == topology
     for name in ("l_foot_end", "r_foot_end"):
         assert _end_gap(res.skeleton, fig, name) < 2.0, name
+
+
+def _tube(x0: float, x1: float, radius: float, count: int, rng: np.random.Generator,
+          centre=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Points (mm) on the side of a tube along x from `x0` to `x1` around the axis through
+    `centre` (y, z), and their outward unit normals."""
+    t = rng.uniform(0, 2 * np.pi, count)
+    normals = np.stack([np.zeros(count), np.cos(t), np.sin(t)], axis=1)
+    points = np.stack([rng.uniform(x0, x1, count), np.zeros(count), np.zeros(count)], axis=1)
+    points[:, 1:] += np.asarray(centre) + radius * normals[:, 1:]
+    return points + OFFSET, normals
+
+
+@pytest.mark.parametrize("beside, joined", [(False, True), (True, False)])
+def test_a_one_node_fragment_joins_the_end_it_continues_across_a_cut_not_one_it_lies_beside(beside, joined):
+    # A limb (a tube of radius 5 mm along x, skeleton nodes every 10 mm up to its end at
+    # x = 80) and a fragment with a skeleton of one node (no edge): 10 mm beyond the end on
+    # the same axis, a slice of the limb that a hole across it cut off (the rims' normals
+    # across the gap: `join_cut` joins it to the end), or beside the limb's end, facing it
+    # (normals along the gap: left out). A one-node piece is a path for `join_cut`.
+    from skeleton.extract import join_cut
+    rng = np.random.default_rng(3)
+    points, normals = _tube(-5.0, 85.0, 5.0, 3000, rng)
+    nodes = np.stack([np.arange(0.0, 90.0, 10.0), np.zeros(9), np.zeros(9)], axis=1) + OFFSET
+    edges = np.array([[i, i + 1] for i in range(8)])
+    radii = np.full(9, 5.0)
+    node_of = np.clip(np.rint((points[:, 0] - OFFSET[0]) / 10.0), 0, 8).astype(int)
+    if beside:
+        piece_points, piece_normals = _tube(77.0, 83.0, 5.0, 200, rng, centre=(0.0, 20.0))
+        piece_node = np.array([[80.0, 0.0, 20.0]]) + OFFSET
+    else:
+        piece_points, piece_normals = _tube(95.0, 101.0, 5.0, 200, rng)
+        piece_node = np.array([[98.0, 0.0, 0.0]]) + OFFSET
+    link = join_cut(points, normals, node_of, nodes, edges, radii, piece_points, piece_normals,
+                    piece_node, np.zeros((0, 2), np.int64), np.array([5.0]), 3.5)
+    if joined:
+        assert link is not None and link.main == 8 and link.piece == 0 and 9.0 < link.gap < 11.0
+    else:
+        assert link is None
