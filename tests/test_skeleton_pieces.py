@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sim.figures import make_figure, sample_cloud
-from skeleton.extract import run_extraction
+from skeleton.extract import join_cut, run_extraction
 
 from skeleton_shapes import capsule_union
 
@@ -437,7 +437,6 @@ def test_a_one_node_fragment_joins_the_end_it_continues_across_a_cut_not_one_it_
     # the same axis, a slice of the limb that a hole across it cut off (the rims' normals
     # across the gap: `join_cut` joins it to the end), or beside the limb's end, facing it
     # (normals along the gap: left out). A one-node piece is a path for `join_cut`.
-    from skeleton.extract import join_cut
     rng = np.random.default_rng(3)
     points, normals = _tube(-5.0, 85.0, 5.0, 3000, rng)
     nodes = np.stack([np.arange(0.0, 90.0, 10.0), np.zeros(9), np.zeros(9)], axis=1) + OFFSET
