@@ -17,7 +17,7 @@ from scipy import ndimage
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from skeleton.simplification import adjacency_sets, cycle_count, path_length, resolve_owners, walk_branch
+from skeleton.simplification import adjacency_edges, adjacency_sets, cycle_count, path_length, resolve_owners, walk_branch
 
 
 def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
@@ -717,7 +717,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             if not path or path_length(out[path]) > reach * float(radii[b]):
                 continue
             if (_climb_to_ball(tree, out[b], float(radii[b]), rank) is None
-                    and not _on_cycle(len(nodes), _adj_edges(adj), path)):
+                    and not _on_cycle(len(nodes), adjacency_edges(adj), path)):
                 continue
             trial = [set(a) for a in adj], deg.copy(), owner.copy()
             if all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
@@ -1086,11 +1086,6 @@ def _leads_to_end(adj: list[set[int]], b: int, first: int) -> bool:
     """Whether the branch from node `b` through its neighbour `first` ends at an end node
     (valence 1): a limb, not a way on to another junction."""
     return len(adj[walk_branch(adj, b, first)[-1]]) == 1
-
-
-def _adj_edges(adj: list[set[int]]) -> np.ndarray:
-    """(E, 2) edges of an adjacency (`adjacency_sets`), each once."""
-    return np.array([(a, c) for a, near in enumerate(adj) for c in near if a < c], np.int64).reshape(-1, 2)
 
 
 def _on_cycle(count: int, edges: np.ndarray, path: list[int]) -> bool:

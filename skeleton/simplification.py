@@ -429,6 +429,13 @@ def adjacency_sets(count: int, edges: np.ndarray) -> list[set[int]]:
     return adj
 
 
+def adjacency_edges(adj: list[set[int]]) -> np.ndarray:
+    """(E, 2) int64 edges of an adjacency (`adjacency_sets`), each once as (low, high),
+    sorted."""
+    return np.array(sorted({(min(a, b), max(a, b)) for a in range(len(adj)) for b in adj[a]}),
+                    np.int64).reshape(-1, 2)
+
+
 def cycle_count(count: int, edges: np.ndarray) -> int:
     """Independent cycles of the graph of `count` nodes and `edges` (E, 2): E − V + its
     connected components (isolated nodes count)."""
@@ -590,9 +597,7 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     out = owner[labels]
     if points is not None and keep_share > 0:
         out = _hidden_leaves(nodes, adj, out, points, keep_share)
-    kept_edges = np.array(sorted({(min(a, b), max(a, b)) for a in range(len(adj)) for b in adj[a]}),
-                          np.int64).reshape(-1, 2)
-    return out, kept_edges
+    return out, adjacency_edges(adj)
 
 
 def _hidden_leaves(nodes: np.ndarray, adj: list[set[int]], node_of: np.ndarray, points: np.ndarray,
