@@ -34,7 +34,8 @@ are not connected on the surface stay apart. The steps:
 4. Clean-up rules, all scale free (lengths compared with the local radius):
    `prune_short_branches` removes a leaf branch (leaf to the first node of valence ≠ 2)
    shorter than `prune_factor` × the local radius at its junction (`keep_factor` × it
-   when the branch holds `keep_share` of the points but less than the median leaf branch:
+   when the branch holds `keep_share` of the points but less than the median of the
+   other leaf branches:
    a head that a hole or the noise shortened; its length plus its end's radius against
    `prune_factor` × it when its points stick out beyond the junction's), or holding fewer
    than `support_fraction` × the median points of the leaf branches, and gives its points
@@ -92,8 +93,8 @@ class SimplificationParams:
         removed (step 4).
     keep_factor, keep_share : float
         A leaf branch holding at least `keep_share` of the component's points (and fewer than
-        the median leaf branch) is removed only when shorter than `keep_factor` × the
-        junction's radius, if its junction is on no cycle that `zip_spurious_cycles` may
+        the median of the other leaf branches) is removed only when shorter than
+        `keep_factor` × the junction's radius, if its junction is on no cycle that `zip_spurious_cycles` may
         close (step 4, `prune_short_branches`).
     merge_factor : float
         Branch nodes closer than this × their larger radius along the skeleton are merged.
@@ -529,6 +530,18 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     max_spread`, c088339), seed 16 keeps its head without this rule; seed 20 does not (4
     ends, the head end 26.7 % away).
 
+    "The median leaf" is the median of the other leaf branches: with an odd count the
+    median of all of them is one leaf's own count, and that leaf could never be below it.
+    The walking humanoid with 10 % missing, seed 83 (two holes over the left shoulder,
+    the left arm joined to the neck): its head, 1.98 r long, held 11.0 % of the points,
+    2200, the median of the five leaves (1714, 2169, 2200, 2922, 3519; of the other four
+    2545.5). Removed, the neck node was left a bend of the arm into the chest, the head
+    came back as a hidden leaf there (`_hidden_leaves`), and the arm and the head hung
+    from one node 56 mm above the chest node (e5 b3, chest 5.38 % of the height off).
+    Kept, the neck node has its three branches 1.96 r from the chest node, and
+    `merge_close_branch_nodes` makes them one junction (e5 b2, chest 1.81 %). With an
+    even count a leaf's side of the median is the same either way.
+
     Shortest first, one at a time, until none is left; the removed nodes' points go to the
     junction. A component that is a single path is never shortened.
 
@@ -565,15 +578,16 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
         branches = _leaf_branches(adj, alive)
         support = [float(mass[path[:-1]].sum()) for path in branches]
         typical = float(np.median(support)) if len(branches) >= 3 else 0.0
-        for path, held in zip(branches, support):
+        for i, (path, held) in enumerate(zip(branches, support)):
             junction = path[-1]
             if len(adj[junction]) < 3:
                 continue
+            others = float(np.median(support[:i] + support[i + 1:])) if len(branches) >= 3 else 0.0
             length = path_length(nodes[path])
             # The junction's own radius can be tiny when it holds few points; its other
             # neighbours see the same cross-section.
             local = max(radii[junction], max(radii[x] for x in adj[junction] if x != path[-2]))
-            kept = (keep_share > 0 and keep_share * len(labels) <= held < typical
+            kept = (keep_share > 0 and keep_share * len(labels) <= held < others
                     and not (rings is not None and rings[junction])
                     and (length >= keep_factor * local
                          or (points is not None and radii[path[0]] <= length

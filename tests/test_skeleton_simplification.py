@@ -76,6 +76,51 @@ def test_a_short_leaf_holding_many_points_is_kept_unless_it_hangs_from_a_narrow_
         assert not (out == head).any(), (length, held)
 
 
+def _cross_with_head(head_points: int):
+    """Junction 0 at the origin with four 100 mm arms of 5 nodes along ±x and ±y holding
+    170, 215, 290 and 350 points, and a one-node head 17 mm above it (1.7 radii at radius
+    10: between keep_factor 1.4 and prune_factor 2) holding `head_points`; the junction
+    holds 100."""
+    nodes, edges, counts = [np.zeros(3)], [], [100]
+    for d, held in zip(([100, 0, 0], [-100, 0, 0], [0, 100, 0], [0, -100, 0]), (170, 215, 290, 350)):
+        start = len(nodes)
+        nodes += _chain(np.array(d) / 5, d, 5)
+        edges += [[0, start]] + [[start + i, start + i + 1] for i in range(4)]
+        counts += [held // 5] * 5
+    nodes.append(np.array([0.0, 0.0, 17.0]))
+    edges.append([0, len(nodes) - 1])
+    counts.append(head_points)
+    return np.array(nodes), np.array(edges), np.repeat(np.arange(len(nodes)), counts)
+
+
+def test_a_short_leaf_is_weighed_against_the_median_of_the_other_leaves():
+    # walk with 10 % missing, seed 83: the head (1.98 r) held the median of the five leaf
+    # branches, so "fewer than the median leaf" could never hold for it; against the other
+    # four (215 and 290 here: 252.5) a head of 220 points is kept, one of 260 (more than the
+    # others' median: a limb bunched up) is not
+    for held, kept in ((220, True), (260, False)):
+        nodes, edges, labels = _cross_with_head(held)
+        radii = np.full(len(nodes), 10.0)
+        _, out = prune_short_branches(nodes, edges, radii, labels, 2.0, 0.1, keep_factor=1.4, keep_share=0.03)
+        assert (out == len(nodes) - 1).any() == kept, held
+
+
+def test_a_walk_whose_left_arm_joins_the_neck_through_a_hole_keeps_one_chest_junction():
+    # walk with 10 % missing, seed 83: two holes over the left shoulder join the left arm to
+    # the neck node; the head leaf (the median leaf) was pruned, the head came back as a
+    # hidden leaf of the arm's node 56 mm above the chest node (5 ends, 3 branch nodes, the
+    # chest 5.38 % of the height off). Kept, the neck and chest nodes merge
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+    fig = make_figure("humanoid", "walk")
+    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=83)
+    sk = run_extraction(pts).skeleton
+    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
+    chest = fig.joints[fig.joint_names.index("chest")]
+    assert (deg == 1).sum() == 5 and (deg > 2).sum() == 2
+    assert np.linalg.norm(sk.nodes[deg > 2] - chest, axis=1).min() < 0.03 * fig.height_mm
+
+
 def test_a_short_leaf_holding_many_points_that_leaves_the_body_counts_its_end_radius():
     # a head 12 mm above its junction, shorter than keep_factor radii (14 mm), whose end node
     # is the centre of a ball as thick as the body (10 mm): it reaches 12 + 10 mm >=
