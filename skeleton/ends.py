@@ -50,8 +50,10 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
        the points of the branch's last ≈ 2 r (r the larger radius of the end node and its
        neighbour, as a small node at the very tip holds few points: hand on hip with noise,
        seed 6, a 16-point tip node of 4.2 mm beside its neighbour's 11.7 mm, head end 0.29 %
-       of the height with the larger, 3.01 % with the node's own), from the points of the
-       node ≈ 2 r back; without D, the point farthest in space from that node. Along the
+       of the height with the larger, 3.01 % with the node's own), from the cut across the
+       limb at the node ≈ 2 r back (`_cross_section`: the points of the branch and of that
+       node's other neighbours behind the plane through it normal to the way to the end
+       node); without D, the point farthest in space from that node. Along the
        surface a foot bent at the ankle is followed to the toe even when the shin slopes back
        towards the heel (a crouch), where the heel is the farther in space (the crouch with
        noise, seed 5: left foot end 0.49 % of the height, 12.93 % at the point farthest in
@@ -87,6 +89,14 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
        seed 1 0.97 -> 1.18 %, walk/noise seed 2 0.47 -> 0.66 %, quadruped/clean seed 3
        0.46 -> 0.40 %); node mean under 0.5 % 63 -> 62 only because quadruped/noise seed 1
        sat at 0.4999 % (0.501 %: its left forepaw's end 0.32 -> 0.37 %).
+       The distance is measured from the cut rather than from that node's own points, which
+       need not be a cross-section: on a slanting neck the collapse can give one node the
+       throat and the next the nape above it. The dog with noise, seed 67: the node 2 r back
+       held the neck's lower side, reaching 13 mm forward of it along the throat, and its
+       neighbours most of the plane across the neck through it; from its points the snout
+       lay at most 39.4 mm along D and the dome of the head 46.7 mm (over the nape), so the
+       end went to the dome, 7.74 % of the height from the true one. From the cut the snout
+       is the farthest, 60.3 mm (the top of the dome 40.8): 0.51 %.
     2. A first estimate. The tip is found among the points of the end node and its neighbour
        that lie within r/2 of the axis (the 90th percentile of their distance along the axis,
        robust to noise), ρ is fitted to the points of the cap (lateral² = 2ρδ − δ² at depth
@@ -159,7 +169,11 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
             continue
         branch = members(path)
         if surface_edges is not None:
-            far = points[_geodesic_tip(points, surface_edges, branch, members([cur]), ids, nodes[cur])]
+            near = members(path + [x for x in adj[cur] if x not in path])
+            cut = _cross_section(points, near, nodes[cur], nodes[e])
+            if len(cut) == 0:  # all of it ahead of the node: its own points
+                cut = members([cur])
+            far = points[_geodesic_tip(points, surface_edges, np.union1d(branch, cut), cut, ids, nodes[cur])]
         else:
             far = points[ids[np.argmax(np.linalg.norm(points[ids] - nodes[cur], axis=1))]]
         axis = far - nodes[e]
@@ -214,6 +228,13 @@ def _spur(adj: list[set[int]], size: np.ndarray, tip: int) -> list[int]:
     while k < len(inner) - 1 and size[inner[k]] < SPUR_SHARE * typical:
         k += 1
     return inner[:k + 1]
+
+
+def _cross_section(points: np.ndarray, near: np.ndarray, back: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """The points of `near` (indices into `points`, mm) that lie behind the plane through
+    `back` (mm) normal to the way from it to `end` (mm): the limb cut across there, the
+    sources from which `refine_ends` measures how far along D its tip lies."""
+    return near[(points[near] - back) @ (end - back) <= 0]
 
 
 def _geodesic_tip(points: np.ndarray, surface_edges: np.ndarray, region: np.ndarray,

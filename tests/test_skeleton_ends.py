@@ -113,3 +113,30 @@ def test_an_end_left_on_a_spur_of_the_surface_is_placed_from_the_first_node_hold
     out = refine_ends(pts, labels, nodes, edges, radii, surface, normals)
     assert np.linalg.norm(out[6] - (0, 0, 100)) < 1.5
     assert np.array_equal(out[1:6], nodes[1:6])
+
+
+def test_a_dogs_head_end_is_measured_from_the_cut_across_its_neck():
+    # the dog with 0.3 % noise, seed 67: the node 2 r back held the neck's lower side and
+    # reached 13 mm forward along the throat, so from its points the dome of the head lay
+    # farther along the surface than the snout, and the end went to the dome (7.74 % of the
+    # height off); from the cut across the neck it is the snout (0.51 %)
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+    fig = make_figure("quadruped", "rest")
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=67)
+    sk = run_extraction(pts).skeleton
+    ends = sk.nodes[np.bincount(sk.edges.ravel(), minlength=len(sk.nodes)) == 1]
+    head = fig.joints[fig.joint_names.index("head_end")]
+    assert np.linalg.norm(ends - head, axis=1).min() < 0.02 * fig.height_mm
+
+
+def test_a_two_node_piece_has_both_ends_at_the_centres_of_its_caps():
+    # the node 2 r back from each end is the other end, a leaf with no neighbour beyond it
+    # (a draft of the cut across the limb, `_cross_section`, failed on such a piece)
+    pts = capsule_union([((0, 0, 0), (0, 0, 40), 10.0)], 3000, seed=4)
+    labels = (pts[:, 2] > 20).astype(np.int64)
+    nodes = np.array([[0.0, 0.0, 10.0], [0.0, 0.0, 30.0]])
+    edges, radii, surface, normals = _path(pts, nodes, labels, 10.0)
+    out = refine_ends(pts, labels, nodes, edges, radii, surface, normals)
+    assert np.linalg.norm(out[0] - (0, 0, 0)) < 1.5
+    assert np.linalg.norm(out[1] - (0, 0, 40)) < 1.5
