@@ -52,7 +52,7 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
        seed 6, a 16-point tip node of 4.2 mm beside its neighbour's 11.7 mm, head end 0.29 %
        of the height with the larger, 3.01 % with the node's own), from the cut across the
        limb at the node ≈ 2 r back (`_cross_section`: the points of the branch and of that
-       node's other neighbours behind the plane through it normal to the way to the end
+       node's other neighbour behind the plane through it normal to the way to the end
        node); without D, the point farthest in space from that node. Along the
        surface a foot bent at the ankle is followed to the toe even when the shin slopes back
        towards the heel (a crouch), where the heel is the farther in space (the crouch with
@@ -96,7 +96,17 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
        neighbours most of the plane across the neck through it; from its points the snout
        lay at most 39.4 mm along D and the dome of the head 46.7 mm (over the nape), so the
        end went to the dome, 7.74 % of the height from the true one. From the cut the snout
-       is the farthest, 60.3 mm (the top of the dome 40.8): 0.51 %.
+       is the farthest, 60.3 mm (the top of the dome 40.8): 0.51 %. The crouch with 10 %
+       missing, seed 73, whose right toes a hole took: the node 2 r back on the sloping shin
+       held the front of the shin and none of its back, the heel's side, and from its points
+       the heel was the farthest (the end 12.99 % of the height off, 33.8 mm behind the true one);
+       from the cut it is the stub of the foot, 4.15 % (the hole's floor there 4.5 %). The
+       cut is made only where the walk from the end went 2 r inside the limb (a node of
+       valence 2). Where it stopped at a junction or at the other end of a short piece, the
+       node's own points are kept: cut there, the ends of short pieces moved by 1-2 mm and
+       flipped two joins decided by small margins (crouch with 10 % missing, seeds 67 and
+       75: 6 ends, 3 branch nodes; hand on hip, seed 48: a foot fragment 20.8 and 22.0 mm
+       from two ends went to the other foot).
     2. A first estimate. The tip is found among the points of the end node and its neighbour
        that lie within r/2 of the axis (the 90th percentile of their distance along the axis,
        robust to noise), ρ is fitted to the points of the cap (lateral² = 2ρδ − δ² at depth
@@ -169,10 +179,11 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
             continue
         branch = members(path)
         if surface_edges is not None:
-            near = members(path + [x for x in adj[cur] if x not in path])
-            cut = _cross_section(points, near, nodes[cur], nodes[e])
-            if len(cut) == 0:  # all of it ahead of the node: its own points
-                cut = members([cur])
+            cut = members([cur])
+            if dist >= 2 * r and len(adj[cur]) == 2:  # 2 r back inside the limb: cut across it
+                across = _cross_section(points, members(path + [x for x in adj[cur] if x not in path]),
+                                        nodes[cur], nodes[e])
+                cut = across if len(across) else cut
             far = points[_geodesic_tip(points, surface_edges, np.union1d(branch, cut), cut, ids, nodes[cur])]
         else:
             far = points[ids[np.argmax(np.linalg.norm(points[ids] - nodes[cur], axis=1))]]
