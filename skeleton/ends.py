@@ -106,7 +106,11 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
        node's own points are kept: cut there, the ends of short pieces moved by 1-2 mm and
        flipped two joins decided by small margins (crouch with 10 % missing, seeds 67 and
        75: 6 ends, 3 branch nodes; hand on hip, seed 48: a foot fragment 20.8 and 22.0 mm
-       from two ends went to the other foot).
+       from two ends went to the other foot). On the 31 shapes of bench_real_shapes no
+       topology changes and the same tips are reached but one: TOSCA's sitting cat2 (2 ends
+       and a cycle, wrong either way), whose end by the raised front paw, at the face,
+       moves 9 mm towards the head, 3.0 -> 11.8 % of the height from the paw's tip (tips
+       reached 2 -> 1 of 6).
     2. A first estimate. The tip is found among the points of the end node and its neighbour
        that lie within r/2 of the axis (the 90th percentile of their distance along the axis,
        robust to noise), ρ is fitted to the points of the cap (lateral² = 2ρδ − δ² at depth
