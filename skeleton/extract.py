@@ -34,7 +34,9 @@ Input rules
   cut off across the foot, bent off the shin), and two ends
   facing each other across a hole through a limb on a loop are joined (`join_facing_ends`,
   after the pieces), and so is an end that such a hole left facing the body
-  (`join_stumps`); the branch nodes the joins made are then centred in their junctions'
+  (`join_stumps`, through a node where its axis meets the body when the body's node lies
+  off that axis); a piece whose skeleton is a path but for a stub inside a branch node's
+  cross-section is taken as that path (`_drop_stubs`); the branch nodes the joins made are then centred in their junctions'
   balls (`centre_joined_junctions`); ``"all"``
   skeletonises each component of at least `MIN_POINTS` points into one skeleton with
   several connected parts, ``"error"`` raises
@@ -302,7 +304,8 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
         for c in big[1:]:
             if sizes[c] <= PIECE_FRACTION * sizes[big[0]]:
                 ids = np.nonzero(comp == c)[0]
-                pieces[c] = (ids, _component(upts, rings, ids, contraction, simplification, timings, counts))
+                pieces[c] = (ids, _drop_stubs(*_component(upts, rings, ids, contraction, simplification, timings,
+                                                          counts)))
         for c in order:
             if k <= sizes[c] < MIN_POINTS:
                 ids = np.nonzero(comp == c)[0]
@@ -323,7 +326,7 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
             nodes = np.vstack([nodes, pn])
             radii = np.concatenate([radii, pr])
         edges = join_facing_ends(upts, node_of, nodes, edges, radii)
-        edges = join_stumps(upts, node_of, nodes, edges, radii, simplification.attach_factor)
+        node_of, nodes, edges, radii = join_stumps(upts, node_of, nodes, edges, radii, simplification.attach_factor)
         node_of, nodes, edges, radii = centre_joined_junctions(upts, node_of, nodes, edges, radii, body_deg,
                                                                simplification)
     # back to input ids: every copy of a duplicate goes with its kept copy
@@ -1085,6 +1088,22 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     junction, or the end across the cut. Ends are taken in order; an end joined to is no
     end any more.
 
+    When that node lies more than its radius off e's axis, the join goes through a new
+    node where the axis meets the far side of the hole (`_far_rim`, `_bridge`): the limb
+    runs straight on across the hole, as its stump points, and meets the body there, not
+    at the body's node. Joined straight to the pelvis, the hand on the hip's forearm
+    stump (a hole took the forearm's lower half; the hand, still on the hip, is the body's
+    points there) bent off its axis by 20-26 mm at the pelvis node, 1.3-1.7 of that node's
+    radius: `split_junctions` then read the hand's axis over the elbow's bend, it passed
+    through the pelvis node, and the hip stayed fused into the pelvis (seeds 26, 30, 39,
+    47, 101: two branch nodes, the hip 5.6-6.7 % of the height from the nearest). Through
+    the node at the far rim (at the wrist, 23-28 mm from e) the hand's axis is the
+    forearm's and meets the left leg's at the hip: each gets the figure's 3 branch nodes,
+    the hip 0.7-4.2 % off. Hand on hip with 10 % missing, seeds 1-60: topology 49 -> 53 of
+    60, junctions within 2 % 41 -> 43, no case worse; the stumps at the shoulder (seeds 7,
+    9: the chest's node 27-32 mm off the arm's axis) get the node at the chest's side and
+    keep their figures.
+
     Measured (bench clouds, 20k points, 10 % missing): hand_on_hip seed 7, a hole at the
     left shoulder left the arm's end 8.1 mm (1.23 r) from the chest, 32 degrees off its
     axis (5 ends, 3 branch nodes, no cycle; joined, the figure's 4, 3 and 1); seed 17, a
@@ -1107,7 +1126,9 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
 
     Returns
     -------
-    edges : (E', 2), with one edge per stump joined
+    labels : (n,) ; nodes : (N', 3) mm ; edges : (E', 2) ; radii : (N',) mm, with one
+    edge per stump joined straight and two, through a new node appended, per stump joined
+    through the far rim
     """
     adj = adjacency_sets(len(nodes), edges)
     order = np.argsort(labels, kind="stable")
@@ -1139,10 +1160,75 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
             continue
         deg = np.array([len(a) for a in adj])
         b = _snap(nodes, deg, radii, int(labels[other[near[int(np.argmin(gaps))]]]), mine | {e})
-        new.append((e, b))
+        new.append((e, b, _far_rim(nodes, radii, e, b, axis, rim), r, mine | {e}))
         adj[e].add(b)
         adj[b].add(e)
-    return np.vstack([edges, np.array(new, np.int64).reshape(-1, 2)]) if new else edges
+    return _bridge(points, labels, nodes, edges, radii, new)
+
+
+def _far_rim(nodes: np.ndarray, radii: np.ndarray, e: int, b: int, axis: np.ndarray,
+             rim: np.ndarray) -> np.ndarray | None:
+    """Where a stump e's limb meets the body across the hole (`join_stumps`), when that is
+    not at the body node b it joins: the point of e's axis (3,) level with the centroid of
+    the body points facing the gap (`rim`, (m, 3) mm), the far side of the cut; None when b
+    lies within its own radius of the axis (the limb runs into b's cross-section)."""
+    u = axis / np.linalg.norm(axis)
+    w = nodes[b] - nodes[e]
+    if np.linalg.norm(w - (w @ u) * u) <= radii[b]:
+        return None
+    return nodes[e] + u * float((rim.mean(0) - nodes[e]) @ u)
+
+
+def _bridge(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
+            joins: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The stumps' joins (`join_stumps`: end, body node, far rim or None, radius mm, the
+    stump's own nodes) as edges; a join with a far rim x goes through a new node there,
+    which takes the body points within the stump's radius of x (none of the stump's own)
+    and has that radius. Without them (nothing there) the end is joined straight to the
+    body node."""
+    labels = labels.copy()
+    out = []
+    for e, b, x, r, mine in joins:
+        take = np.zeros(0, np.int64)
+        if x is not None:
+            rows = np.nonzero(labels >= 0)[0]
+            rows = rows[~np.isin(labels[rows], list(mine))]
+            take = rows[np.linalg.norm(points[rows] - x, axis=1) < r]
+        if len(take) == 0:
+            out.append((e, b))
+            continue
+        labels[take] = len(nodes)
+        out += [(e, len(nodes)), (len(nodes), b)]
+        nodes = np.vstack([nodes, x])
+        radii = np.append(radii, r)
+    return labels, nodes, np.vstack([edges, np.array(out, np.int64).reshape(-1, 2)]) if out else edges, radii
+
+
+def _drop_stubs(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, labels: np.ndarray,
+                cres: ContractionResult) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, ContractionResult]:
+    """A piece's skeleton (as `_component` returns it) without the leaves that lie inside a
+    branch node's cross-section: a leaf nearer to its neighbour, of valence 3 or more, than
+    that neighbour's radius is no limb but a bump of its surface, and its points go to the
+    neighbour. The joins take only pieces whose skeleton is a path (`_is_path`), and such a
+    stub made the piece a Y (the crouch with 10 % missing, seed 63: the left shin and foot
+    cut off below the knee, 1220 points, a leaf at the heel 3.2 mm from the ankle's node
+    of radius 6.3 mm; left out, the left foot's end lost, 14.6 % of the height off)."""
+    if len(edges) == 0:
+        return nodes, edges, radii, labels, cres
+    labels = labels.copy()
+    adj = adjacency_sets(len(nodes), edges)
+    for v in range(len(nodes)):
+        if len(adj[v]) == 1:
+            u = next(iter(adj[v]))
+            if len(adj[u]) > 2 and np.linalg.norm(nodes[v] - nodes[u]) < radii[u]:
+                labels[labels == v] = u
+                adj[u].discard(v)
+                adj[v] = set()
+    if len(np.unique(labels)) == len(nodes):
+        return nodes, edges, radii, labels, cres
+    kept = np.unique(labels)
+    labels, edges, _ = _compact(labels, edges)
+    return nodes[kept], edges, radii[kept], labels, cres
 
 
 def _fragment(points: np.ndarray, normals: np.ndarray,

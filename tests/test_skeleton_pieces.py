@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sim.figures import make_figure, sample_cloud
-from skeleton.extract import join_cut, run_extraction
+from skeleton.extract import _far_rim, join_cut, run_extraction
 
 from skeleton_shapes import capsule_union
 
@@ -345,17 +345,45 @@ def test_an_arm_whose_cut_end_node_holds_a_sliver_of_the_rim_joins_the_chest():
     assert _end_gap(res.skeleton, fig, "l_hand_end") < 2.0
 
 
-def test_a_forearm_end_facing_the_hip_across_a_wide_hole_closes_the_loop():
-    # Hand on hip, 10 % missing (seed 47): a hole took the left forearm's lower half, but
-    # the hand still rests on the hip, so the cloud is one piece. The forearm's end faces
-    # the trunk at the hip 24.8 mm (3.70 r) away, more than `attach_factor` r, the facing
-    # points 5 degrees off its axis and nearer than its 112 mm branch is long: the wide
-    # case of `attach_piece` seen from a stump. Joined, the loop is back (4 ends, 1 cycle;
-    # left, 5 ends and none). The hip stays fused into the pelvis (2 branch nodes).
-    fig, res = _holed("hand_on_hip", 47)
+@pytest.mark.parametrize("seed", [47, 30])
+def test_a_forearm_end_facing_the_hip_across_a_wide_hole_closes_the_loop_at_the_hip(seed):
+    # Hand on hip, 10 % missing (seeds 47, 30): a hole took the left forearm's lower half,
+    # but the hand still rests on the hip, so the cloud is one piece. The forearm's end
+    # faces the trunk at the hip 24.8 and 23.5 mm (3.70 and 3.45 r) away, more than
+    # `attach_factor` r, the facing points 5 and 11 degrees off its axis and nearer than its
+    # 112 and 111 mm branch is long: the wide case of `attach_piece` seen from a stump.
+    # Joined, the loop is back (4 ends, 1 cycle; left, 5 ends and none). The pelvis node it
+    # joins lies 23.3 and 21.0 mm off the forearm's axis (its radius 13.1 and 15.9 mm):
+    # joined straight to it, the hip stayed fused into the pelvis (2 branch nodes, the hip
+    # 6.74 and 6.59 % of the height from the nearest); through a node on the axis at the
+    # far side of the hole (`_far_rim`), the hand's axis meets the left leg's at the hip.
+    fig, res = _holed("hand_on_hip", seed)
     s = res.skeleton
     assert res.component_sizes == [20000]
-    assert len(s.ends()) == 4 and s.cycle_count() == 1
+    assert _topology(s) == (4, 3, 1)
+    assert _junction_gap(s, fig, "l_hip") < 2.0
+
+
+def test_a_stump_joins_through_the_far_rim_only_when_the_body_node_lies_off_its_axis():
+    # An end at x = 0 whose axis runs along +x (from the node 10 mm back), the body's points
+    # facing it across the hole 20-30 mm on: a body node within its radius (5 mm) of the
+    # axis takes the join itself; one 12 mm off it, through a node on the axis level with
+    # the facing points' centroid, 25 mm on.
+    nodes = np.array([[0.0, 0.0, 0.0], [-10.0, 0.0, 0.0], [40.0, 3.0, 0.0], [40.0, 12.0, 0.0]]) + OFFSET
+    radii = np.array([4.0, 4.0, 5.0, 5.0])
+    rim = np.array([[20.0, 4.0, 0.0], [30.0, -4.0, 0.0], [25.0, 0.0, 3.0]]) + OFFSET
+    axis = nodes[0] - nodes[1]
+    assert _far_rim(nodes, radii, 0, 2, axis, rim) is None
+    np.testing.assert_allclose(_far_rim(nodes, radii, 0, 3, axis, rim), OFFSET + [25.0, 0.0, 0.0], atol=1e-9)
+
+
+def test_a_shin_and_foot_whose_skeleton_has_a_stub_at_the_heel_continue_the_knee_s_end():
+    # Crouch, 10 % missing (seed 63): holes cut the left leg below the knee (1220 points, the
+    # shin's lower half and the foot). Its skeleton has a leaf at the heel 3.2 mm from the
+    # ankle's node (radius 6.3 mm), so it was no path and no join looked at it: left out,
+    # the left foot's end 14.6 % of the height off. Without the stub (`_drop_stubs`) it
+    # joins the knee's end as a limb.
+    _assert_piece_joined("crouch", 63, 1220, (5, 2, 0), ("l_foot_end",))
 
 
 def test_a_leg_cut_off_at_the_hip_joins_where_the_body_nearest_its_end_node_lies():
