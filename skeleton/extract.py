@@ -34,10 +34,10 @@ Input rules
   cut off across the foot, bent off the shin), and two ends
   facing each other across a hole through a limb on a loop are joined (`join_facing_ends`,
   after the pieces), and so is an end that such a hole left facing the body
-  (`join_stumps`, through a node where its axis meets the body when the body's node lies
-  off that axis); a piece whose skeleton is a path but for a stub inside a branch node's
-  cross-section is taken as that path (`_drop_stubs`); the branch nodes the joins made are then centred in their junctions'
-  balls (`centre_joined_junctions`); ``"all"``
+  (`join_stumps`: at the body it faces or to an end that faces it back, through a node
+  where its axis meets the body when the body's node lies off that axis); a piece whose skeleton is a path but for a stub inside a branch node's
+  cross-section is taken as that path (`_drop_stubs`); the branch nodes the joins made
+  are then centred in their junctions' balls (`centre_joined_junctions`); ``"all"``
   skeletonises each component of at least `MIN_POINTS` points into one skeleton with
   several connected parts, ``"error"`` raises
   `ComponentsError`. Components of fewer than `MIN_POINTS` points (outliers) are left
@@ -1088,6 +1088,17 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     junction, or the end across the cut. Ends are taken in order; an end joined to is no
     end any more.
 
+    An end that faces back is read as well: when the nearest part is an end b (after
+    `_snap`) that sees e's points in front of it too (`_faces_back`), e is joined to b
+    across any gap below `attach_factor` × r, with their points less than 90 degrees off
+    either axis. That is a limb cut at a bent joint, its two stumps facing each other
+    obliquely: hand on hip with 10 % missing, seeds 62 and 72, a hole at the left elbow
+    (the arm bends by 100 degrees there) left the upper arm's end and the forearm's 6.1
+    and 7.7 mm apart (1.0-1.5 r), each seeing the other 60-67 degrees off its axis, past
+    `LIMB_CONE`: 6 ends, no cycle; joined, the figure's 4, 3 and 1. Ends side by side do
+    not see each other in front both ways (the crouch's feet, the hands beside the
+    thighs: 86-142 degrees off, `join_facing_ends`).
+
     When that node lies more than its radius off e's axis, the join goes through a new
     node where the axis meets the far side of the hole (`_far_rim`, `_bridge`): the limb
     runs straight on across the hole, as its stump points, and meets the body there, not
@@ -1155,15 +1166,34 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         gap = float(gaps.min())
         rim = points[other[np.unique(near[gaps <= gap + r])]]
         cos = _cos(axis, rim.mean(0) - nodes[e])
-        if not (gap < attach_factor * r and cos >= np.cos(LIMB_CONE)
-                or gap < length and cos >= np.cos(ATTACH_CONE)):
-            continue
         deg = np.array([len(a) for a in adj])
         b = _snap(nodes, deg, radii, int(labels[other[near[int(np.argmin(gaps))]]]), mine | {e})
+        if not (gap < attach_factor * r and cos >= np.cos(LIMB_CONE)
+                or gap < length and cos >= np.cos(ATTACH_CONE)
+                or gap < attach_factor * r and cos > 0 and _faces_back(points, order, bounds, nodes, adj, radii, b,
+                                                                        points[own])):
+            continue
         new.append((e, b, _far_rim(nodes, radii, e, b, axis, rim), r, mine | {e}))
         adj[e].add(b)
         adj[b].add(e)
     return _bridge(points, labels, nodes, edges, radii, new)
+
+
+def _faces_back(points: np.ndarray, order: np.ndarray, bounds: np.ndarray, nodes: np.ndarray,
+                adj: list[set[int]], radii: np.ndarray, b: int, facing: np.ndarray) -> bool:
+    """Whether node b is an end that sees the points `facing` ((m, 3) mm, a stump's, in
+    front of whose end b lies) in front of it too: the centroid of those within its gap +
+    r of b's points (b and its neighbour; r the larger radius of the two) less than 90
+    degrees off b's axis. `order`, `bounds`: the points of each node (`join_stumps`)."""
+    if len(adj[b]) != 1:
+        return False
+    nb = next(iter(adj[b]))
+    own = np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (b, nb)])
+    if len(own) == 0:
+        return False
+    gaps = cKDTree(points[own]).query(facing)[0]
+    rim = facing[gaps <= gaps.min() + max(radii[b], radii[nb])]
+    return _cos(_end_axis(nodes, adj, radii, b)[0], rim.mean(0) - nodes[b]) > 0
 
 
 def _far_rim(nodes: np.ndarray, radii: np.ndarray, e: int, b: int, axis: np.ndarray,

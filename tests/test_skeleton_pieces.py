@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sim.figures import make_figure, sample_cloud
-from skeleton.extract import _far_rim, join_cut, run_extraction
+from skeleton.extract import _faces_back, _far_rim, join_cut, run_extraction
 
 from skeleton_shapes import capsule_union
 
@@ -375,6 +375,34 @@ def test_a_stump_joins_through_the_far_rim_only_when_the_body_node_lies_off_its_
     axis = nodes[0] - nodes[1]
     assert _far_rim(nodes, radii, 0, 2, axis, rim) is None
     np.testing.assert_allclose(_far_rim(nodes, radii, 0, 3, axis, rim), OFFSET + [25.0, 0.0, 0.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [62, 72])
+def test_two_arm_stumps_that_a_hole_at_the_elbow_left_facing_each_other_close_the_loop(seed):
+    # Hand on hip, 10 % missing (seeds 62, 72): a hole at the left elbow, where the arm
+    # bends by 100 degrees, left the upper arm's end and the forearm's 6.1 and 7.7 mm apart
+    # (1.0-1.5 r), each seeing the other 60-67 degrees off its axis, past `LIMB_CONE`: 6
+    # ends and no cycle. Both see each other in front (`_faces_back`): joined, the figure's
+    # 4 ends, 3 branch nodes and the loop.
+    fig, res = _holed("hand_on_hip", seed)
+    assert _topology(res.skeleton) == (4, 3, 1)
+
+
+@pytest.mark.parametrize("axis_x, valence, faces", [(1.0, 1, True), (-1.0, 1, False), (1.0, 2, False)])
+def test_an_end_faces_back_only_when_the_stump_s_points_lie_in_front_of_it(axis_x, valence, faces):
+    # Node 0 at the origin with its branch along x behind it (axis +x) or in front of it
+    # (axis −x), the stump's points 10 mm on along +x: an end sees them in front only with
+    # the axis +x; a node inside a branch (a second neighbour) is no end.
+    nodes = np.array([[0.0, 0.0, 0.0], [-10.0 * axis_x, 0.0, 0.0], [-20.0 * axis_x, 0.0, 0.0],
+                      [0.0, 10.0, 0.0]]) + OFFSET
+    adj = [{1} | ({3} if valence == 2 else set()), {0, 2}, {1}, {0} if valence == 2 else set()]
+    radii = np.full(4, 3.0)
+    points = nodes[[0, 0, 1, 1]] + np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]])
+    labels = np.array([0, 0, 1, 1])
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(5))
+    facing = OFFSET + np.array([[10.0, 2.0, 0.0], [10.0, -2.0, 0.0], [12.0, 0.0, 0.0]])
+    assert _faces_back(points, order, bounds, nodes, adj, radii, 0, facing) is faces
 
 
 def test_a_shin_and_foot_whose_skeleton_has_a_stub_at_the_heel_continue_the_knee_s_end():
