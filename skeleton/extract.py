@@ -34,8 +34,9 @@ Input rules
   cut off across the foot, bent off the shin), and two ends
   facing each other across a hole through a limb on a loop are joined (`join_facing_ends`,
   after the pieces), and so is an end that such a hole left facing the body
-  (`join_stumps`: at the body it faces or to an end that faces it back, through a node
-  where its axis meets the body when the body's node lies off that axis); a piece whose skeleton is a path but for a stub inside a branch node's
+  (`join_stumps`: at the body it faces, to an end that faces it back, or where its axis
+  meets the body, through a node where the axis meets the body when the body's node lies
+  off that axis); a piece whose skeleton is a path but for a stub inside a branch node's
   cross-section is taken as that path (`_drop_stubs`); the branch nodes the joins made
   are then centred in their junctions' balls (`centre_joined_junctions`); ``"all"``
   skeletonises each component of at least `MIN_POINTS` points into one skeleton with
@@ -1099,6 +1100,24 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     not see each other in front both ways (the crouch's feet, the hands beside the
     thighs: 86-142 degrees off, `join_facing_ends`).
 
+    Where none of these takes e, the body is read where e's axis points, as `join_limb`
+    reads a piece's (`_axis_hit`: the body point nearest e within `ATTACH_CONE` of the
+    axis, not where the cone's rim grazes a surface alongside it): e is joined there when
+    the gap from its points to that point is at least `attach_factor` × r and shorter than
+    its branch, and that point's node (after `_snap`) is no end (a limb joined to an end
+    from the side takes that end's tip, `_takes_end`). A hole that took the hand on the
+    hip leaves the forearm's end at the wrist facing the hip across the hand's length, the
+    body points nearest it beside the waist: hand on hip with 10 % missing, seeds 8, 42,
+    99, 18.4-20.9 mm (3.8-4.4 r) away, 50-71 degrees off the axis, which meets the hip
+    24.3-24.5 mm on (gap 20.2-21.3 mm): 5 ends, no cycle; joined, 4 ends and the loop, and
+    at seeds 8 and 99 the hip its own branch node (1.9 and 0.8 mm from the joint; seed 42
+    keeps it fused into the pelvis). Hand on hip with 10 % missing, seeds 1-105 (with the
+    other readings): topology 89 -> 93 of 105 (seeds 8, 25, 44, 99), junctions within 2 %
+    69 -> 74, ends and p95 unchanged, no case worse (seed 100: 6 ends and no cycle -> 5,
+    4 branch nodes and the loop). Over the bench's seeds 61-63 (63 clouds, all figures
+    and conditions) no other end reads so, and on the bench's seeds 61-63, 73-75 and
+    76-78 (189 cases) it changes none.
+
     When that node lies more than its radius off e's axis, the join goes through a new
     node where the axis meets the far side of the hole (`_far_rim`, `_bridge`): the limb
     runs straight on across the hole, as its stump points, and meets the body there, not
@@ -1162,7 +1181,8 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         other = other[~np.isin(labels[other], list(mine))]
         if len(other) == 0:
             continue
-        gaps, near = cKDTree(points[other]).query(points[own])
+        sub = cKDTree(points[other])
+        gaps, near = sub.query(points[own])
         gap = float(gaps.min())
         rim = points[other[np.unique(near[gaps <= gap + r])]]
         cos = _cos(axis, rim.mean(0) - nodes[e])
@@ -1172,7 +1192,14 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
                 or gap < length and cos >= np.cos(ATTACH_CONE)
                 or gap < attach_factor * r and cos > 0 and _faces_back(points, order, bounds, nodes, adj, radii, b,
                                                                         points[own])):
-            continue
+            hit = _axis_hit(points[other], sub, nodes[e], axis)
+            if hit is None:
+                continue
+            wide = float(np.linalg.norm(points[own] - points[other[hit]], axis=1).min())
+            b = _snap(nodes, deg, radii, int(labels[other[hit]]), mine | {e})
+            if not (attach_factor * r <= wide < length and deg[b] != 1):
+                continue
+            rim = points[other[hit]][None]
         new.append((e, b, _far_rim(nodes, radii, e, b, axis, rim), r, mine | {e}))
         adj[e].add(b)
         adj[b].add(e)

@@ -405,6 +405,17 @@ def test_an_end_faces_back_only_when_the_stump_s_points_lie_in_front_of_it(axis_
     assert _faces_back(points, order, bounds, nodes, adj, radii, 0, facing) is faces
 
 
+def test_a_forearm_whose_hand_a_hole_took_joins_the_hip_where_its_axis_points():
+    # Hand on hip, 10 % missing (seed 8): a hole took the left hand; the forearm's end at
+    # the wrist faces the hip 18.4 mm (3.8 r) away, the nearest body points 71 degrees off
+    # its axis, beside the waist: no reading of `join_stumps` took it (5 ends, 2 branch
+    # nodes, no cycle). Its axis meets the hip 24.3 mm on: joined there, through the far
+    # rim, the loop is back and the hip has its own branch node.
+    fig, res = _holed("hand_on_hip", 8)
+    assert _topology(res.skeleton) == (4, 3, 1)
+    assert _junction_gap(res.skeleton, fig, "l_hip") < 2.0
+
+
 def test_a_shin_and_foot_whose_skeleton_has_a_stub_at_the_heel_continue_the_knee_s_end():
     # Crouch, 10 % missing (seed 63): holes cut the left leg below the knee (1220 points, the
     # shin's lower half and the foot). Its skeleton has a leaf at the heel 3.2 mm from the
