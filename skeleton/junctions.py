@@ -124,8 +124,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     radii: np.ndarray, near: float = 1.0, far: float = 4.0, apart: float = 0.75,
                     reach: float = 2.0, before: float = 0.5, rank: int = 4,
                     depth_range: tuple[float, float] = (0.5, 0.95), thinner: float = 0.85,
-                    through: float = 0.5, shallower: float = 0.8, passes: float = 1.0
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    through: float = 0.5, shallower: float = 0.8, passes: float = 1.0,
+                    past: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split off a junction that the collapse fused into a neighbouring one.
 
     Where a handle of the shape rests on a limb next to a junction (a hand on the hip, an
@@ -161,7 +161,11 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
       on the leg's axis and 0.59–1.25 r before them on the hand's (clean s18, s26, noise
       s24, holes s24), and this changes the qualifying pairs of no other node; the chests
       that a looser test for both axes split (the neck and a looped arm, clean s6, s16) have
-      the arm's own axis 0.75–1.10 r past the node;
+      the arm's own axis 0.75–1.10 r past the node. But the limb runs past the node by at
+      most `past` × r, the node's own cross-section: farther, m lies across the body's
+      junction from the limb, not beside it (10 % missing, seed 60: the right arm's axis
+      runs through the chest node and 1.75 r on, to where it meets the looped left arm's at
+      the left shoulder, 0.73 r deep: a chest in two, once the spine is no handle, below);
     - no other branch's axis passes within `passes` × r of m (where a third axis passes
       too, as the trunk's does where both arms of a T-pose cross it, the whole junction
       is at m: a third axis through the junction's cross-section, of radius r); for a pair
@@ -207,6 +211,17 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
       at chests (rest and wave with holes, seeds 3 and 4, meeting within `apart` × r of
       the node, which split nothing; crouch with noise, seed 7: its chest 2.31 → 2.36 %
       from the joint, failing before).
+
+    A pair holds a handle when both its branches are on a cycle through the node, or one
+    is and is the thinner (the depth at its axis's centre below the other's): a hand rests
+    on a thigh. The trunk's branch on the cycle (the spine, on it only because the hand
+    closes the loop through the trunk) is thicker than a limb, and with a limb it is no
+    handle's pair. Hand on hip, 10 % missing, seed 60: at the chest node, the spine's axis
+    0.89 r deep and the right arm's 0.57 r met 0.73 r from the node, so the node was taken
+    for their junction and the head and the looped left arm went to a ball beside it: a
+    chest in two (four branch nodes; now three). The looped branches at the fused hips of
+    the hand on hip's clouds traced (noise s57, s63, s81, holes s53, s60, s80) are the
+    hands, 0.25–0.36 r deep, against the legs' 0.53–0.73 r, and the spines, 0.79–0.96 r.
 
     Of the qualifying pairs, the one whose meeting point is deepest is peeled off: a new
     node at m takes the pair's two branches and those of the node's points nearer to m
@@ -280,6 +295,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         `apart` × r of it is not that pair's junction
     passes : float, for a pair without a handle, a third branch's axis within this × r of
         the meeting point puts the whole junction there
+    past : float, for a handle's pair, how far (× r) the limb it rests on may run past the
+        node to the meeting point
 
     Returns
     -------
@@ -299,6 +316,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
             own = {f: (c, d) for f, c, d in _branch_axes(nodes, adj, b, near * r, far * r, shift=True)}
             looped = {f: _on_cycle(len(nodes), edges, [b, f]) for f, _, _ in axes}
             limb = {f: _leads_to_end(adj, b, f) for f, _, _ in axes}
+            girth = {f: _depth(tree, c, rank) for f, c, _ in axes}
             ball = here = None
             for i in range(len(axes)):
                 for j in range(i + 1, len(axes)):
@@ -317,10 +335,16 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                         continue
                     # past the node on neither axis, level with it on one: beside the node
                     ahead_i, ahead_j = (nodes[b] - ci) @ di - ti, (nodes[b] - cj) @ dj - tj
-                    handle = looped[fi] or looped[fj]
+                    # a handle resting on a limb is the thinner of the two (docstring)
+                    handle = (looped[fi] and looped[fj]) or any(
+                        looped[f] and not looped[g] and girth[f] < girth[g] for f, g in ((fi, fj), (fj, fi)))
                     if handle:
                         # a handle: its own axis alone (docstring)
                         if min(a for a, f in ((ahead_i, fi), (ahead_j, fj)) if looped[f]) < -before * r:
+                            continue
+                        # the limb it rests on runs past the node by at most the node's
+                        # radius: farther, m lies across the body's junction (docstring)
+                        if min((a for a, f in ((ahead_i, fi), (ahead_j, fj)) if not looped[f]), default=0.0) < -past * r:
                             continue
                     elif min(ahead_i, ahead_j) < -before * r or min(abs(ahead_i), abs(ahead_j)) > before * r:
                         continue

@@ -530,3 +530,16 @@ def test_shallow_half_of_a_chest_outside_the_shape_is_merged_across_the_handles_
     # nodes
     count, chest = _branches("humanoid", "hand_on_hip", 46, "chest", 0.003)
     assert count == 3 and chest < 2.0, (count, chest)
+
+
+def test_trunk_on_the_handles_cycle_is_no_handle_with_a_limb():
+    # 10 % missing, seed 60: the spine is on the looped arm's cycle; at the chest node its
+    # axis (0.89 r deep) and the right arm's (0.57 r) met 0.73 r from the node, which was
+    # taken for their junction, and the head and the looped left arm went to a ball beside
+    # it: the chest in two, four branch nodes. The thinner branch of a handle's pair is the
+    # handle; the spine is thicker than the arm. Then the looped left arm is, with the right
+    # arm, whose axis runs through the node and 1.75 r on to meet the left's at the left
+    # shoulder: a limb may run past the node by at most r (`past`), else the chest is split
+    # there
+    count, chest = _branches("humanoid", "hand_on_hip", 60, "chest", missing=0.1)
+    assert count == 3 and chest < 4.0, (count, chest)
