@@ -1104,10 +1104,12 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     reads a piece's (`_axis_hit`: the body point nearest e within `ATTACH_CONE` of the
     axis, not where the cone's rim grazes a surface alongside it): e is joined there when
     the gap from its points to that point is at least `attach_factor` × r and shorter than
-    its branch, and that point's node (after `_snap`) is no end (a limb joined to an end
-    from the side takes that end's tip, `_takes_end`). A hole that took the hand on the
-    hip leaves the forearm's end at the wrist facing the hip across the hand's length, the
-    body points nearest it beside the waist: hand on hip with 10 % missing, seeds 8, 42,
+    its branch and than 2 × `attach_factor` × r (the bound of `join_cut`: a hole spans a few
+    radii of the limb it cut), and that point's node (after `_snap`) is no end (a limb
+    joined to an end from the side takes that end's tip, `_takes_end`). A hole that took the
+    hand on the hip leaves the forearm's end at the wrist facing the hip across the
+    hand's length, the body points nearest it beside the waist: hand on hip with 10 %
+    missing, seeds 8, 42,
     99, 18.4-20.9 mm (3.8-4.4 r) away, 50-71 degrees off the axis, which meets the hip
     24.3-24.5 mm on (gap 20.2-21.3 mm): 5 ends, no cycle; joined, 4 ends and the loop, and
     at seeds 8 and 99 the hip its own branch node (1.9 and 0.8 mm from the joint; seed 42
@@ -1116,7 +1118,11 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     69 -> 74, ends and p95 unchanged, no case worse (seed 100: 6 ends and no cycle -> 5,
     4 branch nodes and the loop). Over the bench's seeds 61-63 (63 clouds, all figures
     and conditions) no other end reads so, and on the bench's seeds 61-63, 73-75 and
-    76-78 (189 cases) it changes none.
+    76-78 (189 cases) it changes none. Without the bound of 2 × `attach_factor` × r, a
+    head with noise joined its chest: hand on hip with 0.3 % noise, seed 116, the head's
+    tip node of radius 1.8 mm read its axis over 3.6 mm, pointing down, and the chest 39.9
+    mm (22 r) away met it (3 ends and 2 cycles, the head end 62 % of the height off); the
+    stumps that this reading joins at seeds 8, 25, 44 and 99 are 4.2-5.3 r from the body.
 
     When that node lies more than its radius off e's axis, the join goes through a new
     node where the axis meets the far side of the hole (`_far_rim`, `_bridge`): the limb
@@ -1197,7 +1203,7 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
                 continue
             wide = float(np.linalg.norm(points[own] - points[other[hit]], axis=1).min())
             b = _snap(nodes, deg, radii, int(labels[other[hit]]), mine | {e})
-            if not (attach_factor * r <= wide < length and deg[b] != 1):
+            if not (attach_factor * r <= wide < min(2 * attach_factor * r, length) and deg[b] != 1):
                 continue
             rim = points[other[hit]][None]
         new.append((e, b, _far_rim(nodes, radii, e, b, axis, rim), r, mine | {e}))

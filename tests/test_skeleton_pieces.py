@@ -416,6 +416,20 @@ def test_a_forearm_whose_hand_a_hole_took_joins_the_hip_where_its_axis_points():
     assert _junction_gap(res.skeleton, fig, "l_hip") < 2.0
 
 
+def test_a_head_whose_tip_node_reads_its_axis_into_the_body_is_not_joined_to_the_chest():
+    # Hand on hip, 0.3 % noise (seed 116): the head's tip node, of radius 1.8 mm, reads its
+    # axis over 3.6 mm, pointing down into the head, and it meets the chest 39.9 mm (22 r)
+    # on: joined there (the axis reading of `join_stumps` without its bound of 2 x
+    # attach_factor x r), 3 ends, 2 cycles and no head end. No hole is there to join across.
+    fig = make_figure("humanoid", "hand_on_hip")
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=116)
+    sk = run_extraction(pts).skeleton
+    assert _topology(sk) == (4, 3, 1)
+    ends = sk.nodes[np.bincount(sk.edges.ravel(), minlength=len(sk.nodes)) == 1]
+    head = fig.joints[fig.joint_names.index("head_end")]
+    assert np.linalg.norm(ends - head, axis=1).min() < 0.02 * fig.height_mm
+
+
 def test_a_shin_and_foot_whose_skeleton_has_a_stub_at_the_heel_continue_the_knee_s_end():
     # Crouch, 10 % missing (seed 63): holes cut the left leg below the knee (1220 points, the
     # shin's lower half and the foot). Its skeleton has a leaf at the heel 3.2 mm from the
