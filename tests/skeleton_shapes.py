@@ -1,4 +1,5 @@
-"""Closed-form shapes sampled for the skeleton tests: capsule unions and a torus.
+"""Closed-form shapes sampled for the skeleton tests: capsule unions and a torus; and how
+far a skeleton's ends lie from a figure's end joints (`end_gap`).
 
 Each sampler returns points uniformly distributed by area on the surface, in mm, with the
 shape's exact curve skeleton (segments, or the torus' core circle) to test against.
@@ -69,3 +70,10 @@ def torus(R: float, r: float, n: int, seed: int = 0) -> np.ndarray:
     keep = rng.uniform(0, R + r, 4 * n) < R + r * np.cos(v)
     u, v = u[keep][:n], v[keep][:n]
     return np.column_stack([(R + r * np.cos(v)) * np.cos(u), (R + r * np.cos(v)) * np.sin(u), r * np.sin(v)])
+
+
+def end_gap(skeleton, fig, name: str) -> float:
+    """Distance of the `skeleton`'s end nearest to the joint `name` of the figure `fig`
+    (`sim.figures`), % of the figure's height."""
+    tip = fig.joints[fig.joint_names.index(name)]
+    return float(100 * np.linalg.norm(skeleton.nodes[skeleton.ends()] - tip, axis=1).min() / fig.height_mm)

@@ -6,7 +6,7 @@ import numpy as np
 from skeleton.contraction import contract
 from skeleton.neighbourhood import local_delaunay_one_rings
 
-from skeleton_shapes import capsule_union, segment_distance
+from skeleton_shapes import capsule_union, end_gap, segment_distance
 
 AXIS = ((0.0, 0.0, 0.0), (0.0, 0.0, 400.0))
 
@@ -83,9 +83,6 @@ def test_an_iteration_that_spreads_the_collapsed_cloud_is_discarded():
     pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=17)
     res = run_extraction(pts)
     sk = res.skeleton
-    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
-    head = fig.joints[fig.joint_names.index("head_end")]
-    ends = sk.nodes[deg == 1]
-    assert len(ends) == 5                                          # 4 kept (head end 26.6 %)
-    assert np.linalg.norm(ends - head, axis=1).min() < 0.02 * fig.height_mm
+    assert len(sk.ends()) == 5                                     # 4 kept (head end 26.6 %)
+    assert end_gap(sk, fig, "head_end") < 2.0
     assert [c.stop_reason for c in res.contraction] == ["spread_grew"]

@@ -6,7 +6,7 @@ import numpy as np
 from skeleton.ends import _geodesic_tip, refine_ends
 from skeleton.neighbourhood import local_delaunay_one_rings
 
-from skeleton_shapes import capsule_union
+from skeleton_shapes import capsule_union, end_gap
 
 
 def _path(points: np.ndarray, nodes: np.ndarray, labels: np.ndarray, r: float):
@@ -125,9 +125,7 @@ def test_a_dogs_head_end_is_measured_from_the_cut_across_its_neck():
     fig = make_figure("quadruped", "rest")
     pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=67)
     sk = run_extraction(pts).skeleton
-    ends = sk.nodes[np.bincount(sk.edges.ravel(), minlength=len(sk.nodes)) == 1]
-    head = fig.joints[fig.joint_names.index("head_end")]
-    assert np.linalg.norm(ends - head, axis=1).min() < 0.02 * fig.height_mm
+    assert end_gap(sk, fig, "head_end") < 2.0
 
 
 def test_a_two_node_piece_has_both_ends_at_the_centres_of_its_caps():

@@ -12,6 +12,8 @@ from skeleton import holes
 from skeleton.extract import run_extraction
 from skeleton.holes import fill_points, oriented_normals
 
+from skeleton_shapes import end_gap
+
 
 def _hole_balls(fig, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Centres (H, 3) mm and radii (H,) mm of the balls `sample_cloud` removes at 10 %
@@ -92,8 +94,7 @@ def test_a_filled_hole_gives_the_raised_arm_back_and_nodes_list_input_points_onl
     assert res.filled > 0
     assert (len(s.ends()), len(s.branch_nodes()), s.cycle_count()) == (5, 2, 0)
     for name in ("head_end", "l_hand_end", "r_hand_end", "l_foot_end", "r_foot_end"):
-        tip = fig.joints[fig.joint_names.index(name)]
-        assert np.linalg.norm(s.nodes[s.ends()] - tip, axis=1).min() < 0.02 * fig.height_mm, name
+        assert end_gap(s, fig, name) < 2.0, name
     ids = np.concatenate(s.points + [res.skipped_points])
     assert np.array_equal(np.sort(ids), np.arange(len(pts)))
     assert sum(res.component_sizes) == len(pts)

@@ -8,7 +8,7 @@ import pytest
 from sim.figures import make_figure, sample_cloud
 from skeleton.extract import _faces_back, _far_rim, join_cut, run_extraction
 
-from skeleton_shapes import capsule_union
+from skeleton_shapes import capsule_union, end_gap
 
 OFFSET = np.array([-250.0, 400.0, 30.0])   # nothing may depend on where the origin is
 
@@ -42,18 +42,12 @@ def _assert_piece_joined(pose: str, seed: int, piece: int, topology: tuple[int, 
     assert piece in res.component_sizes and len(res.skipped_points) == 0
     assert _topology(res.skeleton) == topology
     for name in ends:
-        assert _end_gap(res.skeleton, fig, name) < 2.0, name
+        assert end_gap(res.skeleton, fig, name) < 2.0, name
 
 
 def _topology(s) -> tuple[int, int, int]:
     """The skeleton's ends, branch nodes and independent cycles."""
     return len(s.ends()), len(s.branch_nodes()), s.cycle_count()
-
-
-def _end_gap(s, fig, name: str) -> float:
-    """Distance of the skeleton's end nearest to the figure's joint `name`, % of its height."""
-    tip = fig.joints[fig.joint_names.index(name)]
-    return float(100 * np.linalg.norm(s.nodes[s.ends()] - tip, axis=1).min() / fig.height_mm)
 
 
 def test_an_arm_cut_off_at_the_shoulder_joins_the_chest(body_points):
@@ -103,7 +97,7 @@ def test_a_figure_whose_arm_a_hole_cut_off_has_its_five_ends():
     assert len(res.component_sizes) >= 3 and res.component_sizes[1] > 0.1 * res.component_sizes[0]
     assert len(res.skipped_points) < 50
     assert _topology(s) == (5, 2, 0)
-    assert _end_gap(s, fig, "r_hand_end") < 2.0
+    assert end_gap(s, fig, "r_hand_end") < 2.0
 
 
 def test_a_foot_cut_off_below_the_ankle_continues_the_leg_s_end():
@@ -125,7 +119,7 @@ def test_toes_cut_off_in_front_of_an_ankle_continue_the_leg_s_end():
     fig, res = _holed("crouch", 5)
     s = res.skeleton
     assert _topology(s) == (5, 2, 0)
-    assert _end_gap(s, fig, "r_foot_end") < 2.0
+    assert end_gap(s, fig, "r_foot_end") < 2.0
 
 
 def test_of_two_pieces_the_one_across_the_smaller_gap_is_joined_first():
@@ -139,7 +133,7 @@ def test_of_two_pieces_the_one_across_the_smaller_gap_is_joined_first():
     s = res.skeleton
     assert {545, 617} <= set(res.component_sizes)
     assert _topology(s) == (5, 2, 0)
-    assert _end_gap(s, fig, "l_foot_end") < 2.0
+    assert end_gap(s, fig, "l_foot_end") < 2.0
 
 
 def test_toes_beside_one_foot_s_end_join_the_other_foot_s_ankle_across_the_smaller_gap():
@@ -264,7 +258,7 @@ def test_an_arm_stump_that_a_hole_left_facing_the_chest_closes_the_loop_again():
     s = res.skeleton
     assert _topology(s) == (4, 3, 1)
     for name in ("r_hand_end", "head_end", "l_foot_end", "r_foot_end"):
-        assert _end_gap(s, fig, name) < 2.0, name
+        assert end_gap(s, fig, name) < 2.0, name
 
 
 def _junction_gap(s, fig, name: str) -> float:
@@ -294,7 +288,7 @@ def test_a_shin_whose_thigh_stump_was_pruned_joins_where_its_axis_points():
     s = res.skeleton
     assert 1599 in res.component_sizes
     assert _topology(s) == (5, 2, 0)
-    assert _end_gap(s, fig, "r_foot_end") < 2.0
+    assert end_gap(s, fig, "r_foot_end") < 2.0
     assert _junction_gap(s, fig, "pelvis") < 2.0
 
 
@@ -309,7 +303,7 @@ def test_an_upper_arm_beside_the_chest_behind_its_joined_forearm_is_left_out():
     s = res.skeleton
     assert {1254, 427} <= set(res.component_sizes) and len(res.skipped_points) >= 427
     assert _topology(s) == (5, 2, 0)
-    assert _end_gap(s, fig, "l_hand_end") < 2.0
+    assert end_gap(s, fig, "l_hand_end") < 2.0
 
 
 def test_an_arm_whose_axis_points_at_the_head_does_not_take_its_end():
@@ -317,7 +311,7 @@ def test_an_arm_whose_axis_points_at_the_head_does_not_take_its_end():
     # arm off; its axis points up past the neck at the head, 44 mm away. Joined there, the
     # head's end would be the arm's root: a limb joins no end it does not continue.
     fig, res = _holed("wave", 8)
-    assert _end_gap(res.skeleton, fig, "head_end") < 2.0
+    assert end_gap(res.skeleton, fig, "head_end") < 2.0
 
 
 def test_a_head_cut_off_at_the_neck_with_no_axis_of_its_own_joins_the_chest():
@@ -342,7 +336,7 @@ def test_an_arm_whose_cut_end_node_holds_a_sliver_of_the_rim_joins_the_chest():
     fig, res = _holed("tpose", 50)
     assert 2337 in res.component_sizes and len(res.skipped_points) == 0
     assert _topology(res.skeleton) == (5, 2, 0)
-    assert _end_gap(res.skeleton, fig, "l_hand_end") < 2.0
+    assert end_gap(res.skeleton, fig, "l_hand_end") < 2.0
 
 
 @pytest.mark.parametrize("seed", [47, 30])
@@ -425,9 +419,7 @@ def test_a_head_whose_tip_node_reads_its_axis_into_the_body_is_not_joined_to_the
     pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=116)
     sk = run_extraction(pts).skeleton
     assert _topology(sk) == (4, 3, 1)
-    ends = sk.nodes[np.bincount(sk.edges.ravel(), minlength=len(sk.nodes)) == 1]
-    head = fig.joints[fig.joint_names.index("head_end")]
-    assert np.linalg.norm(ends - head, axis=1).min() < 0.02 * fig.height_mm
+    assert end_gap(sk, fig, "head_end") < 2.0
 
 
 def test_a_shin_and_foot_whose_skeleton_has_a_stub_at_the_heel_continue_the_knee_s_end():
@@ -449,7 +441,7 @@ def test_a_leg_cut_off_at_the_hip_joins_where_the_body_nearest_its_end_node_lies
     assert 2696 in res.component_sizes and len(res.skipped_points) == 0
     assert _topology(res.skeleton) == (5, 2, 0)
     assert _junction_gap(res.skeleton, fig, "pelvis") < 2.0
-    assert _end_gap(res.skeleton, fig, "l_foot_end") < 2.0
+    assert end_gap(res.skeleton, fig, "l_foot_end") < 2.0
 
 
 def test_a_foot_fragment_joins_its_own_shin_not_the_other_foot_s_end():
@@ -463,7 +455,7 @@ def test_a_foot_fragment_joins_its_own_shin_not_the_other_foot_s_end():
     fig, res = _holed("hand_on_hip", 48)
     assert {210, 38} <= set(res.component_sizes)
     assert _topology(res.skeleton) == (4, 3, 1)
-    assert _end_gap(res.skeleton, fig, "r_foot_end") < 2.0
+    assert end_gap(res.skeleton, fig, "r_foot_end") < 2.0
 
 
 def test_toes_joined_as_the_continuation_of_a_stump_join_its_end_not_the_node_beside_it():
@@ -497,7 +489,7 @@ def test_toes_bent_off_the_shin_and_cut_off_across_the_foot_join_the_heel_s_end(
     assert piece in res.component_sizes and len(res.skipped_points) == 0
     assert _topology(res.skeleton) == topology
     for name in ("l_foot_end", "r_foot_end"):
-        assert _end_gap(res.skeleton, fig, name) < 2.0, name
+        assert end_gap(res.skeleton, fig, name) < 2.0, name
 
 
 def _tube(x0: float, x1: float, radius: float, count: int, rng: np.random.Generator,

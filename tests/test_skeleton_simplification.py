@@ -7,7 +7,7 @@ from skeleton.junctions import centre_junctions, merge_close_branch_nodes, split
 from skeleton.simplification import (collapse_to_skeleton, narrow_cycle_nodes, prune_short_branches,
                                      zip_spurious_cycles)
 
-from skeleton_shapes import capsule_union, torus
+from skeleton_shapes import capsule_union, end_gap, torus
 
 
 def _chain(a, b, k):
@@ -215,10 +215,8 @@ def test_a_crouch_whose_chest_junction_holds_the_head_gets_its_head_end():
     fig = make_figure("humanoid", "crouch")
     pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=75)
     sk = run_extraction(pts).skeleton
-    deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
-    head = fig.joints[fig.joint_names.index("head_end")]
-    assert (deg == 1).sum() == 5 and (deg > 2).sum() == 2
-    assert np.linalg.norm(sk.nodes[deg == 1] - head, axis=1).min() < 0.02 * fig.height_mm
+    assert len(sk.ends()) == 5 and len(sk.branch_nodes()) == 2
+    assert end_gap(sk, fig, "head_end") < 2.0
 
 
 def test_narrow_cycle_nodes_are_those_the_zip_closes():
@@ -478,7 +476,5 @@ def test_a_head_on_a_neck_drawn_short_by_a_raised_arm_keeps_its_end():
     fig = make_figure("humanoid", "wave")
     pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=20)
     sk = run_extraction(pts).skeleton
-    ends = sk.nodes[np.bincount(sk.edges.ravel(), minlength=len(sk.nodes)) == 1]
-    head = fig.joints[fig.joint_names.index("head_end")]
-    assert len(ends) == 5
-    assert np.linalg.norm(ends - head, axis=1).min() < 0.02 * fig.height_mm
+    assert len(sk.ends()) == 5
+    assert end_gap(sk, fig, "head_end") < 2.0
