@@ -1022,7 +1022,7 @@ def join_facing_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     ends = [v for v in range(len(nodes)) if len(adj[v]) == 1]
     order = np.argsort(labels, kind="stable")
     bounds = np.searchsorted(labels[order], np.arange(len(nodes) + 1))
-    own = {e: np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (e, next(iter(adj[e])))]) for e in ends}
+    own = {e: _end_members(order, bounds, adj, e) for e in ends}
     trees = {e: cKDTree(points[own[e]]) for e in ends if len(own[e])}
     tree = cKDTree(points[labels >= 0])
     joined: set[int] = set()
@@ -1177,7 +1177,7 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
             continue
         nb = next(iter(adj[e]))
         r = float(max(radii[e], radii[nb]))
-        own = np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (e, nb)])
+        own = _end_members(order, bounds, adj, e)
         if len(own) == 0 or not r > 0:
             continue
         mine = set(walk_branch(adj, e, nb)[:-1])
@@ -1221,12 +1221,18 @@ def _faces_back(points: np.ndarray, order: np.ndarray, bounds: np.ndarray, nodes
     if len(adj[b]) != 1:
         return False
     nb = next(iter(adj[b]))
-    own = np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (b, nb)])
+    own = _end_members(order, bounds, adj, b)
     if len(own) == 0:
         return False
     gaps = cKDTree(points[own]).query(facing)[0]
     rim = facing[gaps <= gaps.min() + max(radii[b], radii[nb])]
     return _cos(_end_axis(nodes, adj, radii, b)[0], rim.mean(0) - nodes[b]) > 0
+
+
+def _end_members(order: np.ndarray, bounds: np.ndarray, adj: list[set[int]], e: int) -> np.ndarray:
+    """Rows of the points of the end node e and of its neighbour; `order` sorts the points
+    by node and `bounds[v]:bounds[v + 1]` is node v's run in it."""
+    return np.concatenate([order[bounds[v]:bounds[v + 1]] for v in (e, next(iter(adj[e])))])
 
 
 def _far_rim(nodes: np.ndarray, radii: np.ndarray, e: int, b: int, axis: np.ndarray,
