@@ -111,11 +111,32 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
        and a cycle, wrong either way), whose end by the raised front paw, at the face,
        moves 9 mm towards the head, 3.0 -> 11.8 % of the height from the paw's tip (tips
        reached 2 -> 1 of 6).
+       When the end node's neighbour is a junction (a limb of one node, a head hanging from
+       the chest), its points are those of the body the limb leaves: they are left out of
+       the tip's candidates and of the branch's points (step 3's cap), and are only the cut
+       the distance is measured from. Hand on hip with 10 % missing, seed 52: a hole took
+       the top of the head, one node (760 points) hanging from the chest junction (3830);
+       the farthest point lay on the side of the head, and with the chest's points the cap
+       of step 3 took in the shoulder beside it: the end went 25 mm down to the side, 10.55 %
+       of the height off; from the head's own points 2.96 % (no point of the cloud lies
+       within 4.0 % of the true end).
     2. A first estimate. The tip is found among the points of the end node and its neighbour
        that lie within r/2 of the axis (the 90th percentile of their distance along the axis,
        robust to noise), ρ is fitted to the points of the cap (lateral² = 2ρδ − δ² at depth
        δ < r below the tip, least squares, clamped to [r/4, r]), and the estimate is the
-       node moved along the axis to tip − ρ.
+       node moved along the axis to tip − ρ. Where that percentile falls more than r short
+       of the farthest point's reach along the axis, it is taken again over the points less
+       than r short of that reach (the cap round the tip). On a round tip the points within
+       r/2 of the axis are all on the cap; on a part flatter than r (a foot) they lie along
+       its whole sole, and where a hole took the instep the percentile of all of them stopped
+       short of the hole: the crouch with 10 % missing, seed 89, 4 of the 35 lay at the
+       toes, the tip read 7.5 mm out against the farthest point's 27.3 (r 9.3 mm), and the
+       end stayed at the ankle, 8.17 % of the height off; from the cap 2.45 % (the cloud's
+       nearest point is 2.12 % from the true end). Taken over the cap alone everywhere,
+       the ends of noisy clouds moved by up to 0.26 % of the height (hands and feet, most
+       of them farther from the true end: hand on hip with noise, seed 89, right hand 0.22
+       -> 0.48 %; bench seeds 76-81, 85-90), since their percentile reads the sole or the
+       palm as well; so only where it falls a cap short.
     3. The centre of the cap. With `normals`, the end is the point nearest the normal lines
        of the branch's points less than `CAP_DEPTH` r below the tip (`refine_embedding`,
        pulled by `anchor_weight` to the estimate of step 2 in the directions the normals
@@ -178,10 +199,12 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
                 break
             nxt = [x for x in adj[cur] if x != prev][0]
             prev, cur = cur, nxt
-        ids = members(spur + [e, first])
+        # a junction next to the end holds the body the limb leaves, not the limb (step 1)
+        limb = path if len(adj[first]) <= 2 else spur + [e]
+        ids = members(limb[:len(spur) + 2])
         if not r > 0 or len(ids) == 0:
             continue
-        branch = members(path)
+        branch = members(limb)
         if surface_edges is not None:
             cut = members([cur])
             if dist >= 2 * r and len(adj[cur]) == 2:  # 2 r back inside the limb: cut across it
@@ -205,6 +228,13 @@ def refine_ends(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         if len(near) < 3:
             continue
         apex = float(np.percentile(near, 90))
+        reach = float((far - nodes[e]) @ axis)
+        if apex < reach - r:
+            # more than a cap short of the farthest point: a hole cut the part (step 2)
+            near = near[near >= reach - r]
+            if len(near) < 3:
+                continue
+            apex = float(np.percentile(near, 90))
         # radius of curvature of the tip: lateral² = 2 ρ δ − δ² at depth δ below the apex
         depth = apex - along
         cap = (depth > 0) & (depth < r)

@@ -542,6 +542,24 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     `merge_close_branch_nodes` makes them one junction (e5 b2, chest 1.81 %). With an
     even count a leaf's side of the median is the same either way.
 
+    What a leaf holds is the points of its nodes and, when its points reach farther out
+    than the junction's own (`_sticks_out`), the junction's points that lie beyond the
+    junction towards the leaf's end node by more than the local radius (`_beyond`): not the
+    junction's cross-section but a part on the leaf's side whose bulk the collapse gave to
+    the junction. `collapse_to_skeleton` weighs every cluster of contracted points as one
+    node whatever it holds: the T-posed humanoid with 0.3 % noise, seed 85, has its head's
+    ball in three clusters (1692 points) collapsed into the 128-point cluster below it and
+    on down the neck into the neck's junction (4230 points, 21 % of the cloud), and only the
+    top cluster (171 points, 1.75 r) left as the head's leaf, fewer than `keep_share` and
+    than `support_fraction` × the median leaf: removed, 4 ends, head end 55.9 % of the
+    height off. 1280 of the junction's points lie more than its radius (15.9 mm) above it;
+    with them the leaf holds 1451 and is kept: 5 ends, head end 0.73 %. Without the
+    `_sticks_out` condition, spurs whose junction holds a thick body on their side were kept
+    as well, an end too many each (walk with 10 % missing, seed 89: a 15-point leaf whose
+    junction's points reach 49 mm its way against its own 29; the dog with 10 % missing,
+    seed 89: 12 points, 64 against 32 mm). Bench 20k, dev seeds 76-81 and 85-90 (252
+    cases): topology 60 -> 61 of 63 on 85-87 (that tpose), no other case changes a target.
+
     Shortest first, one at a time, until none is left; the removed nodes' points go to the
     junction. A component that is a single path is never shortened.
 
@@ -587,13 +605,19 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
             # The junction's own radius can be tiny when it holds few points; its other
             # neighbours see the same cross-section.
             local = max(radii[junction], max(radii[x] for x in adj[junction] if x != path[-2]))
-            kept = (keep_share > 0 and keep_share * len(labels) <= held < others
+            part = held
+            if (points is not None and keep_share > 0 and held < keep_share * len(labels)
+                    and (length < prune_factor * local or held < support_fraction * typical)):
+                node_of = resolve_owners(owner)[labels]
+                if _sticks_out(points, node_of, nodes, path):
+                    part = held + _beyond(points, node_of, nodes, path, local)
+            kept = (keep_share > 0 and keep_share * len(labels) <= part < others
                     and not (rings is not None and rings[junction])
                     and (length >= keep_factor * local
                          or (points is not None and radii[path[0]] <= length
                              and length + radii[path[0]] >= prune_factor * local
                              and _sticks_out(points, resolve_owners(owner)[labels], nodes, path))))
-            spurious = (length < prune_factor * local and not kept) or held < support_fraction * typical
+            spurious = (length < prune_factor * local and not kept) or part < support_fraction * typical
             if spurious and (best is None or length < best[0]):
                 best = (length, path)
         if best is None:
@@ -673,6 +697,23 @@ def _hidden_leaves(nodes: np.ndarray, adj: list[set[int]], node_of: np.ndarray, 
             adj[v].add(leaf)
             out[ids[beyond]] = leaf
     return out
+
+
+def _beyond(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, path: list[int], radius: float) -> int:
+    """How many points of the junction of the leaf branch `path` (leaf first, junction last)
+    lie beyond it towards the leaf's end node by more than `radius` (mm): not its
+    cross-section, which lies within about its radius of it, but a part of the shape on the
+    leaf's side that the collapse gave to the junction (`prune_short_branches`).
+
+    Parameters
+    ----------
+    points : (n, 3) mm ; node_of : (n,) current node of each point ; nodes : (N, 3) mm
+    path : node indices, leaf first, junction last ; radius : float, mm
+    """
+    u = nodes[path[0]] - nodes[path[-1]]
+    u = u / max(float(np.linalg.norm(u)), 1e-12)
+    own = node_of == path[-1]
+    return int(((points[own] - nodes[path[-1]]) @ u > radius).sum())
 
 
 def _is_round(points: np.ndarray) -> bool:

@@ -138,3 +138,32 @@ def test_a_two_node_piece_has_both_ends_at_the_centres_of_its_caps():
     out = refine_ends(pts, labels, nodes, edges, radii, surface, normals)
     assert np.linalg.norm(out[0] - (0, 0, 0)) < 1.5
     assert np.linalg.norm(out[1] - (0, 0, 40)) < 1.5
+
+
+def test_a_foot_whose_instep_a_hole_took_ends_at_its_toes():
+    # crouch with 10 % missing, seed 89: the right foot's end node holds the foot, which is
+    # flatter than its radius, so points within r/2 of the axis lie along its whole sole;
+    # with the instep gone, 4 of those 35 lay at the toes and the 90th percentile of their
+    # reach stopped short of the hole: the end stayed at the ankle, 8.17 % of the height off.
+    # The tip is read from the cap round the farthest point: 2.45 % (the nearest point of
+    # the cloud is 2.12 % from the true end)
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+    fig = make_figure("humanoid", "crouch")
+    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=89)
+    sk = run_extraction(pts).skeleton
+    assert end_gap(sk, fig, "r_foot_end") < 3.0
+
+
+def test_a_head_end_whose_neighbour_is_the_chest_junction_is_read_from_the_head():
+    # hand on hip with 10 % missing, seed 52: a hole took the top of the head, whose leaf is
+    # one node hanging from the chest junction (760 and 3830 points). Read with the
+    # junction's points, the cap took in the shoulder beside the head and the end went 25 mm
+    # down to the side, 10.55 % of the height off; from the head's own points 2.96 % (no
+    # point of the cloud is within 4.0 % of the true end)
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+    fig = make_figure("humanoid", "hand_on_hip")
+    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=52)
+    sk = run_extraction(pts).skeleton
+    assert end_gap(sk, fig, "head_end") < 4.0

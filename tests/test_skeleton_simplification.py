@@ -105,6 +105,46 @@ def test_a_short_leaf_is_weighed_against_the_median_of_the_other_leaves():
         assert (out == len(nodes) - 1).any() == kept, held
 
 
+def test_a_short_leaf_counts_the_points_its_junction_holds_beyond_it_on_its_side():
+    # tpose with 0.3 % noise, seed 85: the collapse carried the head's ball down into the
+    # neck's junction (4230 points, 21 % of the cloud) and left the head a one-node leaf of
+    # its top (171 points, 1.75 r): fewer than keep_share and than support_fraction x the
+    # median leaf, so it was pruned (4 ends, head end 55.9 % of the height away). Here the
+    # cross's head (17 mm up, 1.7 radii, its points reaching 27 mm) holds 10 points and the
+    # junction 100: 60 on a ring of its radius round it and 40 of the head's, 12-22 mm up,
+    # which count for the head (50 points, 4.4 % of 1135): kept. Removed with those 40 on
+    # the ring too, without the points, or with the 40 reaching past the head (20-40 mm up:
+    # a body the junction holds on a spur's side, not a part the leaf ends)
+    nodes, edges, labels = _cross_with_head(10)
+    head = len(nodes) - 1
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(len(labels), 3))
+    points = nodes[labels] + 10.0 * d / np.linalg.norm(d, axis=1)[:, None]
+    ring = np.linspace(0, 2 * np.pi, 100, endpoint=False)
+    own = np.nonzero(labels == 0)[0]
+    points[own] = 10.0 * np.column_stack([np.cos(ring), np.sin(ring), np.zeros(100)])
+    carried, past = points.copy(), points.copy()
+    carried[own[:40]] = np.column_stack([rng.uniform(-8, 8, (40, 2)), rng.uniform(12, 22, 40)])
+    past[own[:40]] = np.column_stack([rng.uniform(-8, 8, (40, 2)), rng.uniform(20, 40, 40)])
+    radii = np.full(len(nodes), 10.0)
+    rules = (2.0, 0.1, 1.4, 0.03)
+    assert points[labels == head, 2].max() < 27.0
+    assert (prune_short_branches(nodes, edges, radii, labels, *rules, points=carried)[1] == head).any()
+    for p in (points, None, past):
+        assert not (prune_short_branches(nodes, edges, radii, labels, *rules, points=p)[1] == head).any()
+
+
+def test_a_tpose_whose_head_the_collapse_carried_into_the_neck_keeps_its_head_end():
+    # tpose with 0.3 % noise, seed 85 (the test above, end to end)
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+    fig = make_figure("humanoid", "tpose")
+    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=85)
+    sk = run_extraction(pts).skeleton
+    assert len(sk.ends()) == 5 and len(sk.branch_nodes()) == 2
+    assert end_gap(sk, fig, "head_end") < 2.0
+
+
 def test_a_walk_whose_left_arm_joins_the_neck_through_a_hole_keeps_one_chest_junction():
     # walk with 10 % missing, seed 83: two holes over the left shoulder join the left arm to
     # the neck node; the head leaf (the median leaf) was pruned, the head came back as a
