@@ -557,8 +557,13 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     `_sticks_out` condition, spurs whose junction holds a thick body on their side were kept
     as well, an end too many each (walk with 10 % missing, seed 89: a 15-point leaf whose
     junction's points reach 49 mm its way against its own 29; the dog with 10 % missing,
-    seed 89: 12 points, 64 against 32 mm). Bench 20k, dev seeds 76-81 and 85-90 (252
-    cases): topology 60 -> 61 of 63 on 85-87 (that tpose), no other case changes a target.
+    seed 89: 12 points, 64 against 32 mm). The count only makes a leaf a part of the shape
+    (`keep_share`); the support rule still reads the leaf's own points: counted there too,
+    a shoulder stub 2.03 r long whose arm a hole cut off (hand on hip with 10 % missing,
+    seed 70: 203 points and 289 of its junction's, 2.7 % of the cloud) was kept as an end
+    too many. Bench 20k, dev seeds 76-81 and 85-90 (252 cases): topology 60 -> 61 of 63 on
+    85-87 (that tpose), no other case changes a target; hand on hip 1-90, all three
+    conditions, no case changes topology.
 
     Shortest first, one at a time, until none is left; the removed nodes' points go to the
     junction. A component that is a single path is never shortened.
@@ -617,7 +622,7 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
                          or (points is not None and radii[path[0]] <= length
                              and length + radii[path[0]] >= prune_factor * local
                              and _sticks_out(points, resolve_owners(owner)[labels], nodes, path))))
-            spurious = (length < prune_factor * local and not kept) or part < support_fraction * typical
+            spurious = not kept and (length < prune_factor * local or held < support_fraction * typical)
             if spurious and (best is None or length < best[0]):
                 best = (length, path)
         if best is None:

@@ -132,6 +132,17 @@ def test_a_short_leaf_counts_the_points_its_junction_holds_beyond_it_on_its_side
     assert (prune_short_branches(nodes, edges, radii, labels, *rules, points=carried)[1] == head).any()
     for p in (points, None, past):
         assert not (prune_short_branches(nodes, edges, radii, labels, *rules, points=p)[1] == head).any()
+    # hand on hip with 10 % missing, seed 70: a shoulder stub 2.03 r long (its arm a piece
+    # that a hole cut off) held 203 points and its junction 289 beyond it, 2.7 % of the
+    # cloud in all: not a part by keep_share, and the support rule reads the leaf's own
+    # points (counted with the junction's it was kept, an end too many). Here a leaf 21 mm
+    # up holding 10 points, with 20 of the junction's 12-22 mm up (30 < 34): removed
+    stub = nodes.copy()
+    stub[head] = (0.0, 0.0, 21.0)
+    lifted = points.copy()
+    lifted[labels == head] += (0.0, 0.0, 4.0)
+    lifted[own[:20]] = carried[own[:20]]
+    assert not (prune_short_branches(stub, edges, radii, labels, *rules, points=lifted)[1] == head).any()
 
 
 def test_a_tpose_whose_head_the_collapse_carried_into_the_neck_keeps_its_head_end():
