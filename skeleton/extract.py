@@ -327,6 +327,7 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
             nodes = np.vstack([nodes, pn])
             radii = np.concatenate([radii, pr])
         edges = join_facing_ends(upts, node_of, nodes, edges, radii)
+        edges = join_bent_ends(nodes, edges, radii, simplification.attach_factor)
         node_of, nodes, edges, radii = join_stumps(upts, node_of, nodes, edges, radii, simplification.attach_factor)
         node_of, nodes, edges, radii = centre_joined_junctions(upts, node_of, nodes, edges, radii, body_deg,
                                                                simplification)
@@ -1063,6 +1064,83 @@ def _blocked(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, adj: lis
     way = points[hits] - nodes[e]
     cos = way @ axis / np.maximum(np.linalg.norm(way, axis=1) * np.linalg.norm(axis), 1e-12)
     return bool((cos >= np.cos(ATTACH_CONE)).any())
+
+
+def join_bent_ends(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, attach_factor: float) -> np.ndarray:
+    """Edges of a skeleton with each pair of ends that a hole at a bent joint cut apart
+    joined again: the two stumps of one limb (the upper arm's and the forearm's), each
+    ending at the hole's rim, whose axes run on to the joint in the hole.
+
+    An end e and an end b (r_e, r_b the larger radius of each end and its neighbour, the
+    axes as `_end_axis` reads them) are joined when their axis lines meet in front of both:
+    the points of closest approach lie s mm on along e's axis and t mm on along b's, with
+    -r_e <= s < 2 `attach_factor` r_e and -r_b <= t < 2 `attach_factor` r_b (the joint is
+    in front of each end, or inside its tip, and a hole spans a few radii of the limb it
+    cuts: `join_cut`'s bound), and they pass within min(r_e, r_b) of each other (within the
+    thinner limb's cross-section). A straight limb cut across is `join_facing_ends`' case
+    (its axes are parallel, their lines meet nowhere); ends side by side point the same way
+    and their lines never meet in front of both (the feet: 34 mm apart, parallel), ends of
+    two limbs that leave one junction meet behind both (the head's and a shoulder stub's:
+    s, t -46 to -57 mm). Ends are taken in order, each at most once.
+
+    The readings of the other joins see the far stump off the end's axis by the joint's
+    bend: hand on hip with 10 % missing, a hole at the left elbow (the arm bends by 99
+    degrees there), seeds 29, 66, 88, 143, 149: the upper arm's end and the forearm's
+    12.9-22.9 mm apart, one seeing the other 1-42 degrees off its axis and the other 95-99
+    degrees off (`_faces_back` asks for less than 90 both ways; in seed 88 the forearm's
+    end saw the upper arm 27 degrees off, but `join_facing_ends` was blocked by the upper
+    arm's own nodes); 6 ends and no cycle. Their axes met 0.3-40 mm in front of one
+    (1.2-6.1 r) and 1.2-59.9 mm (0.2-4.5 r) in front of the other, 0.1-1.2 mm apart. The
+    pairs `_faces_back` joins (seeds 17, 62, 72, 6.1-8.2 mm apart) meet 10-13.7 mm in front
+    of both. Over the bench's seeds 76-82 (147 clouds, all figures and conditions) the 80
+    other pairs of ends within `attach_factor` r of each other (the feet, a foot and the
+    other leg's end at the ankle, the walk's head and a hand) all pass 3.8-35 mm apart, and
+    the 5 within 8 mm meet 339-4912 mm from the ends.
+
+    Parameters
+    ----------
+    nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm
+    attach_factor : float, a hole's span in units of r is twice it
+
+    Returns
+    -------
+    edges : (E', 2), with one edge per pair joined
+    """
+    adj = adjacency_sets(len(nodes), edges)
+    ends = [v for v in range(len(nodes)) if len(adj[v]) == 1]
+    rad = {e: float(max(radii[e], radii[next(iter(adj[e]))])) for e in ends}
+    axes = {e: _end_axis(nodes, adj, radii, e)[0] for e in ends if rad[e] > 0}
+    joined: set[int] = set()
+    new = []
+    for i, e in enumerate(ends):
+        for b in ends[i + 1:]:
+            if e in joined or b in joined or e not in axes or b not in axes:
+                continue
+            meet = _axes_meet(nodes[e], axes[e], nodes[b], axes[b])
+            if meet is None:
+                continue
+            s, t, miss = meet
+            if (-rad[e] <= s < 2 * attach_factor * rad[e] and -rad[b] <= t < 2 * attach_factor * rad[b]
+                    and miss <= min(rad[e], rad[b])):
+                new.append((e, b))
+                joined.update((e, b))
+    return np.vstack([edges, np.array(new, np.int64).reshape(-1, 2)]) if new else edges
+
+
+def _axes_meet(a: np.ndarray, u: np.ndarray, b: np.ndarray, w: np.ndarray) -> tuple[float, float, float] | None:
+    """Closest approach of the lines a + s u and b + t w (points (3,) mm, directions (3,)):
+    s and t in mm along the unit directions, and the lines' distance there, mm; None when
+    the lines are parallel (their directions within 10⁻⁶ of it)."""
+    u = u / np.linalg.norm(u)
+    w = w / np.linalg.norm(w)
+    c = float(u @ w)
+    den = 1.0 - c * c
+    if den < 1e-6:
+        return None
+    d = b - a
+    s = (float(d @ u) - c * float(d @ w)) / den
+    t = (c * float(d @ u) - float(d @ w)) / den
+    return s, t, float(np.linalg.norm(a + s * u - b - t * w))
 
 
 def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,

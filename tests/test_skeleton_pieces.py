@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sim.figures import make_figure, sample_cloud
-from skeleton.extract import _faces_back, _far_rim, join_cut, run_extraction
+from skeleton.extract import _faces_back, _far_rim, join_bent_ends, join_cut, run_extraction
 
 from skeleton_shapes import capsule_union, end_gap
 
@@ -380,6 +380,44 @@ def test_two_arm_stumps_that_a_hole_at_the_elbow_left_facing_each_other_close_th
     # 4 ends, 3 branch nodes and the loop.
     fig, res = _holed("hand_on_hip", seed)
     assert _topology(res.skeleton) == (4, 3, 1)
+
+
+@pytest.mark.parametrize("seed", [29, 88])
+def test_the_stumps_of_an_arm_cut_at_the_bent_elbow_are_joined_where_their_axes_meet(seed):
+    # Hand on hip, 10 % missing (seeds 29, 88): a hole at the left elbow, where the arm
+    # bends by 99 degrees, left the upper arm's end and the forearm's 18.0 and 17.7 mm
+    # apart, one seeing the other 95-98 degrees off its axis (no reading of
+    # `join_stumps` took them; at seed 88 `join_facing_ends` was blocked by the upper
+    # arm's own nodes): 6 ends and no cycle. Their axes meet in front of both, at the
+    # elbow (`join_bent_ends`): joined, the figure's 4 ends, 3 branch nodes and the loop.
+    fig, res = _holed("hand_on_hip", seed)
+    assert _topology(res.skeleton) == (4, 3, 1)
+
+
+def _two_ends(second_tip, second_back):
+    """A path whose two ends, nodes 0 (at the origin, its axis +x) and 3 (at `second_tip`,
+    its branch along `second_back` behind it), have 20 mm of straight branch behind them,
+    joined far away (node 6); radii 5 mm."""
+    nodes = np.array([[0.0, 0.0, 0.0], [-10.0, 0.0, 0.0], [-20.0, 0.0, 0.0],
+                      second_tip, np.add(second_tip, second_back), np.add(second_tip, 2 * np.asarray(second_back)),
+                      [-150.0, -150.0, -150.0]])
+    edges = np.array([[0, 1], [1, 2], [3, 4], [4, 5], [2, 6], [5, 6]])
+    return nodes + OFFSET, edges, np.full(7, 5.0)
+
+
+@pytest.mark.parametrize("tip, back, joined", [
+    ((30.0, -20.0, 0.0), (0.0, -10.0, 0.0), True),     # an L: the axes meet 30 mm and 20 mm on
+    ((30.0, -80.0, 0.0), (0.0, -10.0, 0.0), False),    # the same L, its joint 80 mm on (> 2 x 3.5 r)
+    ((30.0, 20.0, 0.0), (0.0, -10.0, 0.0), False),     # they meet 20 mm behind the second end
+    ((0.0, 20.0, 0.0), (-10.0, 0.0, 0.0), False),      # side by side, parallel
+    ((30.0, -20.0, 8.0), (0.0, -10.0, 0.0), False),    # the lines pass 8 mm apart (> r)
+])
+def test_two_ends_are_joined_only_when_their_axes_meet_in_front_of_both(tip, back, joined):
+    nodes, edges, radii = _two_ends(tip, back)
+    got = join_bent_ends(nodes, edges, radii, 3.5)
+    assert (len(got) == len(edges) + 1) is joined
+    if joined:
+        assert sorted(got[-1].tolist()) == [0, 3]
 
 
 @pytest.mark.parametrize("axis_x, valence, faces", [(1.0, 1, True), (-1.0, 1, False), (1.0, 2, False)])
