@@ -33,11 +33,13 @@ Input rules
   when none of these takes a piece, to the end it faces across a cut (`join_cut`: toes
   cut off across the foot, bent off the shin), and two ends
   facing each other across a hole through a limb on a loop are joined (`join_facing_ends`,
-  after the pieces), and so is an end that such a hole left facing the body
-  (`join_stumps`: at the body it faces, to an end that faces it back, or where its axis
-  meets the body, through a node where the axis meets the body when the body's node lies
-  off that axis); a piece whose skeleton is a path but for a stub inside a branch node's
-  cross-section is taken as that path (`_drop_stubs`); the branch nodes the joins made
+  after the pieces), and so are two ends whose axes meet in front of both, the stumps of
+  a limb cut at a bent joint (`join_bent_ends`), and so is an end that such a hole left
+  facing the body (`join_stumps`: at the body it faces, to an end that faces it back, or
+  where its axis meets the body, through a node where the axis meets the body when the
+  body's node lies off that axis); a piece whose skeleton is a path but for a stub inside
+  a branch node's cross-section is taken as that path (`_drop_stubs`); the branch nodes
+  the joins made
   are then centred in their junctions' balls (`centre_joined_junctions`); ``"all"``
   skeletonises each component of at least `MIN_POINTS` points into one skeleton with
   several connected parts, ``"error"`` raises
@@ -1085,17 +1087,19 @@ def join_bent_ends(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, atta
 
     The readings of the other joins see the far stump off the end's axis by the joint's
     bend: hand on hip with 10 % missing, a hole at the left elbow (the arm bends by 99
-    degrees there), seeds 29, 66, 88, 143, 149: the upper arm's end and the forearm's
-    12.9-22.9 mm apart, one seeing the other 1-42 degrees off its axis and the other 95-99
-    degrees off (`_faces_back` asks for less than 90 both ways; in seed 88 the forearm's
-    end saw the upper arm 27 degrees off, but `join_facing_ends` was blocked by the upper
-    arm's own nodes); 6 ends and no cycle. Their axes met 0.3-40 mm in front of one
-    (1.2-6.1 r) and 1.2-59.9 mm (0.2-4.5 r) in front of the other, 0.1-1.2 mm apart. The
-    pairs `_faces_back` joins (seeds 17, 62, 72, 6.1-8.2 mm apart) meet 10-13.7 mm in front
-    of both. Over the bench's seeds 76-82 (147 clouds, all figures and conditions) the 80
-    other pairs of ends within `attach_factor` r of each other (the feet, a foot and the
-    other leg's end at the ankle, the walk's head and a hand) all pass 3.8-35 mm apart, and
-    the 5 within 8 mm meet 339-4912 mm from the ends.
+    degrees there), seeds 29, 66, 88, 92, 143, 149: the end nodes of the upper arm and the
+    forearm 18.4-39.7 mm apart, one seeing the other 1-42 degrees off its axis and the other
+    95-99 degrees off (`_faces_back` asks for less than 90 both ways; at seed 88
+    `join_facing_ends` was blocked by the upper arm's own nodes): 6 ends and no cycle. Their
+    axes met -0.2-17.2 mm in front of one end and 18.2-59.9 mm in front of the other (at
+    most 6.1 r), 0.1-2.1 mm apart. The pairs `_faces_back` joins (seeds 17, 62, 72) meet
+    10-13.7 mm in front of both. Hand on hip with 10 % missing, seeds 1-150: topology 131
+    -> 136 of 150 (all but seed 149, whose hip stays fused into the pelvis: 4 ends, 2
+    branch nodes and the loop), junctions within 2 % 107 -> 109, no case worse. Over the
+    bench's seeds 76-82 (147 clouds, all figures and conditions) the 80 other pairs of ends
+    within `attach_factor` r of each other (the feet, a foot and the other leg's end at the
+    ankle, the walk's head and a hand) all pass 3.8-35 mm apart, and the 5 within 8 mm
+    meet 339-4912 mm from the ends.
 
     Parameters
     ----------
