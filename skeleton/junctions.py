@@ -419,7 +419,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
                      radii: np.ndarray, reach: float = 3.0, tolerance: float = 0.05, rank: int = 4,
                      samples: int = 10, gap: float = 0.25, waist: float = 0.1,
                      ball: float = 0.75, top: float = 0.1, shallow: float = 0.5,
-                     only: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                     only: np.ndarray | None = None, merge_factor: float = 2.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Move each branch node to the centre of the largest ball inscribed in its junction.
 
     Where branches meet, the cross-sections overlap and no node is centred by its own
@@ -591,6 +591,26 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     lower half (four branch nodes; now three, the chest 1.83 % from its joint). Over hand
     on hip, seeds 1–60 (180 clouds), that cloud alone changes.
 
+    Last, two valence-3 nodes that the centring left within `merge_factor` × the larger r
+    of each other along the skeleton (through valence-2 nodes), one of them placed and a
+    limb of one running into the other (`_limb_runs_through`, `merge_close_branch_nodes`'
+    reading of a chest split along a cycle), are the halves of one junction of four that
+    the collapse split (`_merge_centred_halves`): `merge_close_branch_nodes` judged their
+    distance where the collapse had left them on the trunk's sheet, before they reached
+    their balls. They become one node at their midpoint, which is then centred as above
+    (its edges now run through the junction), unless the merge would lose a cycle.
+    Wave with 10 % missing, seed 86: the chest's halves (the left arm; the raised arm and
+    the head) were 2.74 r apart along the spine before, 1.37 r after the centring, the
+    raised arm's axis 0.58 r from the lower half (three branch nodes, the chest 2.86 % from
+    the nearest; now two, 1.60 %). Hand on hip with 10 % missing, seed 53: the right arm's
+    half on the spine, 26 mm below the chest joint, 2.12 r from the half of the looped arm
+    and the head by the left shoulder (four branch nodes, the chest 5.0 % off; now three,
+    1.95 %); kept at the deeper half's place on the spine, the merged node found no deeper
+    ball along its edges (8.75 %). A node of valence 4 is a whole junction: hand on hip
+    with 10 % missing, seed 16, whose pelvis node the collapse left on the spine, 27 mm
+    above the pelvis joint, with the right leg, whose axis runs up the trunk 1.0 r from the
+    chest node of four branches: merged, the pelvis went into the chest (a node of five).
+
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
     off. A chest cannot come much nearer than 2 %: from the figures' meshes, the largest
@@ -615,6 +635,8 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     shallow : float, a branch node less deep than this × r is merged into the nearest one
     only : (K,) int, optional, the branch nodes to place (all when None); the others keep
         their places and still bound each node's own part of the skeleton
+    merge_factor : float, two centred valence-3 halves of a junction nearer than this × r
+        along the skeleton are merged (`SimplificationParams.merge_factor`'s default)
 
     Returns
     -------
@@ -746,6 +768,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             trial = [set(a) for a in adj], deg.copy(), owner.copy()
             if all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
                 adj, deg, owner = trial
+    adj, deg, owner, merged = _merge_centred_halves(tree, out, adj, deg, owner, radii, placed, merge_factor, rank)
     kept = np.nonzero(owner == np.arange(len(nodes)))[0]
     if len(kept) == len(nodes):
         return labels.copy(), out, edges.copy(), radii.copy()
@@ -753,7 +776,52 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     remap[kept] = np.arange(len(kept))
     e = owner[edges]
     e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
-    return remap[owner[labels]], out[kept], remap[e], radii[kept]
+    result = remap[owner[labels]], out[kept], remap[e], radii[kept]
+    if merged:
+        # the merged halves' node into its junction's ball
+        return centre_junctions(points, *result, reach, tolerance, rank, samples, gap, waist, ball, top, shallow,
+                                only=remap[merged], merge_factor=0.0)
+    return result
+
+
+def _merge_centred_halves(tree: cKDTree, x: np.ndarray, adj: list[set[int]], deg: np.ndarray, owner: np.ndarray,
+                          radii: np.ndarray, placed: set[int], merge_factor: float,
+                          rank: int) -> tuple[list[set[int]], np.ndarray, np.ndarray, list[int]]:
+    """Merge two valence-3 nodes that came out of the centring as halves of one junction: joined
+    by a path (through valence-2 nodes) shorter than `merge_factor` × the larger radius, one
+    of them placed, and a limb of one running into the other (`_limb_runs_through`). The
+    shallower (depth at its place) goes into the deeper, with the nodes between, and the
+    deeper, its radius kept, moves to their midpoint in `x` (N, 3) mm, the placed nodes
+    (changed in place); a merge that would lose a cycle is not made, and a merged node is
+    not merged again. Shortest pair (in radii) first. `adj`, `deg`, `owner` as in
+    `centre_junctions`: updated copies are returned, with the merged nodes kept."""
+    done: set[int] = set()
+    kept: list[int] = []
+    while True:
+        best = None
+        for b in np.nonzero((owner == np.arange(len(x))) & (deg == 3))[0].tolist():
+            for first in sorted(adj[b]):
+                path = walk_branch(adj, b, first)
+                c = path[-1]
+                if c <= b or deg[c] != 3 or not placed & {b, c} or done & {b, c}:
+                    continue
+                ratio = path_length(x[path]) / float(max(radii[b], radii[c]))
+                if (ratio < merge_factor and (best is None or ratio < best[0])
+                        and _limb_runs_through(x, adj, radii, b, c)):
+                    best = (ratio, path)
+        if best is None:
+            return adj, deg, owner, kept
+        path = best[1]
+        if _depth(tree, x[path[0]], rank) > _depth(tree, x[path[-1]], rank):
+            path = path[::-1]
+        before = cycle_count(len(x), adjacency_edges(adj))
+        trial = [set(a) for a in adj], deg.copy(), owner.copy()
+        if (all(_absorb(path[-1], v, *trial) for v in path[-2::-1])
+                and cycle_count(len(x), adjacency_edges(trial[0])) == before):
+            adj, deg, owner = trial
+            x[path[-1]] = 0.5 * (x[path[0]] + x[path[-1]])
+            kept.append(path[-1])
+        done |= {path[0], path[-1]}
 
 
 def _junction_ball(tree: cKDTree, nodes: np.ndarray, adj: list[set[int]], b: int, r: float,

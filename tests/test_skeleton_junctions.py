@@ -543,3 +543,24 @@ def test_trunk_on_the_handles_cycle_is_no_handle_with_a_limb():
     # there
     count, chest = _branches("humanoid", "hand_on_hip", 60, "chest", missing=0.1)
     assert count == 3 and chest < 4.0, (count, chest)
+
+
+def test_chest_halves_that_the_centring_brings_within_merge_factor_are_one_node():
+    # wave, 10 % missing, seed 86: the collapse left the chest as two valence-3 nodes 2.74 r
+    # apart along the spine (past `merge_factor`, 2.5), the left arm on the lower one and
+    # the raised arm and the head on the upper one; centred, they lay 1.37 r apart, the
+    # raised arm's axis 0.58 r from the lower node, and stayed two (three branch nodes, the
+    # chest 2.86 % from the nearest)
+    count, chest = _branches("humanoid", "wave", 86, "chest", missing=0.1)
+    assert count == 2 and chest < 2.0, (count, chest)
+
+
+def test_chest_halves_on_the_handles_cycle_merged_after_the_centring_go_to_the_chest():
+    # hand on hip, 10 % missing, seed 53: one half of the chest (the right arm) on the spine
+    # 26 mm below the chest joint, the other (the looped arm and the head) by the left
+    # shoulder, 2.12 r apart once centred, the right arm's axis 0.58 r from the shoulder's
+    # node: four branch nodes, the chest 5.0 % off. Merged at the deeper half's place on the
+    # spine, the node found no deeper ball along its edges (8.75 %); from the halves'
+    # midpoint it goes into the chest's
+    count, chest = _branches("humanoid", "hand_on_hip", 53, "chest", missing=0.1)
+    assert count == 3 and chest < 2.5, (count, chest)
