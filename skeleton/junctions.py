@@ -589,7 +589,13 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     collapse left the chest's upper half, with the looped arm and the head, 0.21 r deep in
     the crease between the neck and the left shoulder, 2.67 r along the cycle from the
     lower half (four branch nodes; now three, the chest 1.83 % from its joint). Over hand
-    on hip, seeds 1–60 (180 clouds), that cloud alone changes.
+    on hip, seeds 1–60 (180 clouds), that cloud alone changes. Nor does a node outside the
+    shape stay when it and the nearest junction both have three branches: they are the two
+    halves of a junction of four, as the crouch's pelvis and chest (three and four branches,
+    merged a node of five) are not. Wave with 0.3 % noise,
+    seed 86: the chest's half with the left arm and the head lay 1.5 mm outside, in the
+    crease between the neck and the left shoulder, 0.25 r deep, 2.47 r along the spine from
+    the other half (three branch nodes; now two).
 
     Last, two valence-3 nodes that the centring left within `merge_factor` × the larger r
     of each other along the skeleton (through valence-2 nodes), one of them placed and a
@@ -757,13 +763,15 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     # a branch node left near the surface is no junction of the shape: it goes into the
     # nearest junction along the skeleton; but not one outside the shape, which the
     # contraction carried out of the body with its branches, unless the way lies on a cycle
+    # or both have three branches (two halves of a junction of four)
     for b in branch.tolist():
         if b in placed and owner[b] == b and deg[b] > 2 and _depth(tree, out[b], rank) < shallow * float(radii[b]):
             path = _path_to_junction(b, out, adj)
             if not path or path_length(out[path]) > reach * float(radii[b]):
                 continue
             if (_climb_to_ball(tree, out[b], float(radii[b]), rank) is None
-                    and not _on_cycle(len(nodes), adjacency_edges(adj), path)):
+                    and not _on_cycle(len(nodes), adjacency_edges(adj), path)
+                    and not deg[b] == deg[path[-1]] == 3):
                 continue
             trial = [set(a) for a in adj], deg.copy(), owner.copy()
             if all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):

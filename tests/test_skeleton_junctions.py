@@ -564,3 +564,12 @@ def test_chest_halves_on_the_handles_cycle_merged_after_the_centring_go_to_the_c
     # midpoint it goes into the chest's
     count, chest = _branches("humanoid", "hand_on_hip", 53, "chest", missing=0.1)
     assert count == 3 and chest < 2.5, (count, chest)
+
+
+def test_shallow_half_of_a_chest_outside_the_shape_is_merged_when_both_halves_have_three_branches():
+    # wave, 0.3 % noise, seed 86: the chest's half with the left arm and the head lay 1.5 mm
+    # outside the shape, in the crease between the neck and the left shoulder, 0.25 r deep
+    # and 2.47 r along the spine from the half with the spine and the raised arm; kept as a
+    # node outside the shape (off any cycle), it made three branch nodes
+    count, chest = _branches("humanoid", "wave", 86, "chest", 0.003)
+    assert count == 2 and chest < 2.0, (count, chest)
