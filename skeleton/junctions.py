@@ -598,24 +598,24 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     the other half (three branch nodes; now two).
 
     Last, two valence-3 nodes that the centring left within `merge_factor` × the larger r
-    of each other along the skeleton (through valence-2 nodes), one of them placed and a
-    limb of one running into the other (`_limb_runs_through`, `merge_close_branch_nodes`'
-    reading of a chest split along a cycle), are the halves of one junction of four that
-    the collapse split (`_merge_centred_halves`): `merge_close_branch_nodes` judged their
-    distance where the collapse had left them on the trunk's sheet, before they reached
-    their balls. They become one node at their midpoint, which is then centred as above
-    (its edges now run through the junction), unless the merge would lose a cycle.
-    Wave with 10 % missing, seed 86: the chest's halves (the left arm; the raised arm and
-    the head) were 2.74 r apart along the spine before, 1.37 r after the centring, the
-    raised arm's axis 0.58 r from the lower half (three branch nodes, the chest 2.86 % from
-    the nearest; now two, 1.60 %). Hand on hip with 10 % missing, seed 53: the right arm's
-    half on the spine, 26 mm below the chest joint, 2.12 r from the half of the looped arm
-    and the head by the left shoulder (four branch nodes, the chest 5.0 % off; now three,
-    1.95 %); kept at the deeper half's place on the spine, the merged node found no deeper
-    ball along its edges (8.75 %). A node of valence 4 is a whole junction: hand on hip
-    with 10 % missing, seed 16, whose pelvis node the collapse left on the spine, 27 mm
-    above the pelvis joint, with the right leg, whose axis runs up the trunk 1.0 r from the
-    chest node of four branches: merged, the pelvis went into the chest (a node of five).
+    of each other along the skeleton (through valence-2 nodes, on no cycle), one of them
+    placed and a limb of one running into the other (`_limb_runs_through`), are the halves
+    of one junction of four that the collapse split (`_merge_centred_halves`):
+    `merge_close_branch_nodes` judged their distance where the collapse had left them on the
+    trunk's sheet, before they reached their balls. They become one node at their midpoint,
+    which is then centred as above (its edges now run through the junction). Wave with 10 % missing, seed 86: the chest's halves (the left
+    arm; the raised arm and the head) were 2.74 r apart along the spine before, 1.37 r
+    after the centring, the raised arm's axis 0.58 r from the lower half (three branch
+    nodes, the chest 2.86 % from the nearest; now two, 1.60 %). T pose with 10 % missing,
+    seed 76: the right arm's half on the spine, 2.64 r from the chest's, 2.26 r once
+    centred (three branch nodes; now two, the chest 2.26 %: its floor). Kept at the deeper
+    half's place, a merged node on the spine can find no deeper ball along its edges (hand
+    on hip with 10 % missing, seed 53: 8.75 % from the chest). Along a cycle the limb's
+    reading does not tell the halves of a chest from a hip beside the pelvis once both are
+    centred: hand on hip with 0.3 % noise, seeds 2 and 29, the left leg's axis, tilted 14°
+    into the pelvis, passes 0.62 r from the pelvis node (merged: the hip fused, 6.9 and
+    6.6 %), where the chest halves' limbs pass 0.60–0.75 r from the other half (holes s53,
+    noise s103, which stay four branch nodes).
 
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
@@ -776,7 +776,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             trial = [set(a) for a in adj], deg.copy(), owner.copy()
             if all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
                 adj, deg, owner = trial
-    adj, deg, owner, merged = _merge_centred_halves(tree, out, adj, deg, owner, radii, placed, merge_factor, rank)
+    merged = _merge_centred_halves(tree, out, adj, deg, owner, radii, placed, merge_factor, rank)
     kept = np.nonzero(owner == np.arange(len(nodes)))[0]
     if len(kept) == len(nodes):
         return labels.copy(), out, edges.copy(), radii.copy()
@@ -793,18 +793,18 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
 
 
 def _merge_centred_halves(tree: cKDTree, x: np.ndarray, adj: list[set[int]], deg: np.ndarray, owner: np.ndarray,
-                          radii: np.ndarray, placed: set[int], merge_factor: float,
-                          rank: int) -> tuple[list[set[int]], np.ndarray, np.ndarray, list[int]]:
-    """Merge two valence-3 nodes that came out of the centring as halves of one junction: joined
-    by a path (through valence-2 nodes) shorter than `merge_factor` × the larger radius, one
-    of them placed, and a limb of one running into the other (`_limb_runs_through`). The
-    shallower (depth at its place) goes into the deeper, with the nodes between, and the
-    deeper, its radius kept, moves to their midpoint in `x` (N, 3) mm, the placed nodes
-    (changed in place); a merge that would lose a cycle is not made, and a merged node is
-    not merged again. Shortest pair (in radii) first. `adj`, `deg`, `owner` as in
-    `centre_junctions`: updated copies are returned, with the merged nodes kept."""
+                          radii: np.ndarray, placed: set[int], merge_factor: float, rank: int) -> list[int]:
+    """Merge two valence-3 nodes that came out of the centring as halves of one junction
+    (`centre_junctions`' docstring): joined by a path through valence-2 nodes, on no cycle,
+    shorter than `merge_factor` × the larger radius (`radii` (N,) mm), one of them
+    `placed`, and a limb of one running into the other (`_limb_runs_through`). Shortest
+    pair (in radii) first, and a merged node is not merged again. The shallower (depth at
+    its place) goes into the deeper with the nodes between (`_absorb`: `adj`, `deg` and
+    `owner` change in place; along a path on no cycle no merge can close or open one), and
+    the deeper, its radius kept, moves to their midpoint in `x` (N, 3) mm, the placed nodes.
+    Returns the merged nodes."""
     done: set[int] = set()
-    kept: list[int] = []
+    merged: list[int] = []
     while True:
         best = None
         for b in np.nonzero((owner == np.arange(len(x))) & (deg == 3))[0].tolist():
@@ -815,20 +815,18 @@ def _merge_centred_halves(tree: cKDTree, x: np.ndarray, adj: list[set[int]], deg
                     continue
                 ratio = path_length(x[path]) / float(max(radii[b], radii[c]))
                 if (ratio < merge_factor and (best is None or ratio < best[0])
-                        and _limb_runs_through(x, adj, radii, b, c)):
+                        and _limb_runs_through(x, adj, radii, b, c)
+                        and not _on_cycle(len(x), adjacency_edges(adj), path)):
                     best = (ratio, path)
         if best is None:
-            return adj, deg, owner, kept
+            return merged
         path = best[1]
         if _depth(tree, x[path[0]], rank) > _depth(tree, x[path[-1]], rank):
             path = path[::-1]
-        before = cycle_count(len(x), adjacency_edges(adj))
-        trial = [set(a) for a in adj], deg.copy(), owner.copy()
-        if (all(_absorb(path[-1], v, *trial) for v in path[-2::-1])
-                and cycle_count(len(x), adjacency_edges(trial[0])) == before):
-            adj, deg, owner = trial
-            x[path[-1]] = 0.5 * (x[path[0]] + x[path[-1]])
-            kept.append(path[-1])
+        for v in path[-2::-1]:
+            _absorb(path[-1], v, adj, deg, owner)
+        x[path[-1]] = 0.5 * (x[path[0]] + x[path[-1]])
+        merged.append(path[-1])
         done |= {path[0], path[-1]}
 
 

@@ -555,15 +555,22 @@ def test_chest_halves_that_the_centring_brings_within_merge_factor_are_one_node(
     assert count == 2 and chest < 2.0, (count, chest)
 
 
-def test_chest_halves_on_the_handles_cycle_merged_after_the_centring_go_to_the_chest():
-    # hand on hip, 10 % missing, seed 53: one half of the chest (the right arm) on the spine
-    # 26 mm below the chest joint, the other (the looped arm and the head) by the left
-    # shoulder, 2.12 r apart once centred, the right arm's axis 0.58 r from the shoulder's
-    # node: four branch nodes, the chest 5.0 % off. Merged at the deeper half's place on the
-    # spine, the node found no deeper ball along its edges (8.75 %); from the halves'
-    # midpoint it goes into the chest's
-    count, chest = _branches("humanoid", "hand_on_hip", 53, "chest", missing=0.1)
-    assert count == 3 and chest < 2.5, (count, chest)
+def test_arm_half_of_a_t_pose_chest_left_on_the_spine_is_merged_into_the_chest():
+    # T pose, 10 % missing, seed 76: the right arm's half of the chest on the spine, 5 mm
+    # from the spine joint, 2.64 r along the skeleton from the half with the left arm and the
+    # head before the centring, 2.26 r after, the arm's axis 0.77 r from the other half:
+    # three branch nodes
+    count, chest = _branches("humanoid", "tpose", 76, "chest", missing=0.1)
+    assert count == 2 and chest < 2.5, (count, chest)
+
+
+def test_hip_beside_the_pelvis_is_not_merged_into_it_as_a_centred_half_along_the_cycle():
+    # hand on hip, 0.3 % noise, seed 2: once centred, the hip node lay 1.05 r from the
+    # pelvis node along the hand's cycle, the left leg's axis, tilted 14 deg into the
+    # pelvis, 0.62 r from it, as a chest half's limb passes the other half; merged as
+    # halves of one junction, the hip was fused (two branch nodes, 6.9 % off)
+    count, hip = _hand_on_hip(2, 0.003)
+    assert count == 3 and hip < 2.0, (count, hip)
 
 
 def test_shallow_half_of_a_chest_outside_the_shape_is_merged_when_both_halves_have_three_branches():
