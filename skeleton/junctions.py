@@ -599,8 +599,9 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
 
     Last, two valence-3 nodes that the centring left within `merge_factor` × the larger r
     of each other along the skeleton (through valence-2 nodes, on no cycle), one of them
-    placed and a limb of one running into the other (`_limb_runs_through`), are the halves
-    of one junction of four that the collapse split (`_merge_centred_halves`):
+    placed and a limb of one running on past its node into the other (`_limb_runs_through`
+    with `past`), are the halves of one junction of four that the collapse split
+    (`_merge_centred_halves`):
     `merge_close_branch_nodes` judged their distance where the collapse had left them on the
     trunk's sheet, before they reached their balls. They become one node at their midpoint,
     which is then centred as above (its edges now run through the junction). Wave with 10 % missing, seed 86: the chest's halves (the left
@@ -615,7 +616,11 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     centred: hand on hip with 0.3 % noise, seeds 2 and 29, the left leg's axis, tilted 14°
     into the pelvis, passes 0.62 r from the pelvis node (merged: the hip fused, 6.9 and
     6.6 %), where the chest halves' limbs pass 0.60–0.75 r from the other half (holes s53,
-    noise s103, which stay four branch nodes).
+    noise s103, which stay four branch nodes). At seed 29 the hip and the pelvis were on no
+    cycle yet, 1.02 r apart, and a limb of the pelvis node passed 0.11 r from the hip node
+    on the limb's own side, 58° off the line between them: a node beside the limb's root,
+    which the axis passes on its way out (merged: the hip fused, 6.6 %); the halves' limbs
+    run on past their node, 7–31° off that line.
 
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
@@ -815,7 +820,7 @@ def _merge_centred_halves(tree: cKDTree, x: np.ndarray, adj: list[set[int]], deg
                     continue
                 ratio = path_length(x[path]) / float(max(radii[b], radii[c]))
                 if (ratio < merge_factor and (best is None or ratio < best[0])
-                        and _limb_runs_through(x, adj, radii, b, c)
+                        and _limb_runs_through(x, adj, radii, b, c, past=True)
                         and not _on_cycle(len(x), adjacency_edges(adj), path)):
                     best = (ratio, path)
         if best is None:
@@ -1167,15 +1172,18 @@ def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.nda
 
 
 def _limb_runs_through(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, b: int, c: int,
-                       near: float = 1.0, far: float = 4.0, within: float = 1.0) -> bool:
+                       near: float = 1.0, far: float = 4.0, within: float = 1.0, past: bool = False) -> bool:
     """Whether a limb of branch node `b` or `c` (a branch leading to an end) has its axis
     (`_branch_axes` between `near` and `far` × the node's radius r) pass within `within` × r
     of the other node (nodes (N, 3) mm, radii (N,) mm): the limb runs into the other's
-    junction, and the two are its halves."""
+    junction, and the two are its halves. With `past`, only where the other node lies past
+    the limb's node on that axis, away from the limb: a node on the limb's own side lies
+    beside the limb's root, which its axis passes on the way out."""
     for x, y in ((b, c), (c, b)):
         r = float(radii[x])
         for first, centre, d in _branch_axes(nodes, adj, x, near * r, far * r):
-            if _leads_to_end(adj, x, first) and _off_axis(nodes[y], centre, d) < within * r:
+            if (_leads_to_end(adj, x, first) and _off_axis(nodes[y], centre, d) < within * r
+                    and (not past or (nodes[y] - nodes[x]) @ d > 0)):
                 return True
     return False
 

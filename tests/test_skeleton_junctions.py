@@ -573,6 +573,15 @@ def test_hip_beside_the_pelvis_is_not_merged_into_it_as_a_centred_half_along_the
     assert count == 3 and hip < 2.0, (count, hip)
 
 
+def test_hip_beside_a_limbs_root_is_not_taken_for_a_half_of_the_pelvis():
+    # hand on hip, 0.3 % noise, seed 29: with the hip and the pelvis on no cycle yet, 1.02 r
+    # apart once centred, a limb of the pelvis node passed 0.11 r from the hip node on the
+    # limb's own side, 58 deg off the line between them; read as a limb running into the
+    # other node, the pair was merged and the hip fused (two branch nodes, 6.6 % off)
+    count, hip = _hand_on_hip(29, 0.003)
+    assert count == 3 and hip < 2.0, (count, hip)
+
+
 def test_shallow_half_of_a_chest_outside_the_shape_is_merged_when_both_halves_have_three_branches():
     # wave, 0.3 % noise, seed 86: the chest's half with the left arm and the head lay 1.5 mm
     # outside the shape, in the crease between the neck and the left shoulder, 0.25 r deep
