@@ -620,7 +620,12 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     cycle yet, 1.02 r apart, and a limb of the pelvis node passed 0.11 r from the hip node
     on the limb's own side, 58° off the line between them: a node beside the limb's root,
     which the axis passes on its way out (merged: the hip fused, 6.6 %); the halves' limbs
-    run on past their node, 7–31° off that line.
+    run on past their node, 7–31° off that line. Full bench, 20k points, seeds 76–78 and
+    85–90 (189 cases): topology 180 → 184 (wave with holes s86 and s90, with noise s86 by
+    the shallow rule above, T pose with holes s76), junctions within 2 % 120 → 121, no
+    target worse; at s90 only the count is right: the spine's half with the left arm went
+    into the pelvis, whose leg's axis runs up the trunk past it (chest 3.93 % as before).
+    Hand on hip, seeds 1–100, all three conditions (300 clouds): no case changes.
 
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
