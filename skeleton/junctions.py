@@ -419,7 +419,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
                      radii: np.ndarray, reach: float = 3.0, tolerance: float = 0.05, rank: int = 4,
                      samples: int = 10, gap: float = 0.25, waist: float = 0.1,
                      ball: float = 0.75, top: float = 0.1, shallow: float = 0.5,
-                     only: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                     only: np.ndarray | None = None, merge_factor: float = 2.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Move each branch node to the centre of the largest ball inscribed in its junction.
 
     Where branches meet, the cross-sections overlap and no node is centred by its own
@@ -589,7 +589,43 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     collapse left the chest's upper half, with the looped arm and the head, 0.21 r deep in
     the crease between the neck and the left shoulder, 2.67 r along the cycle from the
     lower half (four branch nodes; now three, the chest 1.83 % from its joint). Over hand
-    on hip, seeds 1–60 (180 clouds), that cloud alone changes.
+    on hip, seeds 1–60 (180 clouds), that cloud alone changes. Nor does a node outside the
+    shape stay when it and the nearest junction both have three branches: they are the two
+    halves of a junction of four, as the crouch's pelvis and chest (three and four branches,
+    merged a node of five) are not. Wave with 0.3 % noise,
+    seed 86: the chest's half with the left arm and the head lay 1.5 mm outside, in the
+    crease between the neck and the left shoulder, 0.25 r deep, 2.47 r along the spine from
+    the other half (three branch nodes; now two).
+
+    Last, two valence-3 nodes that the centring left within `merge_factor` × the larger r
+    of each other along the skeleton (through valence-2 nodes, on no cycle), one of them
+    placed and a limb of one running on past its node into the other (`_limb_runs_through`
+    with `past`), are the halves of one junction of four that the collapse split
+    (`_merge_centred_halves`):
+    `merge_close_branch_nodes` judged their distance where the collapse had left them on the
+    trunk's sheet, before they reached their balls. They become one node at their midpoint,
+    which is then centred as above (its edges now run through the junction). Wave with 10 % missing, seed 86: the chest's halves (the left
+    arm; the raised arm and the head) were 2.74 r apart along the spine before, 1.37 r
+    after the centring, the raised arm's axis 0.58 r from the lower half (three branch
+    nodes, the chest 2.86 % from the nearest; now two, 1.60 %). T pose with 10 % missing,
+    seed 76: the right arm's half on the spine, 2.64 r from the chest's, 2.26 r once
+    centred (three branch nodes; now two, the chest 2.26 %: its floor). Kept at the deeper
+    half's place, a merged node on the spine can find no deeper ball along its edges (hand
+    on hip with 10 % missing, seed 53: 8.75 % from the chest). Along a cycle the limb's
+    reading does not tell the halves of a chest from a hip beside the pelvis once both are
+    centred: hand on hip with 0.3 % noise, seeds 2 and 29, the left leg's axis, tilted 14°
+    into the pelvis, passes 0.62 r from the pelvis node (merged: the hip fused, 6.9 and
+    6.6 %), where the chest halves' limbs pass 0.60–0.75 r from the other half (holes s53,
+    noise s103, which stay four branch nodes). At seed 29 the hip and the pelvis were on no
+    cycle yet, 1.02 r apart, and a limb of the pelvis node passed 0.11 r from the hip node
+    on the limb's own side, 58° off the line between them: a node beside the limb's root,
+    which the axis passes on its way out (merged: the hip fused, 6.6 %); the halves' limbs
+    run on past their node, 7–31° off that line. Full bench, 20k points, seeds 76–78 and
+    85–90 (189 cases): topology 180 → 184 (wave with holes s86 and s90, with noise s86 by
+    the shallow rule above, T pose with holes s76), junctions within 2 % 120 → 121, no
+    target worse; at s90 only the count is right: the spine's half with the left arm went
+    into the pelvis, whose leg's axis runs up the trunk past it (chest 3.93 % as before).
+    Hand on hip, seeds 1–100, all three conditions (300 clouds): no case changes.
 
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
@@ -615,6 +651,8 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     shallow : float, a branch node less deep than this × r is merged into the nearest one
     only : (K,) int, optional, the branch nodes to place (all when None); the others keep
         their places and still bound each node's own part of the skeleton
+    merge_factor : float, two centred valence-3 halves of a junction nearer than this × r
+        along the skeleton are merged (`SimplificationParams.merge_factor`'s default)
 
     Returns
     -------
@@ -735,17 +773,20 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     # a branch node left near the surface is no junction of the shape: it goes into the
     # nearest junction along the skeleton; but not one outside the shape, which the
     # contraction carried out of the body with its branches, unless the way lies on a cycle
+    # or both have three branches (two halves of a junction of four)
     for b in branch.tolist():
         if b in placed and owner[b] == b and deg[b] > 2 and _depth(tree, out[b], rank) < shallow * float(radii[b]):
             path = _path_to_junction(b, out, adj)
             if not path or path_length(out[path]) > reach * float(radii[b]):
                 continue
             if (_climb_to_ball(tree, out[b], float(radii[b]), rank) is None
-                    and not _on_cycle(len(nodes), adjacency_edges(adj), path)):
+                    and not _on_cycle(len(nodes), adjacency_edges(adj), path)
+                    and not deg[b] == deg[path[-1]] == 3):
                 continue
             trial = [set(a) for a in adj], deg.copy(), owner.copy()
             if all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
                 adj, deg, owner = trial
+    merged = _merge_centred_halves(tree, out, adj, deg, owner, radii, placed, merge_factor, rank)
     kept = np.nonzero(owner == np.arange(len(nodes)))[0]
     if len(kept) == len(nodes):
         return labels.copy(), out, edges.copy(), radii.copy()
@@ -753,7 +794,50 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     remap[kept] = np.arange(len(kept))
     e = owner[edges]
     e = np.unique(np.sort(e[e[:, 0] != e[:, 1]], axis=1), axis=0).reshape(-1, 2)
-    return remap[owner[labels]], out[kept], remap[e], radii[kept]
+    result = remap[owner[labels]], out[kept], remap[e], radii[kept]
+    if merged:
+        # the merged halves' node into its junction's ball
+        return centre_junctions(points, *result, reach, tolerance, rank, samples, gap, waist, ball, top, shallow,
+                                only=remap[merged], merge_factor=0.0)
+    return result
+
+
+def _merge_centred_halves(tree: cKDTree, x: np.ndarray, adj: list[set[int]], deg: np.ndarray, owner: np.ndarray,
+                          radii: np.ndarray, placed: set[int], merge_factor: float, rank: int) -> list[int]:
+    """Merge two valence-3 nodes that came out of the centring as halves of one junction
+    (`centre_junctions`' docstring): joined by a path through valence-2 nodes, on no cycle,
+    shorter than `merge_factor` × the larger radius (`radii` (N,) mm), one of them
+    `placed`, and a limb of one running into the other (`_limb_runs_through`). Shortest
+    pair (in radii) first, and a merged node is not merged again. The shallower (depth at
+    its place) goes into the deeper with the nodes between (`_absorb`: `adj`, `deg` and
+    `owner` change in place; along a path on no cycle no merge can close or open one), and
+    the deeper, its radius kept, moves to their midpoint in `x` (N, 3) mm, the placed nodes.
+    Returns the merged nodes."""
+    done: set[int] = set()
+    merged: list[int] = []
+    while True:
+        best = None
+        for b in np.nonzero((owner == np.arange(len(x))) & (deg == 3))[0].tolist():
+            for first in sorted(adj[b]):
+                path = walk_branch(adj, b, first)
+                c = path[-1]
+                if c <= b or deg[c] != 3 or not placed & {b, c} or done & {b, c}:
+                    continue
+                ratio = path_length(x[path]) / float(max(radii[b], radii[c]))
+                if (ratio < merge_factor and (best is None or ratio < best[0])
+                        and _limb_runs_through(x, adj, radii, b, c, past=True)
+                        and not _on_cycle(len(x), adjacency_edges(adj), path)):
+                    best = (ratio, path)
+        if best is None:
+            return merged
+        path = best[1]
+        if _depth(tree, x[path[0]], rank) > _depth(tree, x[path[-1]], rank):
+            path = path[::-1]
+        for v in path[-2::-1]:
+            _absorb(path[-1], v, adj, deg, owner)
+        x[path[-1]] = 0.5 * (x[path[0]] + x[path[-1]])
+        merged.append(path[-1])
+        done |= {path[0], path[-1]}
 
 
 def _junction_ball(tree: cKDTree, nodes: np.ndarray, adj: list[set[int]], b: int, r: float,
@@ -1093,15 +1177,18 @@ def merge_close_branch_nodes(nodes: np.ndarray, edges: np.ndarray, radii: np.nda
 
 
 def _limb_runs_through(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, b: int, c: int,
-                       near: float = 1.0, far: float = 4.0, within: float = 1.0) -> bool:
+                       near: float = 1.0, far: float = 4.0, within: float = 1.0, past: bool = False) -> bool:
     """Whether a limb of branch node `b` or `c` (a branch leading to an end) has its axis
     (`_branch_axes` between `near` and `far` × the node's radius r) pass within `within` × r
     of the other node (nodes (N, 3) mm, radii (N,) mm): the limb runs into the other's
-    junction, and the two are its halves."""
+    junction, and the two are its halves. With `past`, only where the other node lies past
+    the limb's node on that axis, away from the limb: a node on the limb's own side lies
+    beside the limb's root, which its axis passes on the way out."""
     for x, y in ((b, c), (c, b)):
         r = float(radii[x])
         for first, centre, d in _branch_axes(nodes, adj, x, near * r, far * r):
-            if _leads_to_end(adj, x, first) and _off_axis(nodes[y], centre, d) < within * r:
+            if (_leads_to_end(adj, x, first) and _off_axis(nodes[y], centre, d) < within * r
+                    and (not past or (nodes[y] - nodes[x]) @ d > 0)):
                 return True
     return False
 

@@ -543,3 +543,49 @@ def test_trunk_on_the_handles_cycle_is_no_handle_with_a_limb():
     # there
     count, chest = _branches("humanoid", "hand_on_hip", 60, "chest", missing=0.1)
     assert count == 3 and chest < 4.0, (count, chest)
+
+
+def test_chest_halves_that_the_centring_brings_within_merge_factor_are_one_node():
+    # wave, 10 % missing, seed 86: the collapse left the chest as two valence-3 nodes 2.74 r
+    # apart along the spine (past `merge_factor`, 2.5), the left arm on the lower one and
+    # the raised arm and the head on the upper one; centred, they lay 1.37 r apart, the
+    # raised arm's axis 0.58 r from the lower node, and stayed two (three branch nodes, the
+    # chest 2.86 % from the nearest)
+    count, chest = _branches("humanoid", "wave", 86, "chest", missing=0.1)
+    assert count == 2 and chest < 2.0, (count, chest)
+
+
+def test_arm_half_of_a_t_pose_chest_left_on_the_spine_is_merged_into_the_chest():
+    # T pose, 10 % missing, seed 76: the right arm's half of the chest on the spine, 5 mm
+    # from the spine joint, 2.64 r along the skeleton from the half with the left arm and the
+    # head before the centring, 2.26 r after, the arm's axis 0.77 r from the other half:
+    # three branch nodes
+    count, chest = _branches("humanoid", "tpose", 76, "chest", missing=0.1)
+    assert count == 2 and chest < 2.5, (count, chest)
+
+
+def test_hip_beside_the_pelvis_is_not_merged_into_it_as_a_centred_half_along_the_cycle():
+    # hand on hip, 0.3 % noise, seed 2: once centred, the hip node lay 1.05 r from the
+    # pelvis node along the hand's cycle, the left leg's axis, tilted 14 deg into the
+    # pelvis, 0.62 r from it, as a chest half's limb passes the other half; merged as
+    # halves of one junction, the hip was fused (two branch nodes, 6.9 % off)
+    count, hip = _hand_on_hip(2, 0.003)
+    assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_hip_beside_a_limbs_root_is_not_taken_for_a_half_of_the_pelvis():
+    # hand on hip, 0.3 % noise, seed 29: with the hip and the pelvis on no cycle yet, 1.02 r
+    # apart once centred, a limb of the pelvis node passed 0.11 r from the hip node on the
+    # limb's own side, 58 deg off the line between them; read as a limb running into the
+    # other node, the pair was merged and the hip fused (two branch nodes, 6.6 % off)
+    count, hip = _hand_on_hip(29, 0.003)
+    assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_shallow_half_of_a_chest_outside_the_shape_is_merged_when_both_halves_have_three_branches():
+    # wave, 0.3 % noise, seed 86: the chest's half with the left arm and the head lay 1.5 mm
+    # outside the shape, in the crease between the neck and the left shoulder, 0.25 r deep
+    # and 2.47 r along the spine from the half with the spine and the raised arm; kept as a
+    # node outside the shape (off any cycle), it made three branch nodes
+    count, chest = _branches("humanoid", "wave", 86, "chest", 0.003)
+    assert count == 2 and chest < 2.0, (count, chest)
