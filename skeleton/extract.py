@@ -387,7 +387,8 @@ def centre_joined_junctions(points: np.ndarray, node_of: np.ndarray, nodes: np.n
     joined = np.nonzero((deg > 2) & (deg != before))[0]
     if len(joined):
         labels, nodes, edges, radii = centre_junctions(held, labels, nodes, edges, radii, sparams.junction_reach,
-                                                       sparams.junction_tolerance, only=joined)
+                                                       sparams.junction_tolerance, only=joined,
+                                                       merge_factor=sparams.merge_factor)
     node_of = node_of.copy()
     node_of[has] = labels
     return node_of, nodes, edges, radii
@@ -454,7 +455,7 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     radii = _radii(P, labels, nodes, kedges, count)
     nodes = refine_junctions(nodes, kedges, radii, points=P)
     labels, nodes, kedges, radii = centre_junctions(P, labels, nodes, kedges, radii, sparams.junction_reach,
-                                                    sparams.junction_tolerance)
+                                                    sparams.junction_tolerance, merge_factor=sparams.merge_factor)
     count = len(nodes)
     nodes = centre_branch_nodes(P, normals, labels, nodes, kedges, sparams.anchor_weight)
     nodes = refine_ends(P, labels, nodes, kedges, radii, edges, normals, sparams.anchor_weight)
