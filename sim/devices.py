@@ -288,11 +288,18 @@ class _Motion:
     def sim_time(self) -> float:
         return (time.monotonic() - self.t0) * self.time_scale
 
-    def state(self) -> tuple[float, float]:
+    def snapshot(self) -> tuple[float, float, bool]:
+        """(position °, velocity °/s, done) read at one instant, so that a motion found done
+        is at its end (two clock readings could see it done and take the position from
+        before the end)."""
         t = self.sim_time()
         if self.stall_t is not None and t >= self.stall_t:
-            return self.profile.state(self.stall_t)[0], 0.0
-        return self.profile.state(t)
+            return self.profile.state(self.stall_t)[0], 0.0, False
+        pos, vel = self.profile.state(t)
+        return pos, vel, self.stall_t is None and t >= self.profile.duration_s
+
+    def state(self) -> tuple[float, float]:
+        return self.snapshot()[:2]
 
     @property
     def stalled(self) -> bool:
@@ -300,7 +307,7 @@ class _Motion:
 
     @property
     def done(self) -> bool:
-        return self.stall_t is None and self.sim_time() >= self.profile.duration_s
+        return self.snapshot()[2]
 
 
 class SimAxis(Axis):
@@ -380,8 +387,9 @@ class SimAxis(Axis):
             m = self._motion
             if m is None:
                 return
-            setattr(self.world, self.attribute, m.state()[0])
-            if m.done:
+            pos, _, done = m.snapshot()
+            setattr(self.world, self.attribute, pos)
+            if done:
                 self._motion = None
 
     @property

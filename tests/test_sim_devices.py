@@ -307,3 +307,21 @@ def test_placing_a_new_scene_drops_the_casts_of_the_old_one(box_ply):
         noisy = rig.camera.capture()
         world.place(world.scene, seed=7)
         assert np.array_equal(rig.camera.capture(), noisy) and not np.array_equal(noisy, frame)
+
+
+def test_a_move_read_as_done_ends_at_its_target(box_ply, monkeypatch):
+    """The axis reads its motion once per sync: on a loaded machine the clock can pass the
+    profile's end between two readings, and a position read before the end must not stay
+    behind as the rest position (the API's home once returned 2.8e-8° for 0°)."""
+    import sim.devices as devices
+    with Rig.from_description(describe(box_ply)) as rig:
+        rig.move_to(elevation_deg=12.5)
+        arm = rig.arm
+        profile = TrapezoidProfile(12.5, 0.0, arm.speed_deg_s, arm.accel_deg_s2)
+        clock = iter([0.0, profile.duration_s - 1e-4, profile.duration_s + 1e-4] + [profile.duration_s + 1.0] * 10)
+        monkeypatch.setattr(devices.time, "monotonic", lambda: next(clock))
+        with arm._lock:
+            arm._motion = devices._Motion(profile, 1.0)
+        while arm._motion is not None:
+            arm.sync()
+        assert arm.world.elevation_deg == 0.0
