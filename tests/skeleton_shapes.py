@@ -1,5 +1,6 @@
 """Closed-form shapes sampled for the skeleton tests: capsule unions and a torus; and how
-far a skeleton's ends lie from a figure's end joints (`end_gap`).
+far a skeleton's ends lie from a figure's end joints (`end_gap`); a figure's skeleton as
+the bench samples it (`figure_skeleton`).
 
 Each sampler returns points uniformly distributed by area on the surface, in mm, with the
 shape's exact curve skeleton (segments, or the torus' core circle) to test against.
@@ -77,3 +78,14 @@ def end_gap(skeleton, fig, name: str) -> float:
     (`sim.figures`), % of the figure's height."""
     tip = fig.joints[fig.joint_names.index(name)]
     return float(100 * np.linalg.norm(skeleton.nodes[skeleton.ends()] - tip, axis=1).min() / fig.height_mm)
+
+
+def figure_skeleton(body: str, pose: str, seed: int, noise: float = 0.0, missing: float = 0.0):
+    """The skeleton `run_extraction` gives for a 20k-point cloud of a procedural figure
+    (`sim.figures`), the bench's sampling: Gaussian noise `noise` × the height (mm), and
+    a fraction `missing` of the surface taken in patches. Returns (skeleton, figure)."""
+    from sim.figures import make_figure, sample_cloud
+    from skeleton.extract import run_extraction
+    fig = make_figure(body, pose)
+    pts, _ = sample_cloud(fig, 20000, noise_mm=noise * fig.height_mm, missing_fraction=missing, seed=seed)
+    return run_extraction(pts).skeleton, fig

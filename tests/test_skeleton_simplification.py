@@ -7,7 +7,7 @@ from skeleton.junctions import centre_junctions, merge_close_branch_nodes, split
 from skeleton.simplification import (collapse_to_skeleton, narrow_cycle_nodes, prune_short_branches,
                                      zip_spurious_cycles)
 
-from skeleton_shapes import capsule_union, end_gap, torus
+from skeleton_shapes import capsule_union, end_gap, figure_skeleton, torus
 
 
 def _chain(a, b, k):
@@ -147,11 +147,7 @@ def test_a_short_leaf_counts_the_points_its_junction_holds_beyond_it_on_its_side
 
 def test_a_tpose_whose_head_the_collapse_carried_into_the_neck_keeps_its_head_end():
     # tpose with 0.3 % noise, seed 85 (the test above, end to end)
-    from sim.figures import make_figure, sample_cloud
-    from skeleton.extract import run_extraction
-    fig = make_figure("humanoid", "tpose")
-    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=85)
-    sk = run_extraction(pts).skeleton
+    sk, fig = figure_skeleton("humanoid", "tpose", 85, noise=0.003)
     assert len(sk.ends()) == 5 and len(sk.branch_nodes()) == 2
     assert end_gap(sk, fig, "head_end") < 2.0
 
@@ -161,11 +157,7 @@ def test_a_walk_whose_left_arm_joins_the_neck_through_a_hole_keeps_one_chest_jun
     # the neck node; the head leaf (the median leaf) was pruned, the head came back as a
     # hidden leaf of the arm's node 56 mm above the chest node (5 ends, 3 branch nodes, the
     # chest 5.38 % of the height off). Kept, the neck and chest nodes merge
-    from sim.figures import make_figure, sample_cloud
-    from skeleton.extract import run_extraction
-    fig = make_figure("humanoid", "walk")
-    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=83)
-    sk = run_extraction(pts).skeleton
+    sk, fig = figure_skeleton("humanoid", "walk", 83, missing=0.1)
     deg = np.bincount(sk.edges.ravel(), minlength=len(sk.nodes))
     chest = fig.joints[fig.joint_names.index("chest")]
     assert (deg == 1).sum() == 5 and (deg > 2).sum() == 2
@@ -261,11 +253,7 @@ def test_a_crouch_whose_chest_junction_holds_the_head_gets_its_head_end():
     # centre (18 % of the points), the head was no leaf (4 ends, head end 77.6 % of the
     # height away); `prune_short_branches` gives the head's points beyond the junction a
     # leaf (`_hidden_leaves`)
-    from sim.figures import make_figure, sample_cloud
-    from skeleton.extract import run_extraction
-    fig = make_figure("humanoid", "crouch")
-    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=75)
-    sk = run_extraction(pts).skeleton
+    sk, fig = figure_skeleton("humanoid", "crouch", 75, noise=0.003)
     assert len(sk.ends()) == 5 and len(sk.branch_nodes()) == 2
     assert end_gap(sk, fig, "head_end") < 2.0
 
@@ -522,10 +510,6 @@ def test_a_head_on_a_neck_drawn_short_by_a_raised_arm_keeps_its_end():
     # points by extract._prune) keeps it (4 ends and the head end 26.7 % of the height
     # away without it). Seed 16, where the rule was found, keeps its head without it since
     # the contraction stops on spread_grew (c088339)
-    from sim.figures import make_figure, sample_cloud
-    from skeleton.extract import run_extraction
-    fig = make_figure("humanoid", "wave")
-    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=20)
-    sk = run_extraction(pts).skeleton
+    sk, fig = figure_skeleton("humanoid", "wave", 20, noise=0.003)
     assert len(sk.ends()) == 5
     assert end_gap(sk, fig, "head_end") < 2.0
