@@ -615,7 +615,7 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
                     and (length < prune_factor * local or held < support_fraction * typical)):
                 node_of = resolve_owners(owner)[labels]
                 if _sticks_out(points, node_of, nodes, path):
-                    part = held + _beyond(points, node_of, nodes, path, local)
+                    part = held + _beyond(points, node_of, nodes, path, local, adj[junction] - {path[-2]})
             kept = (keep_share > 0 and keep_share * len(labels) <= part < others
                     and not (rings is not None and rings[junction])
                     and (length >= keep_factor * local
@@ -704,21 +704,33 @@ def _hidden_leaves(nodes: np.ndarray, adj: list[set[int]], node_of: np.ndarray, 
     return out
 
 
-def _beyond(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, path: list[int], radius: float) -> int:
+def _beyond(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, path: list[int], radius: float,
+            branches: set[int]) -> int:
     """How many points of the junction of the leaf branch `path` (leaf first, junction last)
-    lie beyond it towards the leaf's end node by more than `radius` (mm): not its
-    cross-section, which lies within about its radius of it, but a part of the shape on the
-    leaf's side that the collapse gave to the junction (`prune_short_branches`).
+    lie beyond it towards the leaf's end node by more than `radius` (mm), and farther that
+    way than towards any of the junction's other neighbours `branches`: not its
+    cross-section, which lies within about its radius of it, nor the root of another of its
+    branches, but a part of the shape on the leaf's side that the collapse gave to the
+    junction (`prune_short_branches`). Counted without the second condition, a spur 1.29 r
+    long on the pelvis of the hand on hip with 10 % missing, seed 108, took the root of the
+    right leg beside it (689 points, 3.7 % of the cloud, against 450 nearer its own way) and
+    was kept as an end too many; the T pose's head (seed 85, with noise) keeps all 1280.
 
     Parameters
     ----------
     points : (n, 3) mm ; node_of : (n,) current node of each point ; nodes : (N, 3) mm
     path : node indices, leaf first, junction last ; radius : float, mm
+    branches : the junction's neighbours other than the leaf branch's
     """
-    u = nodes[path[0]] - nodes[path[-1]]
-    u = u / max(float(np.linalg.norm(u)), 1e-12)
-    own = node_of == path[-1]
-    return int(((points[own] - nodes[path[-1]]) @ u > radius).sum())
+    j = path[-1]
+    own = points[node_of == j] - nodes[j]
+    u = nodes[path[0]] - nodes[j]
+    along = own @ (u / max(float(np.linalg.norm(u)), 1e-12))
+    ahead = along > radius
+    for x in branches:
+        w = nodes[x] - nodes[j]
+        ahead &= along >= own @ (w / max(float(np.linalg.norm(w)), 1e-12))
+    return int(ahead.sum())
 
 
 def _is_round(points: np.ndarray) -> bool:

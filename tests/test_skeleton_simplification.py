@@ -513,3 +513,11 @@ def test_a_head_on_a_neck_drawn_short_by_a_raised_arm_keeps_its_end():
     sk, fig = figure_skeleton("humanoid", "wave", 20, noise=0.003)
     assert len(sk.ends()) == 5
     assert end_gap(sk, fig, "head_end") < 2.0
+
+
+def test_a_spur_on_the_pelvis_does_not_count_the_root_of_the_leg_beside_it():
+    # hand on hip with 10 % missing, seed 108: a spur 1.29 r long on the pelvis node, whose
+    # points beyond the pelvis on its side were mostly the right leg's root (689 of them,
+    # 3.7 % of the cloud, 450 nearer the spur's way than the leg's), was kept as a fifth end
+    sk, fig = figure_skeleton("humanoid", "hand_on_hip", 108, missing=0.1)
+    assert len(sk.ends()) == 4 and len(sk.branch_nodes()) == 3
