@@ -598,6 +598,7 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
     mass = np.bincount(labels, minlength=n_nodes).astype(np.float64)
     while True:
         best = None
+        node_of = resolve_owners(owner)[labels] if points is not None else None
         branches = _leaf_branches(adj, alive)
         support = [float(mass[path[:-1]].sum()) for path in branches]
         typical = float(np.median(support)) if len(branches) >= 3 else 0.0
@@ -613,7 +614,6 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
             part = held
             if (points is not None and keep_share > 0 and held < keep_share * len(labels)
                     and (length < prune_factor * local or held < support_fraction * typical)):
-                node_of = resolve_owners(owner)[labels]
                 if _sticks_out(points, node_of, nodes, path):
                     part = held + _beyond(points, node_of, nodes, path, local, adj[junction] - {path[-2]})
             kept = (keep_share > 0 and keep_share * len(labels) <= part < others
@@ -621,7 +621,7 @@ def prune_short_branches(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray
                     and (length >= keep_factor * local
                          or (points is not None and radii[path[0]] <= length
                              and length + radii[path[0]] >= prune_factor * local
-                             and _sticks_out(points, resolve_owners(owner)[labels], nodes, path))))
+                             and _sticks_out(points, node_of, nodes, path))))
             spurious = not kept and (length < prune_factor * local or held < support_fraction * typical)
             if spurious and (best is None or length < best[0]):
                 best = (length, path)
