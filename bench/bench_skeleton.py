@@ -6,6 +6,18 @@ the surface missing in patches. Both systems get the same points. Figures, per c
 
 - topology: ends, branch nodes and independent cycles equal to the ground truth's
   (the bones plus the loop-closing edges of the pose) — 1 or 0;
+- structure (``structure_ok``): the topology's counts right AND the branches joined as in
+  the truth (`structure_diff`) — 1 or 0. Both graphs are reduced to their key nodes
+  (degree 1 or > 2) joined by chains of degree-2 nodes, a multigraph (two chains between
+  the same pair count twice; a ring of degree-2 nodes only is a loop); the skeleton's
+  ends are matched one to one to the true ends, its branch nodes to the true branch
+  joints, by least total distance; the structure is right iff the matched key multigraphs
+  are equal edge for edge (the humanoid's chest is one node of degree 4; in hand_on_hip
+  the left hip is a key node of degree 3, the hand's chain ending there). Counts are not
+  enough: wave with 10 % missing, seed 90, had five ends and two branch nodes as the
+  truth has with the left arm hanging from the pelvis. A wrong structure prints
+  ``structure_diff`` (value: lines) with a readable ``note``, e.g. "l_hand_end chain
+  ends at pelvis, truth chest";
 - node error: distance of the skeleton nodes to the nearest true bone, mean and 95th
   percentile, % of the figure's height. The bones are not everywhere on the shape's
   medial axis: the quadruped's spine bone runs 2–4 mm (1.2–2.3 % of its height) above the
@@ -90,6 +102,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -135,14 +148,20 @@ print(time.perf_counter() - t, before / 1024.0, resource.getrusage(resource.RUSA
 """
 
 
-def emit(figure: str, value: float, unit: str, peer_value: float | None = None) -> None:
+def emit(figure: str, value: float, unit: str, peer_value: float | None = None,
+         note: str | None = None) -> None:
+    """Print one figure as a JSON line; `note` (a readable text, e.g. a structure diff)
+    is added as a field of its own only when given."""
     ratio = None
     if peer_value is not None and peer_value != 0 and np.isfinite(peer_value):
         ratio = round(float(value) / float(peer_value), 4)
-    print(json.dumps({"figure": figure, "value": round(float(value), 4), "unit": unit,
-                      "peer": PEER if peer_value is not None else None,
-                      "peer_value": None if peer_value is None else round(float(peer_value), 4),
-                      "ratio": ratio}), flush=True)
+    line = {"figure": figure, "value": round(float(value), 4), "unit": unit,
+            "peer": PEER if peer_value is not None else None,
+            "peer_value": None if peer_value is None else round(float(peer_value), 4),
+            "ratio": ratio}
+    if note is not None:
+        line["note"] = note
+    print(json.dumps(line), flush=True)
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -166,6 +185,111 @@ def topology(nodes: np.ndarray, edges: np.ndarray) -> dict[str, int]:
     n_comp = len(np.unique(comp[used]))
     return {"ends": int((deg == 1).sum()), "branch_nodes": int((deg > 2).sum()),
             "cycles": int(len(edges) - used.sum() + n_comp), "components": n_comp}
+
+
+#: Stand-in key node of a ring of degree-2 nodes only (a component without ends or branch
+#: nodes): each such ring is one loop on it.
+RING = -1
+
+
+def key_chains(edges: np.ndarray, n_nodes: int) -> list[tuple[int, int]]:
+    """The graph reduced to its key nodes (degree 1 or > 2) joined by chains of degree-2
+    nodes: one (a, b) pair per chain, a <= b, a == b for a loop from a key node back to
+    itself; a multigraph, so two chains between the same pair are listed twice. A ring of
+    degree-2 nodes only is one (RING, RING) loop. Nodes without edges are in none."""
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
+    adjacent: list[list[tuple[int, int]]] = [[] for _ in range(n_nodes)]
+    for i, (a, b) in enumerate(edges):
+        adjacent[a].append((int(b), i))
+        adjacent[b].append((int(a), i))
+    deg = np.array([len(x) for x in adjacent])
+    walked = np.zeros(len(edges), bool)
+    chains = []
+    for key in np.nonzero((deg > 0) & (deg != 2))[0]:
+        for node, edge in adjacent[key]:
+            if walked[edge]:
+                continue
+            walked[edge] = True
+            while deg[node] == 2:
+                node, edge = next((n, e) for n, e in adjacent[node] if not walked[e])
+                walked[edge] = True
+            chains.append((min(int(key), node), max(int(key), node)))
+    if not walked.all():
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import connected_components
+        rest = edges[~walked]
+        g = csr_matrix((np.ones(len(rest)), (rest[:, 0], rest[:, 1])), shape=(n_nodes,) * 2)
+        labels = connected_components(g, directed=False)[1]
+        chains += [(RING, RING)] * len(np.unique(labels[rest[:, 0]]))
+    return chains
+
+
+def _match_key_nodes(fig, nodes: np.ndarray, ours: np.ndarray, true_idx: np.ndarray,
+                     kind: str) -> dict[int, str]:
+    """Names of the skeleton's key nodes `ours` (one kind: ends or branch nodes), matched
+    one to one to the true joints `true_idx` of the same kind by least total distance;
+    a node left over is named for its kind and the nearest joint of any kind
+    ("+end@l_wrist")."""
+    from scipy.optimize import linear_sum_assignment
+    names = {}
+    if len(ours) and len(true_idx):
+        cost = np.linalg.norm(nodes[ours][:, None] - fig.joints[true_idx][None], axis=2)
+        for r, c in zip(*linear_sum_assignment(cost)):
+            names[int(ours[r])] = fig.joint_names[true_idx[c]]
+    for o in ours:
+        if int(o) not in names:
+            near = int(np.linalg.norm(fig.joints - nodes[o], axis=1).argmin())
+            names[int(o)] = f"+{kind}@{fig.joint_names[near]}"
+    return names
+
+
+def structure_diff(fig, nodes: np.ndarray, edges: np.ndarray) -> list[str]:
+    """How the skeleton's key multigraph differs from the truth's, one readable line per
+    difference (empty when they are equal edge for edge).
+
+    Both graphs are reduced to key nodes joined by chains (`key_chains`); the skeleton's
+    ends and branch nodes are named for the true ends and branch joints they match
+    (`_match_key_nodes`), so degree-2 nodes and the chains' lengths do not matter, only
+    which key nodes each chain joins. A chain of ours whose key node also has a missing
+    chain reads "l_hand_end chain ends at pelvis, truth chest" (an end's chain preferred
+    as the anchor), followed by how far a matched node of it lies from its joint when that
+    is over 2 % of the height and which joint it is nearest ("l_hip's node 24.9 % off, by
+    chest": a match forced by the one-to-one assignment); the rest read "extra chain a-b"
+    / "no chain a-b"."""
+    gt_edges, gdeg = true_graph(fig)
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
+    deg = np.bincount(edges.ravel(), minlength=len(nodes))
+    names = {RING: "ring"}
+    names.update(_match_key_nodes(fig, nodes, np.nonzero(deg == 1)[0], np.nonzero(gdeg == 1)[0], "end"))
+    names.update(_match_key_nodes(fig, nodes, np.nonzero(deg > 2)[0], np.nonzero(gdeg > 2)[0], "branch"))
+    true_names = {RING: "ring", **{j: n for j, n in enumerate(fig.joint_names)}}
+
+    def pairs(chains, label) -> Counter:
+        return Counter(tuple(sorted((label[a], label[b]))) for a, b in chains)
+
+    truth = pairs(key_chains(gt_edges, len(fig.joints)), true_names)
+    ours = pairs(key_chains(edges, len(nodes)), names)
+    missing, extra = list((truth - ours).elements()), list((ours - truth).elements())
+    gap = {n: 100 * np.linalg.norm(nodes[i] - fig.joints[fig.joint_names.index(n)]) / fig.height_mm
+           for i, n in names.items() if n in fig.joint_names}
+    near = {n: fig.joint_names[int(np.linalg.norm(fig.joints - nodes[i], axis=1).argmin())]
+            for i, n in names.items() if n in gap}
+    ends = {fig.joint_names[j] for j in np.nonzero(gdeg == 1)[0]}
+    lines = []
+    for a, b in sorted(extra, key=lambda p: not (set(p) & ends)):
+        shared = [(x, y) for x, y in ((a, b), (b, a)) for m in missing if x in m]
+        if not shared:
+            lines.append(f"extra chain {a}-{b}")
+            continue
+        anchor, to = min(shared, key=lambda p: p[0] not in ends)
+        m = next(m for m in missing if anchor in m)
+        missing.remove(m)
+        far = [f"{n}'s node {gap[n]:.1f} % off, by {near[n]}" for n in dict.fromkeys((anchor, to))
+               if gap.get(n, 0) > 2.0]
+        lines.append(f"{anchor} chain ends at {to}, truth {m[1] if m[0] == anchor else m[0]}"
+                     + (f" ({', '.join(far)})" if far else ""))
+    lines += [f"no chain {a}-{b}" for a, b in missing]
+    return lines
 
 
 def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
@@ -197,6 +321,9 @@ def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
         return float(100 * max(gap.min(0).max(), gap.min(1).max()) / height)
 
     true_ends, true_branches = np.nonzero(gdeg == 1)[0], np.nonzero(gdeg > 2)[0]
+    topology_ok = int(len(ends) == len(true_ends) and len(branches) == len(true_branches)
+                      and cycles == len(fig.extra_edges) and n_comp == 1)
+    diff = structure_diff(fig, nodes, edges)
     by_joint = {fig.joint_names[j]: worst_gap(np.array([j]), branches) for j in true_branches}
     end_by_joint = {fig.joint_names[j]: worst_gap(np.array([j]), ends) for j in true_ends}
     return {
@@ -207,8 +334,9 @@ def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
         "ends": len(ends), "true_ends": len(true_ends),
         "branch_nodes": len(branches), "true_branch_nodes": len(true_branches),
         "cycles": cycles, "true_cycles": len(fig.extra_edges),
-        "topology_ok": int(len(ends) == len(true_ends) and len(branches) == len(true_branches)
-                           and cycles == len(fig.extra_edges) and n_comp == 1),
+        "topology_ok": topology_ok,
+        "structure_ok": int(topology_ok == 1 and not diff),
+        "structure_diff": diff,
         "node_err_mean_pct": float(100 * d.mean() / height),
         "node_err_p95_pct": float(100 * np.percentile(d, 95) / height),
         "junction_err_pct": worst_gap(true_branches, branches),
@@ -282,6 +410,7 @@ def run_peer(pts_mm: np.ndarray, height_mm: float) -> tuple[np.ndarray, np.ndarr
 #: out (`medial_ok`, `tips_ok`).
 TARGETS = {
     "topology": lambda r: r["topology_ok"] == 1,
+    "structure": lambda r: r["structure_ok"] == 1,
     "node_mean_under_0.5pct": lambda r: r["node_err_mean_pct"] < 0.5,
     "node_p95_under_1.5pct": lambda r: r["node_err_p95_pct"] < 1.5,
     "junctions_within_2pct": lambda r: r["junction_err_pct"] <= 2.0,
@@ -325,13 +454,16 @@ def quality(args: argparse.Namespace) -> None:
         case = f"{body}/{pose}/{cname}/n={args.n}" + (f"/seed={seed}" if len(args.seeds) > 1 else "")
         for name, ok in TARGETS.items():
             meets[name].append(bool(ok(ours)))
-        for key, unit in (("topology_ok", "bool"), ("ends", "count"), ("branch_nodes", "count"),
-                          ("cycles", "count"), ("node_err_mean_pct", "% height"),
+        for key, unit in (("topology_ok", "bool"), ("structure_ok", "bool"), ("ends", "count"),
+                          ("branch_nodes", "count"), ("cycles", "count"), ("node_err_mean_pct", "% height"),
                           ("node_err_p95_pct", "% height"), ("junction_err_pct", "% height"),
                           ("end_err_pct", "% height"), ("junction_hausdorff_pct", "% height"),
                           ("end_hausdorff_pct", "% height"), ("seconds", "s")):
             emit(f"skeleton/{case}/{key}", ours[key], unit, None if peer is None else peer[key])
             totals.setdefault(key, []).append((ours[key], None if peer is None else peer[key]))
+        if ours["structure_diff"]:
+            emit(f"skeleton/{case}/structure_diff", len(ours["structure_diff"]), "chains",
+                 note="; ".join(ours["structure_diff"]))
         for name, value in ours["junction_by_joint"].items():
             emit(f"skeleton/{case}/junction/{name}", value, "% height",
                  None if peer is None else peer["junction_by_joint"][name])

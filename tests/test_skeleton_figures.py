@@ -3,9 +3,14 @@
 Small clouds (5–6k points) keep most of this fast; the humanoid at rest is also checked at
 15k points against the issue's targets themselves (node error mean < 0.5 %, p95 < 1.5 %,
 junctions and ends within 2 % of the height), and with noise at 20k points. bench/bench_skeleton.py
-measures all poses at 20k points and more, against pc-skeletor.
+measures all poses at 20k points and more, against pc-skeletor; its structural check
+(`structure_diff`: which key nodes each chain joins, not only how many there are) is
+pinned down here on closed-form graphs at the true joints.
 """
 from __future__ import annotations
+
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +20,10 @@ from skeleton.extract import run_extraction
 from skeleton.simplification import SimplificationParams
 
 from skeleton_shapes import segment_distance
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from bench_skeleton import RING, key_chains, score  # noqa: E402
+from skeleton_floors import true_graph  # noqa: E402
 
 
 def _truth(fig):
@@ -178,3 +187,75 @@ def test_foot_collapsed_into_one_end_node_ends_at_its_toes():
     _, ends, _ = _truth(fig)
     gap = np.linalg.norm(fig.joints[ends][:, None] - skel.nodes[skel.ends()][None], axis=2).min(1)
     assert (gap < 0.02 * fig.height_mm).all(), gap / fig.height_mm
+
+
+def _subdivided(nodes: np.ndarray, edges: np.ndarray, pieces: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The graph with edge i cut into pieces[i] edges by degree-2 nodes on the segment."""
+    nodes, out = list(nodes), []
+    for (a, b), k in zip(edges, pieces):
+        chain = [a] + [len(nodes) + i for i in range(k - 1)] + [b]
+        nodes += [nodes[a] + (nodes[b] - nodes[a]) * t for t in np.arange(1, k) / k]
+        out += list(zip(chain[:-1], chain[1:]))
+    return np.array(nodes), np.array(out)
+
+
+def _rewired(fig, drop: list[tuple[str, str]], add: list[tuple[str, str]]) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes at the true joints and the truth's edges with the named joint pairs `drop`
+    taken out and `add` put in; "chest_half" names one more node, 8 mm in front of the
+    chest joint (a chest split in two)."""
+    chest = fig.joints[fig.joint_names.index("chest")]
+    nodes = np.vstack([fig.joints, chest + [0.0, -8.0, 0.0]])
+    names = list(fig.joint_names) + ["chest_half"]
+    edges = [tuple(e) for e in true_graph(fig)[0].tolist()]
+    for a, b in drop:
+        edges.remove((names.index(a), names.index(b)))
+    return nodes, np.array(edges + [(names.index(a), names.index(b)) for a, b in add])
+
+
+def test_key_chains_count_parallel_chains_loops_and_rings():
+    # 0-1-2-0 is a loop on nothing but degree-2 nodes; 3's two chains to 5 run in parallel
+    edges = np.array([[0, 1], [1, 2], [2, 0], [3, 4], [4, 5], [3, 6], [6, 5], [5, 7], [3, 8]])
+    assert sorted(key_chains(edges, 10)) == [(RING, RING), (3, 5), (3, 5), (3, 8), (5, 7)]
+    # a loop from a key node back to itself
+    assert sorted(key_chains(np.array([[0, 1], [1, 2], [2, 0], [0, 3]]), 4)) == [(0, 0), (0, 3)]
+
+
+@pytest.mark.parametrize("body,pose", [("humanoid", "rest"), ("humanoid", "hand_on_hip"),
+                                       ("quadruped", "rest")])
+def test_the_truths_own_graph_has_its_structure_at_any_chain_length(body, pose):
+    fig = make_figure(body, pose)
+    edges = true_graph(fig)[0]
+    r = score(fig, fig.joints, edges)
+    assert r["topology_ok"] == r["structure_ok"] == 1 and r["structure_diff"] == []
+    pieces = [1 + (7 * i) % 5 for i in range(len(edges))]   # 1 to 5 edges per bone
+    nodes, cut = _subdivided(fig.joints, edges, pieces)
+    r = score(fig, nodes, cut)
+    assert r["topology_ok"] == r["structure_ok"] == 1 and r["structure_diff"] == []
+
+
+def test_a_limb_hanging_from_the_other_junction_has_the_counts_but_not_the_structure():
+    # wave with 10 % missing, seed 90 (session 13): the left arm hung from the pelvis with
+    # five ends and two branch nodes, as the truth has them
+    fig = make_figure("humanoid", "wave")
+    nodes, edges = _rewired(fig, drop=[("chest", "l_shoulder")], add=[("pelvis", "l_shoulder")])
+    r = score(fig, nodes, edges)
+    assert r["topology_ok"] == 1 and r["structure_ok"] == 0
+    assert r["structure_diff"] == ["l_hand_end chain ends at pelvis, truth chest"]
+
+
+def test_a_chest_split_in_two_fails_the_structure():
+    # at rest the counts give it away already (three branch nodes)
+    split = [("chest", "r_shoulder"), ("spine", "chest")]
+    halves = [("chest", "chest_half"), ("chest_half", "r_shoulder"), ("chest_half", "spine")]
+    fig = make_figure("humanoid", "rest")
+    r = score(fig, *_rewired(fig, drop=split, add=halves))
+    assert r["topology_ok"] == r["structure_ok"] == 0 and r["structure_diff"]
+    # in hand on hip with the left hip fused into the pelvis as well, the counts are the
+    # truth's (e4 b3 c1) and only the structure tells: the pelvis holds the hand's chain
+    # and the left leg, one chest half stands for the hip
+    fig = make_figure("humanoid", "hand_on_hip")
+    fused = [("pelvis", "l_hip"), ("l_hip", "l_knee"), ("l_hand_end", "l_hip")]
+    r = score(fig, *_rewired(fig, drop=split + fused,
+                             add=halves + [("pelvis", "l_knee"), ("l_hand_end", "pelvis")]))
+    assert (r["ends"], r["branch_nodes"], r["cycles"], r["topology_ok"]) == (4, 3, 1, 1)
+    assert r["structure_ok"] == 0 and r["structure_diff"], r["structure_diff"]
