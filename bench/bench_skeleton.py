@@ -277,7 +277,7 @@ def structure_diff(fig, nodes: np.ndarray, edges: np.ndarray) -> list[str]:
     ends = {fig.joint_names[j] for j in np.nonzero(gdeg == 1)[0]}
     lines = []
     for a, b in sorted(extra, key=lambda p: not (set(p) & ends)):
-        shared = [(x, y) for x, y in ((a, b), (b, a)) for m in missing if x in m]
+        shared = [(x, y) for x, y in ((a, b), (b, a)) if any(x in m for m in missing)]
         if not shared:
             lines.append(f"extra chain {a}-{b}")
             continue
