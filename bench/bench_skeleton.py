@@ -19,8 +19,9 @@ the surface missing in patches. Both systems get the same points. Figures, per c
   ``structure_diff`` (value: lines) with a readable ``note``, e.g. "l_hand_end chain
   ends at pelvis, truth chest". At 14362cd (session 14), dev: counts right and structure
   wrong in 3 of the 252 cases of seeds 85-96 (rest and wave holes s90, hand on hip holes
-  s95) and 8 of hand on hip's 540 (seeds 1-180, three conditions); four of the eleven
-  (rest holes s90, hand on hip noise s29 and s139, clean s158) meet every other target;
+  s95) and 8 of hand on hip's 540 (seeds 1-180, three conditions; its holes s95 is the
+  full bench's), ten clouds; four of them (rest holes s90, hand on hip noise s29 and s139,
+  clean s158) meet every other target;
 - node error: distance of the skeleton nodes to the nearest true bone, mean and 95th
   percentile, % of the figure's height. The bones are not everywhere on the shape's
   medial axis: the quadruped's spine bone runs 2–4 mm (1.2–2.3 % of its height) above the
