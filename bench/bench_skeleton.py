@@ -341,8 +341,9 @@ def score(fig, nodes: np.ndarray, edges: np.ndarray) -> dict:
         "topology_ok": topology_ok,
         "structure_ok": int(topology_ok == 1 and not diff),
         "structure_diff": diff,
-        "node_err_mean_pct": float(100 * d.mean() / height),
-        "node_err_p95_pct": float(100 * np.percentile(d, 95) / height),
+        # a skeleton without an edge has no node on it: as far off as a missing end
+        "node_err_mean_pct": float(100 * d.mean() / height) if len(d) else 100.0,
+        "node_err_p95_pct": float(100 * np.percentile(d, 95) / height) if len(d) else 100.0,
         "junction_err_pct": worst_gap(true_branches, branches),
         "end_err_pct": worst_gap(true_ends, ends),
     }

@@ -259,3 +259,10 @@ def test_a_chest_split_in_two_fails_the_structure():
                              add=halves + [("pelvis", "l_knee"), ("l_hand_end", "pelvis")]))
     assert (r["ends"], r["branch_nodes"], r["cycles"], r["topology_ok"]) == (4, 3, 1, 1)
     assert r["structure_ok"] == 0 and r["structure_diff"], r["structure_diff"]
+
+
+def test_a_skeleton_without_edges_scores_as_wrong_everywhere():
+    fig = make_figure("humanoid", "rest")
+    r = score(fig, fig.joints[:3], np.empty((0, 2), np.int64))
+    assert (r["topology_ok"], r["structure_ok"], r["ends"], r["branch_nodes"]) == (0, 0, 0, 0)
+    assert r["node_err_mean_pct"] == r["node_err_p95_pct"] == r["end_err_pct"] == 100.0
