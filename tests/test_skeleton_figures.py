@@ -19,7 +19,7 @@ from sim.figures import make_figure, sample_cloud
 from skeleton.extract import run_extraction
 from skeleton.simplification import SimplificationParams
 
-from skeleton_shapes import segment_distance
+from skeleton_shapes import figure_skeleton, segment_distance
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from bench_skeleton import RING, key_chains, score  # noqa: E402
@@ -77,15 +77,13 @@ def test_humanoid_at_15k_points_meets_the_issue_targets(humanoid_rest):
     _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.02, end=0.02)
 
 
-def test_noisy_humanoid_at_20k_points_has_its_pelvis_in_the_pelvis(humanoid_rest):
+def test_noisy_humanoid_at_20k_points_has_its_pelvis_in_the_pelvis():
     # The contraction leaves the torso a sheet whose crotch edge rises between the legs;
     # the collapse put the pelvis node on that edge, 18 mm (6 % of the height) below the
     # joint in this cloud. Centred on the largest inscribed ball it is within 2 %. The
     # chest stays 4–8 mm above its joint, near the middle of the chest, where a curve
     # skeleton sees the arms join (the joint is where the clavicle axes meet inside it).
-    fig = humanoid_rest
-    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=1)
-    skel = run_extraction(pts).skeleton
+    skel, fig = figure_skeleton("humanoid", "rest", seed=1, noise=0.003)
     assert len(skel.ends()) == 5 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
     _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.03, end=0.02)
     pelvis = fig.joints[fig.joint_names.index("pelvis")]
@@ -100,9 +98,7 @@ def test_crouching_humanoid_ends_at_its_toes():
     # is 0.49 % of the height from the toe, 12.9 % with the tip taken farthest in space.
     # Seed 1, where the rule was found (10 % off), ends at its toes either way now that the
     # cap's normal lines place the end.
-    fig = make_figure("humanoid", "crouch")
-    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=5)
-    skel = run_extraction(pts).skeleton
+    skel, fig = figure_skeleton("humanoid", "crouch", seed=5, noise=0.003)
     assert len(skel.ends()) == 5 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
     _check(fig, skel, node_mean=0.005, node_p95=0.015, junction=0.03, end=0.02)
 
@@ -141,9 +137,7 @@ def test_noisy_hand_on_hip_ends_within_2_percent():
     # head's cap needs (with its own, the end is 3.0 % of the height off; 0.3 %). At seed 1,
     # where the rule was found (2.7 %), the end is as good with either radius since the
     # cap's normal lines place it.
-    fig = make_figure("humanoid", "hand_on_hip")
-    pts, _ = sample_cloud(fig, 20000, noise_mm=0.003 * fig.height_mm, seed=6)
-    skel = run_extraction(pts).skeleton
+    skel, fig = figure_skeleton("humanoid", "hand_on_hip", seed=6, noise=0.003)
     assert skel.cycle_count() == 1 and len(skel.ends()) == 4
     _, ends, branches = _truth(fig)
     gap = np.linalg.norm(fig.joints[ends][:, None] - skel.nodes[skel.ends()][None], axis=2).min(1)
@@ -180,9 +174,7 @@ def test_foot_collapsed_into_one_end_node_ends_at_its_toes():
     # A hole on the instep of the T-posed humanoid's right foot: the foot, ankle to toes,
     # is one end node by the ankle, and its end has to move 2.7 radii to the toes (it was
     # 9 % of the height off when moves were limited to 2 radii).
-    fig = make_figure("humanoid", "tpose")
-    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=1)
-    skel = run_extraction(pts).skeleton
+    skel, fig = figure_skeleton("humanoid", "tpose", seed=1, missing=0.1)
     assert len(skel.ends()) == 5 and len(skel.branch_nodes()) == 2 and skel.cycle_count() == 0
     _, ends, _ = _truth(fig)
     gap = np.linalg.norm(fig.joints[ends][:, None] - skel.nodes[skel.ends()][None], axis=2).min(1)
