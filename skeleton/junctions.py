@@ -626,6 +626,20 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     target worse; at s90 only the count is right: the spine's half with the left arm went
     into the pelvis, whose leg's axis runs up the trunk past it (chest 3.93 % as before).
     Hand on hip, seeds 1–100, all three conditions (300 clouds): no case changes.
+    Along a cycle the pair is read instead by its ball and by where its branches meet
+    (`_halves`): the halves of one junction lie in one ball, the depth at their midpoint
+    more than half their distance, and neither is a junction of its own, where two of its
+    branches' axes (`_axes_cross_at` before the centring, over as many of a branch's nodes
+    with `shift`) pass within r of each other and of the node. Hand on hip, the chest
+    halves on the looped arm's cycle (clean s114, 0.3 % noise s103 and s170, 10 % missing
+    s107): 0.9–1.2 r apart along it, the ball at their midpoint 13.3–15.2 mm deep where
+    half their distance is 6.7–8.9 mm, and their branches' axes meet 2.1–3.6 r from either
+    half. The hip beside the pelvis: the hand's and the left leg's axes meet 0.07–0.72 r
+    from the hip node (those seeds and noise s2, s22, s63); where they meet farther, 1.41
+    and 1.07 r (missing s4, noise s11), the hip node lies 9.2 and 8.4 mm deep, 25.2 and
+    22.3 mm from the pelvis node, and the ball at their midpoint is 10.3 and 9.3 mm deep:
+    two balls. The chest's half left on the spine 1.9–2.1 r from the other (missing s53,
+    s176) lies in no ball with it and stays.
 
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
@@ -667,6 +681,8 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
         return labels.copy(), out, edges.copy(), radii.copy()
     adj = adjacency_sets(len(nodes), edges)
     crossed = {b: _axes_cross_at(nodes, adj, b, float(radii[b])) for b in branch.tolist()}
+    meets = {b: _axes_cross_at(nodes, adj, b, float(radii[b]), at=1.0, apart=1.0, shift=True)
+             for b in branch.tolist()}
     length = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1)
     g = sp.csr_matrix((np.maximum(length, 1e-9), (edges[:, 0], edges[:, 1])), shape=(len(nodes),) * 2)
     along, pred = dijkstra(g, directed=False, indices=branch, return_predecessors=True,
@@ -786,7 +802,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
             trial = [set(a) for a in adj], deg.copy(), owner.copy()
             if all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
                 adj, deg, owner = trial
-    merged = _merge_centred_halves(tree, out, adj, deg, owner, radii, placed, merge_factor, rank)
+    merged = _merge_centred_halves(tree, out, adj, deg, owner, radii, placed, meets, merge_factor, rank)
     kept = np.nonzero(owner == np.arange(len(nodes)))[0]
     if len(kept) == len(nodes):
         return labels.copy(), out, edges.copy(), radii.copy()
@@ -803,16 +819,18 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
 
 
 def _merge_centred_halves(tree: cKDTree, x: np.ndarray, adj: list[set[int]], deg: np.ndarray, owner: np.ndarray,
-                          radii: np.ndarray, placed: set[int], merge_factor: float, rank: int) -> list[int]:
+                          radii: np.ndarray, placed: set[int], meets: dict[int, bool], merge_factor: float,
+                          rank: int) -> list[int]:
     """Merge two valence-3 nodes that came out of the centring as halves of one junction
-    (`centre_junctions`' docstring): joined by a path through valence-2 nodes, on no cycle,
-    shorter than `merge_factor` × the larger radius (`radii` (N,) mm), one of them
-    `placed`, and a limb of one running into the other (`_limb_runs_through`). Shortest
-    pair (in radii) first, and a merged node is not merged again. The shallower (depth at
-    its place) goes into the deeper with the nodes between (`_absorb`: `adj`, `deg` and
-    `owner` change in place; along a path on no cycle no merge can close or open one), and
-    the deeper, its radius kept, moves to their midpoint in `x` (N, 3) mm, the placed nodes.
-    Returns the merged nodes."""
+    (`centre_junctions`' docstring): joined by a path through valence-2 nodes shorter than
+    `merge_factor` × the larger radius (`radii` (N,) mm), one of them `placed`, read as
+    halves by `_halves` (`meets`: whether two axes of a node's branches met within its
+    radius before the centring). Shortest pair (in radii) first, and a node is tried in
+    one merge only. The shallower (depth at its place) goes into the deeper with the nodes
+    between (`_absorb`: `adj`, `deg` and `owner` change in place; not merged when a second
+    way of two edges joins them, whose cycle the merge would lose), and the deeper, its
+    radius kept, moves to their midpoint in `x` (N, 3) mm, the placed nodes. Returns the
+    merged nodes."""
     done: set[int] = set()
     merged: list[int] = []
     while True:
@@ -824,20 +842,35 @@ def _merge_centred_halves(tree: cKDTree, x: np.ndarray, adj: list[set[int]], deg
                 if c <= b or deg[c] != 3 or not placed & {b, c} or done & {b, c}:
                     continue
                 ratio = path_length(x[path]) / float(max(radii[b], radii[c]))
-                if (ratio < merge_factor and (best is None or ratio < best[0])
-                        and _limb_runs_through(x, adj, radii, b, c, past=True)
-                        and not _on_cycle(len(x), adjacency_edges(adj), path)):
+                if ratio < merge_factor and (best is None or ratio < best[0]) and _halves(tree, x, adj, radii, meets, path, rank):
                     best = (ratio, path)
         if best is None:
             return merged
         path = best[1]
+        done |= {path[0], path[-1]}
         if _depth(tree, x[path[0]], rank) > _depth(tree, x[path[-1]], rank):
             path = path[::-1]
-        for v in path[-2::-1]:
-            _absorb(path[-1], v, adj, deg, owner)
+        trial = [set(a) for a in adj], deg.copy(), owner.copy()
+        if not all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
+            continue  # a second way between them of two edges: the merge would lose that cycle
+        adj[:], deg[:], owner[:] = trial
         x[path[-1]] = 0.5 * (x[path[0]] + x[path[-1]])
         merged.append(path[-1])
-        done |= {path[0], path[-1]}
+
+
+def _halves(tree: cKDTree, x: np.ndarray, adj: list[set[int]], radii: np.ndarray, meets: dict[int, bool],
+            path: list[int], rank: int) -> bool:
+    """Whether the valence-3 nodes at the ends of `path` (at `x` (N, 3) mm) read as the
+    halves of one junction (`_merge_centred_halves`): on no cycle, a limb of one runs into
+    the other (`_limb_runs_through` with `past`); on a cycle, both lie in one ball (the
+    depth at their midpoint, `rank`-th nearest point of `tree`, exceeds half their
+    distance) and neither is a junction of its own (`meets`: two of its branches' axes
+    passed within its radius of each other and of it before the centring)."""
+    b, c = path[0], path[-1]
+    if _on_cycle(len(x), adjacency_edges(adj), path):
+        return (not (meets[b] or meets[c])
+                and _depth(tree, 0.5 * (x[b] + x[c]), rank) > 0.5 * float(np.linalg.norm(x[b] - x[c])))
+    return _limb_runs_through(x, adj, radii, b, c, past=True)
 
 
 def _junction_ball(tree: cKDTree, nodes: np.ndarray, adj: list[set[int]], b: int, r: float,
@@ -959,15 +992,15 @@ def _meeting(ci: np.ndarray, di: np.ndarray, cj: np.ndarray,
 
 
 def _axes_cross_at(nodes: np.ndarray, adj: list[set[int]], b: int, r: float, near: float = 1.0,
-                   far: float = 4.0, at: float = 0.25) -> bool:
+                   far: float = 4.0, at: float = 0.25, apart: float = 0.5, shift: bool = False) -> bool:
     """Whether two branches of branch node `b` cross at it: their axes (`_branch_axes`,
-    between `near` and `far` × `r` mm) at more than 30°, within r/2 of each other, meeting
-    within `at` × r of the node (nodes (N, 3) mm)."""
-    axes = _branch_axes(nodes, adj, b, near * r, far * r)
+    between `near` and `far` × `r` mm, with its `shift`) at more than 30°, within `apart` ×
+    r of each other, meeting within `at` × r of the node (nodes (N, 3) mm)."""
+    axes = _branch_axes(nodes, adj, b, near * r, far * r, shift)
     for i in range(len(axes)):
         for j in range(i + 1, len(axes)):
             meeting = _meeting(axes[i][1], axes[i][2], axes[j][1], axes[j][2])
-            if (meeting is not None and np.linalg.norm(meeting[0] - meeting[1]) <= 0.5 * r
+            if (meeting is not None and np.linalg.norm(meeting[0] - meeting[1]) <= apart * r
                     and np.linalg.norm(0.5 * (meeting[0] + meeting[1]) - nodes[b]) <= at * r):
                 return True
     return False

@@ -589,3 +589,23 @@ def test_shallow_half_of_a_chest_outside_the_shape_is_merged_when_both_halves_ha
     # node outside the shape (off any cycle), it made three branch nodes
     count, chest = _branches("humanoid", "wave", 86, "chest", 0.003)
     assert count == 2 and chest < 2.0, (count, chest)
+
+
+@pytest.mark.parametrize("seed, noise", [(114, 0.0), (170, 0.003)])
+def test_chest_halves_in_one_ball_on_the_handles_cycle_are_merged(seed, noise):
+    # hand on hip, clean s114 and 0.3 % noise s170: the chest in two valence-3 nodes
+    # 1.15 and 0.93 r apart along the looped arm's cycle once centred, the ball at their
+    # midpoint 14.6 and 13.4 mm deep (half their distance 8.3 and 7.5 mm), the axes of
+    # their branches meeting no nearer than 2.1 and 2.2 r: four branch nodes, the limb's
+    # reading (off a cycle) not made along a cycle
+    count, chest = _branches("humanoid", "hand_on_hip", seed, "chest", noise)
+    assert count == 3 and chest < 2.0, (count, chest)
+
+
+def test_hip_beside_the_pelvis_in_no_ball_with_it_is_not_merged_along_the_cycle():
+    # hand on hip, 0.3 % noise, seed 11: the hip node 8.4 mm deep, 22.3 mm from the pelvis
+    # node (1.50 r along the cycle), its branches' axes meeting 1.07 r from it; the ball at
+    # their midpoint is 9.3 mm deep, less than half their distance: two balls, a hip beside
+    # the pelvis (merged: the hip fused, two branch nodes, 6.8 % off)
+    count, hip = _hand_on_hip(11, 0.003)
+    assert count == 3 and hip < 3.0, (count, hip)
