@@ -639,7 +639,13 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     and 1.07 r (missing s4, noise s11), the hip node lies 9.2 and 8.4 mm deep, 25.2 and
     22.3 mm from the pelvis node, and the ball at their midpoint is 10.3 and 9.3 mm deep:
     two balls. The chest's half left on the spine 1.9–2.1 r from the other (missing s53,
-    s176) lies in no ball with it and stays.
+    s176) lies in no ball with it and stays. Hand on hip, seeds 1–180, all three
+    conditions (540 clouds): topology 518 → 521 (those four fixed; noise s81, whose hip
+    the collapse had fused into the pelvis, 6.41 % off, had the right count only because
+    its chest was in two: now one node, (4, 2, 1)); holes s105 (4, 4, 2) → (4, 3, 2);
+    junctions, ends and p95 unchanged in count. Full bench, seeds 85–93 (189 cases): wave
+    with holes s89, whose false cycle runs through the chest's halves, chest 2.16 → 1.98 %;
+    no other figure changes.
 
     Measured on the procedural figures (bench/bench_skeleton.py, 20k points, 21 cases):
     the pelvis and hip junctions come within 2 % of their joints where they were 3–12 %
