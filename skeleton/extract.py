@@ -330,7 +330,8 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
             radii = np.concatenate([radii, pr])
         edges = join_facing_ends(upts, node_of, nodes, edges, radii)
         edges = join_bent_ends(nodes, edges, radii, simplification.attach_factor)
-        node_of, nodes, edges, radii = join_stumps(upts, node_of, nodes, edges, radii, simplification.attach_factor)
+        node_of, nodes, edges, radii = join_stumps(upts, node_of, nodes, edges, radii, simplification.attach_factor,
+                                                   simplification.junction_reach)
         node_of, nodes, edges, radii = centre_joined_junctions(upts, node_of, nodes, edges, radii, body_deg,
                                                                simplification)
     # back to input ids: every copy of a duplicate goes with its kept copy
@@ -1149,7 +1150,7 @@ def _axes_meet(a: np.ndarray, u: np.ndarray, b: np.ndarray, w: np.ndarray) -> tu
 
 
 def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
-                radii: np.ndarray, attach_factor: float) -> np.ndarray:
+                radii: np.ndarray, attach_factor: float, junction_reach: float = 3.0) -> np.ndarray:
     """Edges of a skeleton with each limb that a hole cut off at its root, but that the
     shape still holds on a loop, joined to the part of the body it faces.
 
@@ -1221,7 +1222,11 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     the hip 0.7-4.2 % off. Hand on hip with 10 % missing, seeds 1-60: topology 49 -> 53 of
     60, junctions within 2 % 41 -> 43, no case worse; the stumps at the shoulder (seeds 7,
     9: the chest's node 27-32 mm off the arm's axis) get the node at the chest's side and
-    keep their figures.
+    keep their figures. Where the far rim lies in the hole itself (no body point within
+    the stump's radius of it) and beyond the body node's junction (more than
+    `junction_reach` × its radius from it), the new node goes to the body node's points
+    beyond its radius on the stump's side, the rest of the limb folded into it
+    (`_folded_part`).
 
     Measured (bench clouds, 20k points, 10 % missing): hand_on_hip seed 7, a hole at the
     left shoulder left the arm's end 8.1 mm (1.23 r) from the chest, 32 degrees off its
@@ -1242,6 +1247,8 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
     points : (n, 3) mm ; labels : (n,) node of each point (−1 none)
     nodes : (N, 3) mm ; edges : (E, 2) ; radii : (N,) mm
     attach_factor : float, largest gap in units of the end's radius
+    junction_reach : float, extent of a junction round its node, in units of its radius
+        (`SimplificationParams.junction_reach`)
 
     Returns
     -------
@@ -1292,7 +1299,7 @@ def join_stumps(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges
         new.append((e, b, _far_rim(nodes, radii, e, b, axis, rim), r, mine | {e}))
         adj[e].add(b)
         adj[b].add(e)
-    return _bridge(points, labels, nodes, edges, radii, new)
+    return _bridge(points, labels, nodes, edges, radii, new, junction_reach)
 
 
 def _faces_back(points: np.ndarray, order: np.ndarray, bounds: np.ndarray, nodes: np.ndarray,
@@ -1332,12 +1339,15 @@ def _far_rim(nodes: np.ndarray, radii: np.ndarray, e: int, b: int, axis: np.ndar
 
 
 def _bridge(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
-            joins: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            joins: list, junction_reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The stumps' joins (`join_stumps`: end, body node, far rim or None, radius mm, the
     stump's own nodes) as edges; a join with a far rim x goes through a new node there,
     which takes the body points within the stump's radius of x (none of the stump's own)
-    and has that radius. Without them (nothing there) the end is joined straight to the
-    body node."""
+    and has that radius. Where x lies in the hole (no body point within that radius), the
+    limb's far part may still be in the body node b, folded into it by the collapse
+    (`_folded_part`, beyond `junction_reach` × b's radius): then the new node is at those
+    points' centroid and takes them. Without either (nothing there) the end is joined
+    straight to the body node."""
     labels = labels.copy()
     out = []
     for e, b, x, r, mine in joins:
@@ -1346,6 +1356,10 @@ def _bridge(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np
             rows = np.nonzero(labels >= 0)[0]
             rows = rows[~np.isin(labels[rows], list(mine))]
             take = rows[np.linalg.norm(points[rows] - x, axis=1) < r]
+            if len(take) == 0:
+                take = _folded_part(points, labels, nodes, radii, b, x, junction_reach)
+                if len(take):
+                    x = points[take].mean(0)
         if len(take) == 0:
             out.append((e, b))
             continue
@@ -1354,6 +1368,40 @@ def _bridge(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, edges: np
         nodes = np.vstack([nodes, x])
         radii = np.append(radii, r)
     return labels, nodes, np.vstack([edges, np.array(out, np.int64).reshape(-1, 2)]) if out else edges, radii
+
+
+def _folded_part(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, radii: np.ndarray, b: int,
+                 x: np.ndarray, reach: float) -> np.ndarray:
+    """Rows of the points of body node b that lie outside its cross-section on the side of
+    x ((3,) mm, a stump's far rim, `_far_rim`): farther than b's radius from b, and nearer
+    to x than to b; none when x lies within `reach` × b's radius of b, in b's own junction.
+    Beyond it, they are a part of the shape that the collapse put into b though it is no
+    part of b's junction: the rest of a limb cut by a hole, still resting on the body.
+
+    Hand on hip with 10 % missing, seeds 158 and 166 (dev): a hole took the left forearm
+    between the elbow and the wrist; the wrist and hand, resting on the hip, were in the
+    pelvis node (radius 15.3 and 16.8 mm). The upper arm's stump pointed across the hole,
+    its far rim in the hole itself (no point within the stump's radius of it), so the stump
+    was joined straight to the pelvis and the hip stayed fused into it (two branch nodes,
+    the junctions 6.47 and 6.58 % of the height from the truth). The pelvis node's points
+    beyond its radius on the stump's side are 151 and 178 of them, centred 0.9 and 11.4 mm
+    from the wrist joint: through a node there, the hand's axis is the hand's and meets the
+    left leg's at the hip (three branch nodes; the junctions 2.38 and 1.79 %). Their far
+    rims lie 4.17 and 3.69 radii from the pelvis node. With no bound on that, the rule
+    also took the hip's own points from the pelvis node where a stump faces the hip across
+    the hand's place (seed 8, far rim 1.47 radii from the node, 511 points, the junction
+    1.81 -> 2.35 % of the height), and the shoulders' from the chest node (seeds 7 and 9,
+    2.25 and 2.23 radii); `reach` (`SimplificationParams.junction_reach`, 3) keeps those.
+
+    Returns
+    -------
+    rows : (m,) int64, indices into `points`, possibly empty
+    """
+    if np.linalg.norm(x - nodes[b]) <= reach * radii[b]:
+        return np.zeros(0, np.int64)
+    own = np.nonzero(labels == b)[0]
+    from_b = np.linalg.norm(points[own] - nodes[b], axis=1)
+    return own[(from_b > radii[b]) & (np.linalg.norm(points[own] - x, axis=1) < from_b)]
 
 
 def _drop_stubs(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, labels: np.ndarray,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sim.figures import make_figure, sample_cloud
-from skeleton.extract import _faces_back, _far_rim, join_bent_ends, join_cut, run_extraction
+from skeleton.extract import _faces_back, _far_rim, _folded_part, join_bent_ends, join_cut, run_extraction
 
 from skeleton_shapes import capsule_union, end_gap
 
@@ -369,6 +369,42 @@ def test_a_stump_joins_through_the_far_rim_only_when_the_body_node_lies_off_its_
     axis = nodes[0] - nodes[1]
     assert _far_rim(nodes, radii, 0, 2, axis, rim) is None
     np.testing.assert_allclose(_far_rim(nodes, radii, 0, 3, axis, rim), OFFSET + [25.0, 0.0, 0.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [158, 166])
+def test_a_stump_whose_far_rim_is_in_the_hole_joins_through_the_hand_folded_into_the_pelvis(seed):
+    # Hand on hip, 10 % missing (seeds 158, 166): a hole took the left forearm between the
+    # elbow and the wrist, and the wrist and hand, resting on the hip, are in the pelvis
+    # node. The upper arm's stump points across the hole, its far rim in the hole itself:
+    # joined straight to the pelvis, the hip stayed fused into it (2 branch nodes, the hip
+    # 6.47 and 6.58 % of the height from the nearest). Through a node at the pelvis node's
+    # points beyond its radius on the stump's side (`_folded_part`), at the wrist, the hip
+    # is a branch node of its own (2.38 and 0.85 %).
+    fig, res = _holed("hand_on_hip", seed)
+    s = res.skeleton
+    assert len(res.skipped_points) == 0
+    assert _topology(s) == (4, 3, 1)
+    assert _junction_gap(s, fig, "l_hip") < 3.0
+
+
+def test_the_folded_part_of_a_body_node_is_its_points_beyond_its_radius_on_the_rim_s_side():
+    # A body node at the origin (radius 10 mm) with a ring of points round it, 8 mm out, and
+    # a blob 25-30 mm out towards a stump's far rim at x = 40 mm (4 radii): the blob is the
+    # folded part; the ring (within the radius) and a blob as far out on the other side
+    # are not.
+    ring = np.array([[8 * np.cos(t), 8 * np.sin(t), 0.0] for t in np.linspace(0, 2 * np.pi, 12, endpoint=False)])
+    blob = np.array([[25.0, 0.0, 0.0], [28.0, 2.0, 0.0], [30.0, -2.0, 1.0]])
+    points = np.vstack([ring, blob, -blob, [[35.0, 0.0, 0.0]]]) + OFFSET
+    labels = np.array([0] * 12 + [0] * 3 + [0] * 3 + [1])      # the last point is another node's
+    nodes = np.array([[0.0, 0.0, 0.0], [35.0, 0.0, 0.0]]) + OFFSET
+    radii = np.array([10.0, 5.0])
+    rim = OFFSET + [40.0, 0.0, 0.0]
+    assert sorted(_folded_part(points, labels, nodes, radii, 0, rim, 3.0).tolist()) == [12, 13, 14]
+    # with a radius of 31 mm the blob lies inside the node's cross-section
+    assert len(_folded_part(points, labels, nodes, np.array([31.0, 5.0]), 0, rim, 1.0)) == 0
+    # a far rim within `reach` radii of the node is in the node's own junction (a hip, a
+    # shoulder): nothing of it is folded
+    assert len(_folded_part(points, labels, nodes, radii, 0, rim, 4.0)) == 0
 
 
 @pytest.mark.parametrize("seed", [62, 72])
