@@ -1374,7 +1374,8 @@ def _folded_part(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, radi
                  x: np.ndarray, reach: float) -> np.ndarray:
     """Rows of the points of body node b that lie outside its cross-section on the side of
     x ((3,) mm, a stump's far rim, `_far_rim`): farther than b's radius from b, and nearer
-    to x than to b; none when x lies within `reach` × b's radius of b, in b's own junction.
+    to x than to b; none when x lies within `reach` × b's radius of b, in b's own junction,
+    or when they are fewer than `MIN_POINTS`.
     Beyond it, they are a part of the shape that the collapse put into b though it is no
     part of b's junction: the rest of a limb cut by a hole, still resting on the body.
 
@@ -1392,6 +1393,9 @@ def _folded_part(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, radi
     the hand's place (seed 8, far rim 1.47 radii from the node, 511 points, the junction
     1.81 -> 2.35 % of the height), and the shoulders' from the chest node (seeds 7 and 9,
     2.25 and 2.23 radii); `reach` (`SimplificationParams.junction_reach`, 3) keeps those.
+    Fewer than `MIN_POINTS` points are no part of the shape (seed 136: a single point 3.6
+    radii from the pelvis node became the new node, on the surface: node error p95 0.33 ->
+    0.59 % of the height).
 
     Returns
     -------
@@ -1401,7 +1405,8 @@ def _folded_part(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, radi
         return np.zeros(0, np.int64)
     own = np.nonzero(labels == b)[0]
     from_b = np.linalg.norm(points[own] - nodes[b], axis=1)
-    return own[(from_b > radii[b]) & (np.linalg.norm(points[own] - x, axis=1) < from_b)]
+    folded = own[(from_b > radii[b]) & (np.linalg.norm(points[own] - x, axis=1) < from_b)]
+    return folded if len(folded) >= MIN_POINTS else np.zeros(0, np.int64)
 
 
 def _drop_stubs(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray, labels: np.ndarray,

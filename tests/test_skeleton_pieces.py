@@ -389,17 +389,20 @@ def test_a_stump_whose_far_rim_is_in_the_hole_joins_through_the_hand_folded_into
 
 def test_the_folded_part_of_a_body_node_is_its_points_beyond_its_radius_on_the_rim_s_side():
     # A body node at the origin (radius 10 mm) with a ring of points round it, 8 mm out, and
-    # a blob 25-30 mm out towards a stump's far rim at x = 40 mm (4 radii): the blob is the
-    # folded part; the ring (within the radius) and a blob as far out on the other side
-    # are not.
+    # a blob of 60 points 25-30 mm out towards a stump's far rim at x = 40 mm (4 radii): the
+    # blob is the folded part; the ring (within the radius) and a blob as far out on the
+    # other side are not.
     ring = np.array([[8 * np.cos(t), 8 * np.sin(t), 0.0] for t in np.linspace(0, 2 * np.pi, 12, endpoint=False)])
-    blob = np.array([[25.0, 0.0, 0.0], [28.0, 2.0, 0.0], [30.0, -2.0, 1.0]])
+    blob = np.random.default_rng(3).uniform([25.0, -3.0, -3.0], [30.0, 3.0, 3.0], (60, 3))
     points = np.vstack([ring, blob, -blob, [[35.0, 0.0, 0.0]]]) + OFFSET
-    labels = np.array([0] * 12 + [0] * 3 + [0] * 3 + [1])      # the last point is another node's
+    labels = np.array([0] * 132 + [1])      # the last point is another node's
     nodes = np.array([[0.0, 0.0, 0.0], [35.0, 0.0, 0.0]]) + OFFSET
     radii = np.array([10.0, 5.0])
     rim = OFFSET + [40.0, 0.0, 0.0]
-    assert sorted(_folded_part(points, labels, nodes, radii, 0, rim, 3.0).tolist()) == [12, 13, 14]
+    assert sorted(_folded_part(points, labels, nodes, radii, 0, rim, 3.0).tolist()) == list(range(12, 72))
+    # a part of fewer than MIN_POINTS (50) points is none
+    few = np.concatenate([np.arange(12), np.arange(12, 61)])
+    assert len(_folded_part(points[few], labels[few], nodes, radii, 0, rim, 3.0)) == 0
     # with a radius of 31 mm the blob lies inside the node's cross-section
     assert len(_folded_part(points, labels, nodes, np.array([31.0, 5.0]), 0, rim, 1.0)) == 0
     # a far rim within `reach` radii of the node is in the node's own junction (a hip, a
