@@ -94,8 +94,16 @@ and held out 43-60 (topology 357 -> 361 of 378; the optional hole fill, 43-48: 1
 of 126) and hand on hip 61-75 (37 -> 38 of 45). Session 10 developed on 1-60 and held out
 61-75 (topology 302 -> 304 of 315) and hand on hip 76-90 (36 -> 41 of 45). Session 11
 developed on 1-75 and held out 76-84 (topology 182 -> 184 of 189, ends within 2 % of the
-truth or the retreated tip 184 -> 189) and hand on hip 91-105 (39 -> 39 of 45). Validate on
-85 and up (hand on hip alone: 106 and up).
+truth or the retreated tip 184 -> 189) and hand on hip 91-105 (39 -> 39 of 45). Session 12
+developed on 1-84 (hand on hip alone: 1-105) and held out 85-90 (topology 118 -> 118 of 126)
+and hand on hip 106-150 (124 -> 125 of 135). Session 13 developed on 1-90 (1-150) and held
+out 91-96 (125 -> 126 of 126) and hand on hip 151-180 (83 -> 85 of 90); but the full bench's
+hand_on_hip case at seed s is the same cloud as hand on hip alone's seed s (same figure,
+same sampling), so its +1 there (holes s92) was a dev cloud: count those cases once, with
+hand on hip alone. Session 14 developed on 1-180 in both and held out 181-189 (189 cases:
+no case changed; topology and structure 184 of 189) and hand on hip 181-225 (135 clouds:
+topology and structure 128 -> 130, junctions within 2 % 117, ends 125, p95 135, no count
+worse). Validate on 190 and up (hand on hip alone: 226 and up).
 """
 from __future__ import annotations
 
