@@ -123,6 +123,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sim.figures import make_figure, sample_cloud  # noqa: E402
+from skeleton.branches import collapse  # noqa: E402
 from skeleton.extract import run_extraction  # noqa: E402
 from skeleton_floors import dense_surface, medial_junctions, retreated_tips, true_graph  # noqa: E402
 
@@ -205,35 +206,19 @@ RING = -1
 
 
 def key_chains(edges: np.ndarray, n_nodes: int) -> list[tuple[int, int]]:
-    """The graph reduced to its key nodes (degree 1 or > 2) joined by chains of degree-2
-    nodes: one (a, b) pair per chain, a <= b, a == b for a loop from a key node back to
-    itself; a multigraph, so two chains between the same pair are listed twice. A ring of
-    degree-2 nodes only is one (RING, RING) loop. Nodes without edges are in none."""
+    """The graph's topological branches (`skeleton.branches.collapse`) as the pairs of key
+    nodes (degree 1 or > 2) they join: one (a, b) pair per chain, a <= b, a == b for a loop
+    from a key node back to itself; a multigraph, so two chains between the same pair are
+    listed twice. A ring of degree-2 nodes only is one (RING, RING) loop. Nodes without
+    edges are in none. The graph is simple (a `Skeleton`'s edges, pc-skeletor's networkx
+    graph): `collapse` refuses a self-edge."""
     edges = np.asarray(edges, np.int64).reshape(-1, 2)
-    adjacent: list[list[tuple[int, int]]] = [[] for _ in range(n_nodes)]
-    for i, (a, b) in enumerate(edges):
-        adjacent[a].append((int(b), i))
-        adjacent[b].append((int(a), i))
-    deg = np.array([len(x) for x in adjacent])
-    walked = np.zeros(len(edges), bool)
-    chains = []
-    for key in np.nonzero((deg > 0) & (deg != 2))[0]:
-        for node, edge in adjacent[key]:
-            if walked[edge]:
-                continue
-            walked[edge] = True
-            while deg[node] == 2:
-                node, edge = next((n, e) for n, e in adjacent[node] if not walked[e])
-                walked[edge] = True
-            chains.append((min(int(key), node), max(int(key), node)))
-    if not walked.all():
-        from scipy.sparse import csr_matrix
-        from scipy.sparse.csgraph import connected_components
-        rest = edges[~walked]
-        g = csr_matrix((np.ones(len(rest)), (rest[:, 0], rest[:, 1])), shape=(n_nodes,) * 2)
-        labels = connected_components(g, directed=False)[1]
-        chains += [(RING, RING)] * len(np.unique(labels[rest[:, 0]]))
-    return chains
+    if len(edges) == 0:
+        return []
+    graph = collapse(np.zeros((n_nodes, 3)), edges)     # positions do not matter here
+    # a ring's key node is one of its degree-2 nodes (`collapse`)
+    key = [RING if v == 2 else int(k) for k, v in zip(graph.key_nodes, graph.valence)]
+    return [(min(key[a], key[b]), max(key[a], key[b])) for a, b in (br.ends for br in graph.branches)]
 
 
 def _match_key_nodes(fig, nodes: np.ndarray, ours: np.ndarray, true_idx: np.ndarray,
