@@ -805,9 +805,7 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
                     and not _on_cycle(len(nodes), adjacency_edges(adj), path)
                     and not deg[b] == deg[path[-1]] == 3):
                 continue
-            trial = [set(a) for a in adj], deg.copy(), owner.copy()
-            if all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
-                adj, deg, owner = trial
+            _absorb_path(path, adj, deg, owner)
     merged = _merge_centred_halves(tree, out, adj, deg, owner, radii, placed, meets, merge_factor, rank)
     kept = np.nonzero(owner == np.arange(len(nodes)))[0]
     if len(kept) == len(nodes):
@@ -856,10 +854,8 @@ def _merge_centred_halves(tree: cKDTree, x: np.ndarray, adj: list[set[int]], deg
         done |= {path[0], path[-1]}
         if _depth(tree, x[path[0]], rank) > _depth(tree, x[path[-1]], rank):
             path = path[::-1]
-        trial = [set(a) for a in adj], deg.copy(), owner.copy()
-        if not all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
+        if not _absorb_path(path, adj, deg, owner):
             continue  # a second way between them of two edges: the merge would lose that cycle
-        adj[:], deg[:], owner[:] = trial
         x[path[-1]] = 0.5 * (x[path[0]] + x[path[-1]])
         merged.append(path[-1])
 
@@ -1145,6 +1141,17 @@ def _absorb(b: int, v: int, adj: list[set[int]], deg: np.ndarray, owner: np.ndar
     adj[b] = (adj[b] - {v}) | others
     adj[v] = set()
     deg[b] += deg[v] - 2
+    return True
+
+
+def _absorb_path(path: list[int], adj: list[set[int]], deg: np.ndarray, owner: np.ndarray) -> bool:
+    """Merge the nodes of `path` into its last node, from the one beside it back to the
+    first (`_absorb`), all of them or none: `adj`, `deg` and `owner` change in place only
+    when every merge is made. Returns whether they were."""
+    trial = [set(a) for a in adj], deg.copy(), owner.copy()
+    if not all(_absorb(path[-1], v, *trial) for v in path[-2::-1]):
+        return False
+    adj[:], deg[:], owner[:] = trial
     return True
 
 
