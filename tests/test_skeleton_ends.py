@@ -6,7 +6,7 @@ import numpy as np
 from skeleton.ends import _geodesic_tip, refine_ends
 from skeleton.neighbourhood import local_delaunay_one_rings
 
-from skeleton_shapes import capsule_union, end_gap
+from skeleton_shapes import capsule_union, end_gap, figure_skeleton
 
 
 def _path(points: np.ndarray, nodes: np.ndarray, labels: np.ndarray, r: float):
@@ -147,11 +147,7 @@ def test_a_foot_whose_instep_a_hole_took_ends_at_its_toes():
     # reach stopped short of the hole: the end stayed at the ankle, 8.17 % of the height off.
     # The tip is read from the cap round the farthest point: 2.45 % (the nearest point of
     # the cloud is 2.12 % from the true end)
-    from sim.figures import make_figure, sample_cloud
-    from skeleton.extract import run_extraction
-    fig = make_figure("humanoid", "crouch")
-    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=89)
-    sk = run_extraction(pts).skeleton
+    sk, fig = figure_skeleton("humanoid", "crouch", seed=89, missing=0.1)
     assert end_gap(sk, fig, "r_foot_end") < 3.0
 
 
@@ -161,9 +157,5 @@ def test_a_head_end_whose_neighbour_is_the_chest_junction_is_read_from_the_head(
     # junction's points, the cap took in the shoulder beside the head and the end went 25 mm
     # down to the side, 10.55 % of the height off; from the head's own points 2.96 % (no
     # point of the cloud is within 4.0 % of the true end)
-    from sim.figures import make_figure, sample_cloud
-    from skeleton.extract import run_extraction
-    fig = make_figure("humanoid", "hand_on_hip")
-    pts, _ = sample_cloud(fig, 20000, missing_fraction=0.1, seed=52)
-    sk = run_extraction(pts).skeleton
+    sk, fig = figure_skeleton("humanoid", "hand_on_hip", seed=52, missing=0.1)
     assert end_gap(sk, fig, "head_end") < 4.0
