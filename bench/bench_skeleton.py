@@ -75,10 +75,13 @@ points near the origin, so it is given the cloud scaled to a 1.8 m tall figure (
 at which the issue measured it) and shifted by 2 m on each axis; its nodes are mapped back.
 
 Run: ``.venv/bin/python bench/bench_skeleton.py [--n 20000] [--quick] [--no-peer] [--seeds 1,2,3]
-[--fill-holes]`` (``--fill-holes`` measures the optional hole fill of `skeleton.holes`, off by
-default; the scaling figures are always without it).
-Prints one JSON object per line, and how many cases meet each of the issue's targets
-(``skeleton/all/cases_meeting/...``). Seed 1 alone is optimistic: run several seeds before
+[--fill-holes] [--poses humanoid/hand_on_hip] [--conditions missing10%]`` (``--fill-holes``
+measures the optional hole fill of `skeleton.holes`, off by default; the scaling figures are
+always without it; ``--poses`` and ``--conditions`` run a part of the cases).
+Prints one JSON object per line, whether each case meets each of the issue's targets
+(``skeleton/<case>/meets/<target>``) and how many cases meet each
+(``skeleton/all/cases_meeting/...``); ``bench/compare_skeleton.py A.jsonl B.jsonl`` compares
+two runs case by case. Seed 1 alone is optimistic: run several seeds before
 reading a figure as met. Seeds 1-6 have shaped the extraction's rules (1-3 to develop them,
 4-6 measured after each change), so they flatter it: seeds 7-9, first run in session 5,
 gave topology 53 of 63 cases where 1-3 and 4-6 gave 62 each with the same code. Judge a
@@ -418,11 +421,18 @@ TARGETS = {
 }
 
 
+#: The figure poses of the full bench, as (body, pose).
+POSES = [("humanoid", p) for p in ("rest", "tpose", "walk", "wave", "hand_on_hip", "crouch")] + \
+    [("quadruped", "rest")]
+#: The sampling conditions: name, Gaussian noise (fraction of the height), missing fraction.
+CONDITIONS = [("clean", 0.0, 0.0), ("noise0.3%", 0.003, 0.0), ("missing10%", 0.0, 0.1)]
+
+
 def quality(args: argparse.Namespace) -> None:
-    poses = [("humanoid", "rest"), ("humanoid", "hand_on_hip")] if args.quick else \
-        [("humanoid", p) for p in ("rest", "tpose", "walk", "wave", "hand_on_hip", "crouch")] + \
-        [("quadruped", "rest")]
-    conditions = [("clean", 0.0, 0.0), ("noise0.3%", 0.003, 0.0), ("missing10%", 0.0, 0.1)]
+    poses = [("humanoid", "rest"), ("humanoid", "hand_on_hip")] if args.quick else list(POSES)
+    if args.poses:
+        poses = [tuple(p.split("/")) for p in args.poses]
+    conditions = [c for c in CONDITIONS if not args.conditions or c[0] in args.conditions]
     totals: dict[str, list] = {}
     meets: dict[str, list[bool]] = {name: [] for name in TARGETS}
     cases = [(body, pose, c, seed) for body, pose in poses for c in conditions for seed in args.seeds]
@@ -452,6 +462,7 @@ def quality(args: argparse.Namespace) -> None:
         case = f"{body}/{pose}/{cname}/n={args.n}" + (f"/seed={seed}" if len(args.seeds) > 1 else "")
         for name, ok in TARGETS.items():
             meets[name].append(bool(ok(ours)))
+            emit(f"skeleton/{case}/meets/{name}", meets[name][-1], "bool")
         for key, unit in (("topology_ok", "bool"), ("structure_ok", "bool"), ("ends", "count"),
                           ("branch_nodes", "count"), ("cycles", "count"), ("node_err_mean_pct", "% height"),
                           ("node_err_p95_pct", "% height"), ("junction_err_pct", "% height"),
@@ -517,7 +528,17 @@ def main() -> None:
                     help="run_extraction(fill_holes=True): fill the clouds' holes first (skeleton.holes)")
     ap.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], default=[1],
                     help="sampling seeds, comma separated (default 1); case names get /seed=S when several")
+    ap.add_argument("--poses", type=lambda v: v.split(","), default=None,
+                    help="body/pose pairs, comma separated (e.g. humanoid/hand_on_hip); default all")
+    ap.add_argument("--conditions", type=lambda v: v.split(","), default=None,
+                    help=f"conditions, comma separated, of {[c[0] for c in CONDITIONS]}; default all")
     args = ap.parse_args()
+    known = {f"{b}/{p}" for b, p in POSES}
+    for value, valid, what in ((args.poses, known, "pose"),
+                               (args.conditions, {c[0] for c in CONDITIONS}, "condition")):
+        bad = sorted(set(value or ()) - valid)
+        if bad:
+            ap.error(f"unknown {what} {', '.join(bad)}; known: {', '.join(sorted(valid))}")
     if args.only in (None, "quality"):
         quality(args)
     if args.only in (None, "scaling") and not args.peer_only:
