@@ -37,7 +37,7 @@ def read_run(paths: str) -> dict[str, dict]:
             name = row.get("figure", "")
             if not name.startswith("skeleton/") or name.startswith("skeleton/all/"):
                 continue
-            head, _, key = name.rpartition("/")
+            head, _, key = name[len("skeleton/"):].rpartition("/")
             if head.endswith("/meets"):
                 cases[head[:-len("/meets")]]["meets"][key] = bool(row["value"])
             elif key == "structure_diff":
