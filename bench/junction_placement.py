@@ -18,6 +18,9 @@ distance to the nearest placed branch node, % of the figure's height (the bench'
   the node by 10⁻³ of the lines' weight, made only where two lines cross at more than 30°;
 - ``guarded_<lo>-<hi>``: the same, held at the node as `refine_junctions` is (0.05), and made
   only where it moves the node at most r and lies inside the shape (`_climb_to_ball`);
+  ``conditioned_<lo>-<hi>_<c>`` only where, besides, the lines fix the point in every
+  direction: the smallest eigenvalue of their summed projectors (I − d dᵀ) is at least c ×
+  the number of lines (two lines alone: (1 − |cos θ|) / 2, so 0.3 needs θ ≥ 66°);
 - ``near_lines_<q>``: the least-squares point of the lines that pass within q r of the node
   (the branches whose axes run through the junction's ball, a trunk's two halves), guarded
   as ``guarded``; ``nearest_line_<q>``: the node's foot on the nearest such line.
@@ -85,12 +88,15 @@ def _span(lo: str, hi: str, tree: cKDTree, x: np.ndarray, r: float) -> tuple[flo
     return tuple(read[s] if s in read else float(s) * r for s in (lo, hi))
 
 
-def axes_meeting(lo: str, hi: str, guarded: bool) -> Placement:
-    """``axes_<lo>-<hi>`` or ``guarded_<lo>-<hi>`` (module docstring)."""
+def axes_meeting(lo: str, hi: str, guarded: bool, conditioned: float = 0.0) -> Placement:
+    """``axes_<lo>-<hi>``, ``guarded_<lo>-<hi>`` or ``conditioned_<lo>-<hi>_<c>`` (module docstring)."""
     def place(tree, nodes, adj, radii, b):
         x, r = nodes[b], float(radii[b])
         axes = _branch_axes(nodes, adj, b, *_span(lo, hi, tree, x, r))
         if not any(_crossing(p[2], q[2]) for i, p in enumerate(axes) for q in axes[i + 1:]):
+            return None
+        if conditioned and np.linalg.eigvalsh(sum(np.eye(3) - np.outer(d, d) for _, _, d in axes))[0] \
+                < conditioned * len(axes):
             return None
         p = least_squares_point(axes, x, 0.05 if guarded else 1e-3)
         if guarded and (np.linalg.norm(p - x) > r or _climb_to_ball(tree, p, r) is None):
@@ -122,7 +128,9 @@ def medial(tree, nodes, adj, radii, b):
 PLACEMENTS: dict[str, Placement | None] = {
     "final": None, "medial": medial,
     **{f"axes_{lo}-{hi}": axes_meeting(lo, hi, False) for lo, hi in (("1", "4"), ("2", "5"), ("d", "d+3"))},
-    **{f"guarded_{lo}-{hi}": axes_meeting(lo, hi, True) for lo, hi in (("1", "4"), ("2", "5"), ("d", "d+3"))},
+    **{f"guarded_{lo}-{hi}": axes_meeting(lo, hi, True) for lo, hi in (("1", "4"), ("2", "5"), ("2", "6"),
+                                                                       ("d", "d+3"))},
+    "conditioned_2-6_0.3": axes_meeting("2", "6", True, 0.3),
     **{f"near_lines_{q}": near_lines(q, False) for q in (0.5, 1.0)},
     **{f"nearest_line_{q}": near_lines(q, True) for q in (0.25, 0.5)},
 }
@@ -184,7 +192,7 @@ def cases(args: argparse.Namespace) -> None:
     print("per joint: mean error % height / cases within 2 % / nodes the estimator moved")
     print(f"{'joint':28s} " + " ".join(f"{n:>18s}" for n in PLACEMENTS))
     for j in joints:
-        cells = [f"{np.mean(errors[(j, n)]):5.2f}/{sum(e <= 2 for e in errors[(j, n)]):3d}/{moved[(j, n)]:3d}"
+        cells = [f"{np.mean(errors[(j, n)]):.2f}/{sum(e <= 2 for e in errors[(j, n)])}/{moved[(j, n)]}"
                  for n in PLACEMENTS]
         print(f"{j:28s} " + " ".join(f"{c:>18s}" for c in cells))
     print(f"cases with every true branch joint within 2 % (of {n_cases}): "
