@@ -21,6 +21,9 @@ distance to the nearest placed branch node, % of the figure's height (the bench'
   ``conditioned_<lo>-<hi>_<c>`` only where, besides, the lines fix the point in every
   direction: the smallest eigenvalue of their summed projectors (I − d dᵀ) is at least c ×
   the number of lines (two lines alone: (1 − |cos θ|) / 2, so 0.3 needs θ ≥ 66°);
+- ``ballless_<placement>``: that placement only at the branch nodes whose junction has no
+  ball of its own (`ball_centre` finds no enclosed top: a hip beside the pelvis, but also
+  a junction whose depth leaks out through a hole);
 - ``near_lines_<q>``: the least-squares point of the lines that pass within q r of the node
   (the branches whose axes run through the junction's ball, a trunk's two halves), guarded
   as ``guarded``; ``nearest_line_<q>``: the node's foot on the nearest such line.
@@ -120,6 +123,14 @@ def near_lines(q: float, nearest_only: bool) -> Placement:
     return place
 
 
+def without_ball(place: Placement) -> Placement:
+    """``ballless_<placement>``: `place` only at a branch node whose junction has no ball of
+    its own (`ball_centre` finds no enclosed top round it: a hip beside the pelvis)."""
+    def only(tree, nodes, adj, radii, b):
+        return place(tree, nodes, adj, radii, b) if ball_centre(tree, nodes[b], float(radii[b])) is None else None
+    return only
+
+
 def medial(tree, nodes, adj, radii, b):
     """``medial`` (module docstring)."""
     return ball_centre(tree, nodes[b], float(radii[b]))
@@ -131,6 +142,8 @@ PLACEMENTS: dict[str, Placement | None] = {
     **{f"guarded_{lo}-{hi}": axes_meeting(lo, hi, True) for lo, hi in (("1", "4"), ("2", "5"), ("2", "6"),
                                                                        ("d", "d+3"))},
     "conditioned_2-6_0.3": axes_meeting("2", "6", True, 0.3),
+    **{f"ballless_guarded_{lo}-{hi}": without_ball(axes_meeting(lo, hi, True)) for lo, hi in (("1", "4"), ("2", "5"),
+                                                                                               ("2", "6"))},
     **{f"near_lines_{q}": near_lines(q, False) for q in (0.5, 1.0)},
     **{f"nearest_line_{q}": near_lines(q, True) for q in (0.25, 0.5)},
 }
