@@ -318,6 +318,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
             limb = {f: _leads_to_end(adj, b, f) for f, _, _ in axes}
             girth = {f: _depth(tree, c, rank) for f, c, _ in axes}
             ball = here = None
+            found = []
             for i in range(len(axes)):
                 for j in range(i + 1, len(axes)):
                     (fi, ci, di), (fj, cj, dj) = axes[i], axes[j]
@@ -384,8 +385,10 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                         # the pair ends at the node: the ball is on neither's axis
                         if at is None or min(_off_axis(at, ci, di), _off_axis(at, cj, dj)) <= apart * r:
                             continue
-                    if best is None or depth > best[0]:
-                        best = (depth, b, moving, at)
+                    found.append((depth, moving, at, "both" if looped[fi] and looped[fj] else "resting" if handle else "limbs"))
+            for depth, moving, at, _ in _resting_first(found):
+                if best is None or depth > best[0]:
+                    best = (depth, b, moving, at)
         if best is None:
             return labels, nodes, edges
         _, b, moving, m = best
@@ -400,6 +403,27 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         rewired = [[new if (a == b and c in moving) else a, new if (c == b and a in moving) else c]
                    for a, c in edges.tolist()]
         edges = np.array(rewired + [[b, new]], np.int64)
+
+
+def _resting_first(found: list[tuple[float, set[int], np.ndarray, str]]
+                   ) -> list[tuple[float, set[int], np.ndarray, str]]:
+    """The qualifying pairs of one node (`split_junctions`: depth at the meeting point, mm;
+    branches to move; where to; the pair's kind: "both" branches on a cycle through the
+    node, a handle "resting" on a branch off the cycle, or two "limbs"), without the "both"
+    pairs when a "resting" pair qualifies too: a handle rests on a limb, and its junction
+    is with that limb.
+
+    The two looped branches at a fused hip are the hand and the spine, the two ends of the
+    cycle that the hand closes through the trunk; their axes meet beside the pelvis as
+    well, deeper than the hand's and the left leg's (the spine is the trunk), and peeling
+    them off leaves the pelvis node with both legs and gives the hip the spine: the hip
+    pair wired the other way round (hand on hip, 0.3 % noise, seeds 29, 72, 139, clean
+    s158, 10 % missing s120; there the spine's and the hand's pair met 0.70–0.93 r deep,
+    the hand's and the left leg's 0.57–0.75 r, both qualifying).
+    """
+    if any(kind == "resting" for *_, kind in found):
+        return [f for f in found if f[3] != "both"]
+    return found
 
 
 def _depth(tree: cKDTree, x: np.ndarray, rank: int) -> float:
