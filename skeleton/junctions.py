@@ -223,9 +223,19 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     the hand on hip's clouds traced (noise s57, s63, s81, holes s53, s60, s80) are the
     hands, 0.25–0.36 r deep, against the legs' 0.53–0.73 r, and the spines, 0.79–0.96 r.
 
-    Of the qualifying pairs, the one whose meeting point is deepest is peeled off: a new
-    node at m takes the pair's two branches and those of the node's points nearer to m
-    than to the node, and is joined to the node. Repeated while some node qualifies.
+    Of the qualifying pairs, the one whose meeting point is deepest is peeled off (but a
+    pair of the cycle's two branches, the hand and the spine, gives way to a handle
+    resting on a limb at the same node: `_resting_first`): a new node at m takes the
+    pair's two branches and those of the node's points nearer to m than to the node, and
+    is joined to the node. Repeated while some node qualifies. When none of the node's
+    points is nearer to m, the new node takes those of the moving branches' first nodes
+    that are nearer to m than to their own node (`_points_nearer`): once a join has
+    closed the hand's loop and the split runs again (`extract.centre_joined_junctions`),
+    the node has been centred in the pelvis's ball and holds only the points round it.
+    Hand on hip, 10 % missing, seed 42: the pelvis node's 1260 points all lay nearer to
+    it than to where the hand's and the left leg's axes meet, 20 mm away, 0.76 r deep;
+    the split was dropped and the hip stayed fused (two branch nodes, the hip 6.7 % of the
+    height from the nearest; now 0.3 %).
 
     Measured on the bench's 21 cases (20k points), before the rule: on the hand-on-hip
     humanoid with noise and with holes, the hand and the left leg meet 1.0 r from the fused
@@ -395,6 +405,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         new = len(nodes)
         mine = np.nonzero(labels == b)[0]
         moved = mine[np.linalg.norm(points[mine] - m, axis=1) < np.linalg.norm(points[mine] - nodes[b], axis=1)]
+        if len(moved) == 0:
+            moved = _points_nearer(points, labels, nodes, adj[b] & moving, m)
         if len(moved) == 0 or len(moved) == len(mine):
             return labels, nodes, edges
         labels[moved] = new
@@ -403,6 +415,14 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         rewired = [[new if (a == b and c in moving) else a, new if (c == b and a in moving) else c]
                    for a, c in edges.tolist()]
         edges = np.array(rewired + [[b, new]], np.int64)
+
+
+def _points_nearer(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, owners: set[int],
+                   m: np.ndarray) -> np.ndarray:
+    """Indices of the points of the nodes `owners` nearer to `m` (3,) mm than to their own
+    node (points (n, 3) mm, labels (n,), nodes (N, 3) mm)."""
+    mine = np.nonzero(np.isin(labels, sorted(owners)))[0]
+    return mine[np.linalg.norm(points[mine] - m, axis=1) < np.linalg.norm(points[mine] - nodes[labels[mine]], axis=1)]
 
 
 def _resting_first(found: list[tuple[float, set[int], np.ndarray, str]]

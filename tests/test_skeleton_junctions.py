@@ -1,13 +1,19 @@
 """Branch-node placement (skeleton.junctions) on sampled shapes with known answers."""
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from skeleton.junctions import ball_centre, centre_junctions, refine_junctions, split_junctions
+from skeleton.junctions import _resting_first, ball_centre, centre_junctions, refine_junctions, split_junctions
 
-from skeleton_shapes import capsule_union
+from skeleton_shapes import capsule_union, figure_skeleton
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from bench_skeleton import score  # noqa: E402
 
 
 def _chain(a, b, k: int) -> list[np.ndarray]:
@@ -609,3 +615,25 @@ def test_hip_beside_the_pelvis_in_no_ball_with_it_is_not_merged_along_the_cycle(
     # the pelvis (merged: the hip fused, two branch nodes, 6.8 % off)
     count, hip = _hand_on_hip(11, 0.003)
     assert count == 3 and hip < 3.0, (count, hip)
+
+
+@pytest.mark.parametrize("seed, noise, missing", [(29, 0.003, 0.0), (158, 0.0, 0.0)])
+def test_handle_is_split_off_with_the_limb_it_rests_on_not_with_the_spine(seed, noise, missing):
+    # hand on hip, 0.3 % noise s29 and clean s158: at the fused pelvis node (spine, both
+    # legs, the hand) the hand's axis meets the spine's 0.72 and 0.93 r deep, the left leg's
+    # 0.69 and 0.75 r, both beside the node; the deeper pair, the cycle's two branches, was
+    # peeled off, and the hip node took the spine and the hand while the pelvis node kept
+    # both legs: counts right, the hip pair wired the other way round
+    sk, fig = figure_skeleton("humanoid", "hand_on_hip", seed, noise, missing)
+    r = score(fig, sk.nodes, sk.edges)
+    assert r["structure_ok"] == 1, r["structure_diff"]
+
+
+def test_pairs_of_the_cycles_two_branches_give_way_to_a_handle_resting_on_a_limb():
+    both = (0.9, {1, 2}, np.zeros(3), "both")
+    resting = (0.7, {1, 3}, np.ones(3), "resting")
+    limbs = (0.8, {3, 4}, np.ones(3), "limbs")
+    assert _resting_first([both, resting]) == [resting]
+    # without a handle resting on a limb, the cycle's pair stays, and so do two limbs
+    assert _resting_first([both, limbs]) == [both, limbs]
+    assert _resting_first([both]) == [both]
