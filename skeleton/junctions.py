@@ -683,7 +683,11 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     and 1.07 r (missing s4, noise s11), the hip node lies 9.2 and 8.4 mm deep, 25.2 and
     22.3 mm from the pelvis node, and the ball at their midpoint is 10.3 and 9.3 mm deep:
     two balls. The chest's half left on the spine 1.9–2.1 r from the other (missing s53,
-    s176) lies in no ball with it and stays. Hand on hip, seeds 1–180, all three
+    s176) lies in no ball with it (the depth at their midpoint 0.50 and 0.85 of half
+    their distance), but the other half's limb runs into it: on a cycle, the limb's
+    reading also makes two nodes halves when neither is a junction of its own (four
+    branch nodes, the chest 8.75 and 8.56 % from the nearest, before; the hips beside the
+    pelvis that the limb's reading merged, noise s2 and s29, meet). Hand on hip, seeds 1–180, all three
     conditions (540 clouds): topology 518 → 521 (those four fixed; noise s81, whose hip
     the collapse had fused into the pelvis, 6.41 % off, had the right count only because
     its chest was in two: now one node, (4, 2, 1)); holes s105 (4, 4, 2) → (4, 3, 2);
@@ -910,12 +914,14 @@ def _halves(tree: cKDTree, x: np.ndarray, adj: list[set[int]], radii: np.ndarray
     halves of one junction (`_merge_centred_halves`): on no cycle, a limb of one runs into
     the other (`_limb_runs_through` with `past`); on a cycle, both lie in one ball (the
     depth at their midpoint, `rank`-th nearest point of `tree`, exceeds half their
-    distance) and neither is a junction of its own (`meets`: two of its branches' axes
-    passed within its radius of each other and of it before the centring)."""
+    distance) or a limb of one runs into the other (as off a cycle), and neither is a
+    junction of its own (`meets`: two of its branches' axes passed within its radius of
+    each other and of it before the centring)."""
     b, c = path[0], path[-1]
     if _on_cycle(len(x), adjacency_edges(adj), path):
-        return (not (meets[b] or meets[c])
-                and _depth(tree, 0.5 * (x[b] + x[c]), rank) > 0.5 * float(np.linalg.norm(x[b] - x[c])))
+        return not (meets[b] or meets[c]) and (
+            _depth(tree, 0.5 * (x[b] + x[c]), rank) > 0.5 * float(np.linalg.norm(x[b] - x[c]))
+            or _limb_runs_through(x, adj, radii, b, c, past=True))
     return _limb_runs_through(x, adj, radii, b, c, past=True)
 
 

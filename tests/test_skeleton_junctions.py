@@ -637,3 +637,14 @@ def test_pairs_of_the_cycles_two_branches_give_way_to_a_handle_resting_on_a_limb
     # without a handle resting on a limb, the cycle's pair stays, and so do two limbs
     assert _resting_first([both, limbs]) == [both, limbs]
     assert _resting_first([both]) == [both]
+
+
+@pytest.mark.parametrize("seed", [53, 176])
+def test_chest_half_on_the_spine_in_no_ball_with_the_other_is_merged_where_a_limb_runs_through(seed):
+    # hand on hip, 10 % missing, s53 and s176: the chest's half with the right arm left on
+    # the spine 1.9-2.1 r along the looped arm's cycle from the half with the head, the
+    # depth at their midpoint 0.50 and 0.85 of half their distance (two balls by that
+    # reading), though the other half's limb runs into it and neither is a junction of
+    # its own: four branch nodes, the chest 8.75 and 8.56 % from the nearest
+    count, chest = _branches("humanoid", "hand_on_hip", seed, "chest", missing=0.1)
+    assert count == 3 and chest < 2.0, (count, chest)
