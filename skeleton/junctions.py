@@ -685,9 +685,11 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     two balls. The chest's half left on the spine 1.9–2.1 r from the other (missing s53,
     s176) lies in no ball with it (the depth at their midpoint 0.50 and 0.85 of half
     their distance), but the other half's limb runs into it: on a cycle, the limb's
-    reading also makes two nodes halves when neither is a junction of its own (four
-    branch nodes, the chest 8.75 and 8.56 % from the nearest, before; the hips beside the
-    pelvis that the limb's reading merged, noise s2 and s29, meet). Hand on hip, seeds 1–180, all three
+    reading also makes two nodes halves when neither is a junction of its own (before:
+    four branch nodes, the extra one 8.75 and 8.56 % of the height from any joint, the
+    chest 5.00 and 1.85 % from the nearest; now three, junction Hausdorff errors 1.95 and
+    1.80 %; the hips beside the pelvis that the limb's reading merged, noise s2 and s29,
+    meet). Hand on hip, seeds 1–180, all three
     conditions (540 clouds): topology 518 → 521 (those four fixed; noise s81, whose hip
     the collapse had fused into the pelvis, 6.41 % off, had the right count only because
     its chest was in two: now one node, (4, 2, 1)); holes s105 (4, 4, 2) → (4, 3, 2);

@@ -645,6 +645,6 @@ def test_chest_half_on_the_spine_in_no_ball_with_the_other_is_merged_where_a_lim
     # the spine 1.9-2.1 r along the looped arm's cycle from the half with the head, the
     # depth at their midpoint 0.50 and 0.85 of half their distance (two balls by that
     # reading), though the other half's limb runs into it and neither is a junction of
-    # its own: four branch nodes, the chest 8.75 and 8.56 % from the nearest
+    # its own: four branch nodes, the extra one 8.75 and 8.56 % of the height from any joint
     count, chest = _branches("humanoid", "hand_on_hip", seed, "chest", missing=0.1)
     assert count == 3 and chest < 2.0, (count, chest)
