@@ -125,7 +125,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     reach: float = 2.0, before: float = 0.5, rank: int = 4,
                     depth_range: tuple[float, float] = (0.5, 0.95), thinner: float = 0.85,
                     through: float = 0.5, shallower: float = 0.8, passes: float = 1.0,
-                    past: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    past: float = 1.0, handle_depth: float = 0.35) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split off a junction that the collapse fused into a neighbouring one.
 
     Where a handle of the shape rests on a limb next to a junction (a hand on the hip, an
@@ -180,9 +180,13 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     - its depth (distance to the `rank`-th nearest input point) is within `depth_range`
       × r: inside the shape, and in a part thinner than the node's cross-section (a
       limb's); two halves of one junction (a split chest) share its widest ball. For a
-      pair holding a handle, at least `depth_range[0]` × r and at most `thinner` × the
+      pair holding a handle, at least `handle_depth` × r and at most `thinner` × the
       depth of the ball that the depth's steepest ascent from the node reaches within
-      `reach` × r (`_ball_depth`);
+      `reach` × r (`_ball_depth`). r is the fused node's, the pelvis's, and the hip where
+      the hand rests is a limb's junction: with 0.3 % noise, seeds 81 and 176, the hand's
+      and the left leg's axes met 1.44 and 0.95 r from the fused node, 0.40 and 0.48 r
+      deep, under `depth_range[0]` (0.5), and the hip stayed fused into the pelvis (two
+      branch nodes, the hip 6.41 and 6.82 % of the height from the nearest);
     - a pair without a handle is two limbs: each of its branches leads from the node to
       an end (valence 1). A branch that leads on to another junction (a chest's spine, to
       the pelvis) ends at the node, and a meeting point on it only cuts the node's junction
@@ -297,6 +301,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     ----------
     points : (n, 3) mm ; labels : (n,) node of each point ; nodes : (N, 3) mm ;
     edges : (E, 2) ; radii : (N,) mm
+    handle_depth : float, for a handle's pair, the least depth at m, × r
     thinner : float, for a handle's pair, the largest depth at m relative to the depth of
         the ball beside the node
     through : float, the least depth on a branch's way from its axis to m, relative to
@@ -375,7 +380,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     if handle:
                         if ball is None:
                             ball = _ball_depth(tree, nodes[b], reach * r, rank)
-                        if not depth_range[0] * r <= depth <= thinner * ball:
+                        if not handle_depth * r <= depth <= thinner * ball:
                             continue
                     elif not depth_range[0] * r <= depth <= depth_range[1] * r:
                         continue

@@ -648,3 +648,13 @@ def test_chest_half_on_the_spine_in_no_ball_with_the_other_is_merged_where_a_lim
     # its own: four branch nodes, the extra one 8.75 and 8.56 % of the height from any joint
     count, chest = _branches("humanoid", "hand_on_hip", seed, "chest", missing=0.1)
     assert count == 3 and chest < 2.0, (count, chest)
+
+
+@pytest.mark.parametrize("seed", [81, 176])
+def test_hip_shallower_than_half_the_pelvis_radius_is_split_off(seed):
+    # hand on hip, 0.3 % noise, s81 and s176: the hand's and the left leg's axes meet 1.44
+    # and 0.95 r from the fused pelvis node, 0.40 and 0.48 of its radius deep, under the
+    # 0.5 r that bounds a pair of two limbs: the hip stayed fused (two branch nodes, the hip
+    # 6.41 and 6.82 % from the nearest)
+    count, hip = _hand_on_hip(seed, 0.003)
+    assert count == 3 and hip < 2.0, (count, hip)
