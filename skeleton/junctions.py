@@ -125,7 +125,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     reach: float = 2.0, before: float = 0.5, rank: int = 4,
                     depth_range: tuple[float, float] = (0.5, 0.95), thinner: float = 0.85,
                     through: float = 0.5, shallower: float = 0.8, passes: float = 1.0,
-                    past: float = 1.0, handle_depth: float = 0.35) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    past: float = 1.0, handle_depth: float = 0.35,
+                    shallow_way: float = 0.6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split off a junction that the collapse fused into a neighbouring one.
 
     Where a handle of the shape rests on a limb next to a junction (a hand on the hip, an
@@ -186,7 +187,13 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
       the hand rests is a limb's junction: with 0.3 % noise, seeds 81 and 176, the hand's
       and the left leg's axes met 1.44 and 0.95 r from the fused node, 0.40 and 0.48 r
       deep, under `depth_range[0]` (0.5), and the hip stayed fused into the pelvis (two
-      branch nodes, the hip 6.41 and 6.82 % of the height from the nearest);
+      branch nodes, the hip 6.41 and 6.82 % of the height from the nearest). Such a
+      shallow m must be reached by the limb off the cycle through a way no narrower than
+      `shallow_way` (not `through`, below) × the depth on its axis: with 0.3 % noise,
+      seed 67, the looped arm's and the head's axes met in the neck, 1.10 r from the chest
+      node, 0.47 r deep, the head's way narrowing to 0.51 of its axis's depth, and the
+      chest was split in two (four branch nodes); the legs' ways to the hips of s81 and
+      s176 narrow to 0.71 and 0.78 (0.64–1.00 on seeds 1–33, below);
     - a pair without a handle is two limbs: each of its branches leads from the node to
       an end (valence 1). A branch that leads on to another junction (a chest's spine, to
       the pelvis) ends at the node, and a meeting point on it only cuts the node's junction
@@ -302,6 +309,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     points : (n, 3) mm ; labels : (n,) node of each point ; nodes : (N, 3) mm ;
     edges : (E, 2) ; radii : (N,) mm
     handle_depth : float, for a handle's pair, the least depth at m, × r
+    shallow_way : float, `through` for a handle's pair meeting shallower than
+        `depth_range[0]` × r
     thinner : float, for a handle's pair, the largest depth at m relative to the depth of
         the ball beside the node
     through : float, the least depth on a branch's way from its axis to m, relative to
@@ -385,8 +394,10 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     elif not depth_range[0] * r <= depth <= depth_range[1] * r:
                         continue
                     # a limb off the handle's cycle reaches m through its own tube, not
-                    # through a waist from another part (the head, over the neck)
-                    if any(_waist_on_the_way(tree, c, m, rank, through) for f, c in ((fi, ci), (fj, cj))
+                    # through a waist from another part (the head, over the neck); more
+                    # nearly so where m is shallower than a limb's bound (docstring)
+                    way = through if depth >= depth_range[0] * r else shallow_way
+                    if any(_waist_on_the_way(tree, c, m, rank, way) for f, c in ((fi, ci), (fj, cj))
                            if not looped[f]):
                         continue
                     moving, at = {fi, fj}, m

@@ -658,3 +658,11 @@ def test_hip_shallower_than_half_the_pelvis_radius_is_split_off(seed):
     # 6.41 and 6.82 % from the nearest)
     count, hip = _hand_on_hip(seed, 0.003)
     assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_looped_arm_and_head_meeting_shallow_in_the_neck_do_not_split_the_chest():
+    # hand on hip, 0.3 % noise, seed 67: the looped arm's and the head's axes meet in the
+    # neck 1.10 r from the chest node, 0.47 r deep (over `handle_depth`), the head's way
+    # there narrowing to 0.51 of its axis's depth: split, four branch nodes
+    count, chest = _branches("humanoid", "hand_on_hip", 67, "chest", 0.003)
+    assert count == 3 and chest < 2.0, (count, chest)
