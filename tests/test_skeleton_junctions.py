@@ -666,3 +666,12 @@ def test_looped_arm_and_head_meeting_shallow_in_the_neck_do_not_split_the_chest(
     # there narrowing to 0.51 of its axis's depth: split, four branch nodes
     count, chest = _branches("humanoid", "hand_on_hip", 67, "chest", 0.003)
     assert count == 3 and chest < 2.0, (count, chest)
+
+
+def test_hip_is_split_off_a_centred_pelvis_node_whose_points_all_lie_nearer_to_it():
+    # hand on hip, 10 % missing, seed 42: once a join closed the hand's loop, the split ran
+    # again on the pelvis node centred in its ball; the hand's and the left leg's axes met
+    # 20 mm from it, 0.76 r deep, but all 1260 of its points lay nearer to the node, so the
+    # split was dropped and the hip stayed fused (two branch nodes, 6.7 % off)
+    count, hip = _hand_on_hip(42, missing=0.1)
+    assert count == 3 and hip < 2.0, (count, hip)
