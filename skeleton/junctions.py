@@ -125,7 +125,8 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     reach: float = 2.0, before: float = 0.5, rank: int = 4,
                     depth_range: tuple[float, float] = (0.5, 0.95), thinner: float = 0.85,
                     through: float = 0.5, shallower: float = 0.8, passes: float = 1.0,
-                    past: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    past: float = 1.0, handle_depth: float = 0.35,
+                    shallow_way: float = 0.6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split off a junction that the collapse fused into a neighbouring one.
 
     Where a handle of the shape rests on a limb next to a junction (a hand on the hip, an
@@ -180,9 +181,19 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     - its depth (distance to the `rank`-th nearest input point) is within `depth_range`
       × r: inside the shape, and in a part thinner than the node's cross-section (a
       limb's); two halves of one junction (a split chest) share its widest ball. For a
-      pair holding a handle, at least `depth_range[0]` × r and at most `thinner` × the
+      pair holding a handle, at least `handle_depth` × r and at most `thinner` × the
       depth of the ball that the depth's steepest ascent from the node reaches within
-      `reach` × r (`_ball_depth`);
+      `reach` × r (`_ball_depth`). r is the fused node's, the pelvis's, and the hip where
+      the hand rests is a limb's junction: with 0.3 % noise, seeds 81 and 176, the hand's
+      and the left leg's axes met 1.44 and 0.95 r from the fused node, 0.40 and 0.48 r
+      deep, under `depth_range[0]` (0.5), and the hip stayed fused into the pelvis (two
+      branch nodes, the hip 6.41 and 6.82 % of the height from the nearest). Such a
+      shallow m must be reached by the limb off the cycle through a way no narrower than
+      `shallow_way` (not `through`, below) × the depth on its axis: with 0.3 % noise,
+      seed 67, the looped arm's and the head's axes met in the neck, 1.10 r from the chest
+      node, 0.47 r deep, the head's way narrowing to 0.51 of its axis's depth, and the
+      chest was split in two (four branch nodes); the legs' ways to the hips of s81 and
+      s176 narrow to 0.71 and 0.78 (0.64–1.00 on seeds 1–33, below);
     - a pair without a handle is two limbs: each of its branches leads from the node to
       an end (valence 1). A branch that leads on to another junction (a chest's spine, to
       the pelvis) ends at the node, and a meeting point on it only cuts the node's junction
@@ -223,9 +234,19 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     the hand on hip's clouds traced (noise s57, s63, s81, holes s53, s60, s80) are the
     hands, 0.25–0.36 r deep, against the legs' 0.53–0.73 r, and the spines, 0.79–0.96 r.
 
-    Of the qualifying pairs, the one whose meeting point is deepest is peeled off: a new
-    node at m takes the pair's two branches and those of the node's points nearer to m
-    than to the node, and is joined to the node. Repeated while some node qualifies.
+    Of the qualifying pairs, the one whose meeting point is deepest is peeled off (but a
+    pair of the cycle's two branches, the hand and the spine, gives way to a handle
+    resting on a limb at the same node: `_resting_first`): a new node at m takes the
+    pair's two branches and those of the node's points nearer to m than to the node, and
+    is joined to the node. Repeated while some node qualifies. When none of the node's
+    points is nearer to m, the new node takes those of the moving branches' first nodes
+    that are nearer to m than to their own node (`_points_nearer`): once a join has
+    closed the hand's loop and the split runs again (`extract.centre_joined_junctions`),
+    the node has been centred in the pelvis's ball and holds only the points round it.
+    Hand on hip, 10 % missing, seed 42: the pelvis node's 1260 points all lay nearer to
+    it than to where the hand's and the left leg's axes meet, 20 mm away, 0.76 r deep;
+    the split was dropped and the hip stayed fused (two branch nodes, the hip 6.7 % of the
+    height from the nearest; now 0.3 %).
 
     Measured on the bench's 21 cases (20k points), before the rule: on the hand-on-hip
     humanoid with noise and with holes, the hand and the left leg meet 1.0 r from the fused
@@ -287,6 +308,9 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
     ----------
     points : (n, 3) mm ; labels : (n,) node of each point ; nodes : (N, 3) mm ;
     edges : (E, 2) ; radii : (N,) mm
+    handle_depth : float, for a handle's pair, the least depth at m, × r
+    shallow_way : float, `through` for a handle's pair meeting shallower than
+        `depth_range[0]` × r
     thinner : float, for a handle's pair, the largest depth at m relative to the depth of
         the ball beside the node
     through : float, the least depth on a branch's way from its axis to m, relative to
@@ -318,6 +342,7 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
             limb = {f: _leads_to_end(adj, b, f) for f, _, _ in axes}
             girth = {f: _depth(tree, c, rank) for f, c, _ in axes}
             ball = here = None
+            found = []
             for i in range(len(axes)):
                 for j in range(i + 1, len(axes)):
                     (fi, ci, di), (fj, cj, dj) = axes[i], axes[j]
@@ -364,13 +389,15 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                     if handle:
                         if ball is None:
                             ball = _ball_depth(tree, nodes[b], reach * r, rank)
-                        if not depth_range[0] * r <= depth <= thinner * ball:
+                        if not handle_depth * r <= depth <= thinner * ball:
                             continue
                     elif not depth_range[0] * r <= depth <= depth_range[1] * r:
                         continue
                     # a limb off the handle's cycle reaches m through its own tube, not
-                    # through a waist from another part (the head, over the neck)
-                    if any(_waist_on_the_way(tree, c, m, rank, through) for f, c in ((fi, ci), (fj, cj))
+                    # through a waist from another part (the head, over the neck); more
+                    # nearly so where m is shallower than a limb's bound (docstring)
+                    way = through if depth >= depth_range[0] * r else shallow_way
+                    if any(_waist_on_the_way(tree, c, m, rank, way) for f, c in ((fi, ci), (fj, cj))
                            if not looped[f]):
                         continue
                     moving, at = {fi, fj}, m
@@ -384,14 +411,18 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
                         # the pair ends at the node: the ball is on neither's axis
                         if at is None or min(_off_axis(at, ci, di), _off_axis(at, cj, dj)) <= apart * r:
                             continue
-                    if best is None or depth > best[0]:
-                        best = (depth, b, moving, at)
+                    found.append((depth, moving, at, "both" if looped[fi] and looped[fj] else "resting" if handle else "limbs"))
+            for depth, moving, at, _ in _resting_first(found):
+                if best is None or depth > best[0]:
+                    best = (depth, b, moving, at)
         if best is None:
             return labels, nodes, edges
         _, b, moving, m = best
         new = len(nodes)
         mine = np.nonzero(labels == b)[0]
         moved = mine[np.linalg.norm(points[mine] - m, axis=1) < np.linalg.norm(points[mine] - nodes[b], axis=1)]
+        if len(moved) == 0:
+            moved = _points_nearer(points, labels, nodes, adj[b] & moving, m)
         if len(moved) == 0 or len(moved) == len(mine):
             return labels, nodes, edges
         labels[moved] = new
@@ -400,6 +431,35 @@ def split_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, e
         rewired = [[new if (a == b and c in moving) else a, new if (c == b and a in moving) else c]
                    for a, c in edges.tolist()]
         edges = np.array(rewired + [[b, new]], np.int64)
+
+
+def _points_nearer(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, owners: set[int],
+                   m: np.ndarray) -> np.ndarray:
+    """Indices of the points of the nodes `owners` nearer to `m` (3,) mm than to their own
+    node (points (n, 3) mm, labels (n,), nodes (N, 3) mm)."""
+    mine = np.nonzero(np.isin(labels, sorted(owners)))[0]
+    return mine[np.linalg.norm(points[mine] - m, axis=1) < np.linalg.norm(points[mine] - nodes[labels[mine]], axis=1)]
+
+
+def _resting_first(found: list[tuple[float, set[int], np.ndarray, str]]
+                   ) -> list[tuple[float, set[int], np.ndarray, str]]:
+    """The qualifying pairs of one node (`split_junctions`: depth at the meeting point, mm;
+    branches to move; where to; the pair's kind: "both" branches on a cycle through the
+    node, a handle "resting" on a branch off the cycle, or two "limbs"), without the "both"
+    pairs when a "resting" pair qualifies too: a handle rests on a limb, and its junction
+    is with that limb.
+
+    The two looped branches at a fused hip are the hand and the spine, the two ends of the
+    cycle that the hand closes through the trunk; their axes meet beside the pelvis as
+    well, deeper than the hand's and the left leg's (the spine is the trunk), and peeling
+    them off leaves the pelvis node with both legs and gives the hip the spine: the hip
+    pair wired the other way round (hand on hip, 0.3 % noise, seeds 29, 72, 139, clean
+    s158, 10 % missing s120; there the spine's and the hand's pair met 0.70–0.93 r deep,
+    the hand's and the left leg's 0.57–0.75 r, both qualifying).
+    """
+    if any(kind == "resting" for *_, kind in found):
+        return [f for f in found if f[3] != "both"]
+    return found
 
 
 def _depth(tree: cKDTree, x: np.ndarray, rank: int) -> float:
@@ -639,7 +699,13 @@ def centre_junctions(points: np.ndarray, labels: np.ndarray, nodes: np.ndarray, 
     and 1.07 r (missing s4, noise s11), the hip node lies 9.2 and 8.4 mm deep, 25.2 and
     22.3 mm from the pelvis node, and the ball at their midpoint is 10.3 and 9.3 mm deep:
     two balls. The chest's half left on the spine 1.9–2.1 r from the other (missing s53,
-    s176) lies in no ball with it and stays. Hand on hip, seeds 1–180, all three
+    s176) lies in no ball with it (the depth at their midpoint 0.50 and 0.85 of half
+    their distance), but the other half's limb runs into it: on a cycle, the limb's
+    reading also makes two nodes halves when neither is a junction of its own (before:
+    four branch nodes, the extra one 8.75 and 8.56 % of the height from any joint, the
+    chest 5.00 and 1.85 % from the nearest; now three, junction Hausdorff errors 1.95 and
+    1.80 %; the hips beside the pelvis that the limb's reading merged, noise s2 and s29,
+    meet). Hand on hip, seeds 1–180, all three
     conditions (540 clouds): topology 518 → 521 (those four fixed; noise s81, whose hip
     the collapse had fused into the pelvis, 6.41 % off, had the right count only because
     its chest was in two: now one node, (4, 2, 1)); holes s105 (4, 4, 2) → (4, 3, 2);
@@ -866,12 +932,14 @@ def _halves(tree: cKDTree, x: np.ndarray, adj: list[set[int]], radii: np.ndarray
     halves of one junction (`_merge_centred_halves`): on no cycle, a limb of one runs into
     the other (`_limb_runs_through` with `past`); on a cycle, both lie in one ball (the
     depth at their midpoint, `rank`-th nearest point of `tree`, exceeds half their
-    distance) and neither is a junction of its own (`meets`: two of its branches' axes
-    passed within its radius of each other and of it before the centring)."""
+    distance) or a limb of one runs into the other (as off a cycle), and neither is a
+    junction of its own (`meets`: two of its branches' axes passed within its radius of
+    each other and of it before the centring)."""
     b, c = path[0], path[-1]
     if _on_cycle(len(x), adjacency_edges(adj), path):
-        return (not (meets[b] or meets[c])
-                and _depth(tree, 0.5 * (x[b] + x[c]), rank) > 0.5 * float(np.linalg.norm(x[b] - x[c])))
+        return not (meets[b] or meets[c]) and (
+            _depth(tree, 0.5 * (x[b] + x[c]), rank) > 0.5 * float(np.linalg.norm(x[b] - x[c]))
+            or _limb_runs_through(x, adj, radii, b, c, past=True))
     return _limb_runs_through(x, adj, radii, b, c, past=True)
 
 

@@ -1,13 +1,19 @@
 """Branch-node placement (skeleton.junctions) on sampled shapes with known answers."""
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from skeleton.junctions import ball_centre, centre_junctions, refine_junctions, split_junctions
+from skeleton.junctions import _resting_first, ball_centre, centre_junctions, refine_junctions, split_junctions
 
-from skeleton_shapes import capsule_union
+from skeleton_shapes import capsule_union, figure_skeleton
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from bench_skeleton import score  # noqa: E402
 
 
 def _chain(a, b, k: int) -> list[np.ndarray]:
@@ -609,3 +615,63 @@ def test_hip_beside_the_pelvis_in_no_ball_with_it_is_not_merged_along_the_cycle(
     # the pelvis (merged: the hip fused, two branch nodes, 6.8 % off)
     count, hip = _hand_on_hip(11, 0.003)
     assert count == 3 and hip < 3.0, (count, hip)
+
+
+@pytest.mark.parametrize("seed, noise, missing", [(29, 0.003, 0.0), (158, 0.0, 0.0)])
+def test_handle_is_split_off_with_the_limb_it_rests_on_not_with_the_spine(seed, noise, missing):
+    # hand on hip, 0.3 % noise s29 and clean s158: at the fused pelvis node (spine, both
+    # legs, the hand) the hand's axis meets the spine's 0.72 and 0.93 r deep, the left leg's
+    # 0.69 and 0.75 r, both beside the node; the deeper pair, the cycle's two branches, was
+    # peeled off, and the hip node took the spine and the hand while the pelvis node kept
+    # both legs: counts right, the hip pair wired the other way round
+    sk, fig = figure_skeleton("humanoid", "hand_on_hip", seed, noise, missing)
+    r = score(fig, sk.nodes, sk.edges)
+    assert r["structure_ok"] == 1, r["structure_diff"]
+
+
+def test_pairs_of_the_cycles_two_branches_give_way_to_a_handle_resting_on_a_limb():
+    both = (0.9, {1, 2}, np.zeros(3), "both")
+    resting = (0.7, {1, 3}, np.ones(3), "resting")
+    limbs = (0.8, {3, 4}, np.ones(3), "limbs")
+    assert _resting_first([both, resting]) == [resting]
+    # without a handle resting on a limb, the cycle's pair stays, and so do two limbs
+    assert _resting_first([both, limbs]) == [both, limbs]
+    assert _resting_first([both]) == [both]
+
+
+@pytest.mark.parametrize("seed", [53, 176])
+def test_chest_half_on_the_spine_in_no_ball_with_the_other_is_merged_where_a_limb_runs_through(seed):
+    # hand on hip, 10 % missing, s53 and s176: the chest's half with the right arm left on
+    # the spine 1.9-2.1 r along the looped arm's cycle from the half with the head, the
+    # depth at their midpoint 0.50 and 0.85 of half their distance (two balls by that
+    # reading), though the other half's limb runs into it and neither is a junction of
+    # its own: four branch nodes, the extra one 8.75 and 8.56 % of the height from any joint
+    count, chest = _branches("humanoid", "hand_on_hip", seed, "chest", missing=0.1)
+    assert count == 3 and chest < 2.0, (count, chest)
+
+
+@pytest.mark.parametrize("seed", [81, 176])
+def test_hip_shallower_than_half_the_pelvis_radius_is_split_off(seed):
+    # hand on hip, 0.3 % noise, s81 and s176: the hand's and the left leg's axes meet 1.44
+    # and 0.95 r from the fused pelvis node, 0.40 and 0.48 of its radius deep, under the
+    # 0.5 r that bounds a pair of two limbs: the hip stayed fused (two branch nodes, the hip
+    # 6.41 and 6.82 % from the nearest)
+    count, hip = _hand_on_hip(seed, 0.003)
+    assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_looped_arm_and_head_meeting_shallow_in_the_neck_do_not_split_the_chest():
+    # hand on hip, 0.3 % noise, seed 67: the looped arm's and the head's axes meet in the
+    # neck 1.10 r from the chest node, 0.47 r deep (over `handle_depth`), the head's way
+    # there narrowing to 0.51 of its axis's depth: split, four branch nodes
+    count, chest = _branches("humanoid", "hand_on_hip", 67, "chest", 0.003)
+    assert count == 3 and chest < 2.0, (count, chest)
+
+
+def test_hip_is_split_off_a_centred_pelvis_node_whose_points_all_lie_nearer_to_it():
+    # hand on hip, 10 % missing, seed 42: once a join closed the hand's loop, the split ran
+    # again on the pelvis node centred in its ball; the hand's and the left leg's axes met
+    # 20 mm from it, 0.76 r deep, but all 1260 of its points lay nearer to the node, so the
+    # split was dropped and the hip stayed fused (two branch nodes, 6.7 % off)
+    count, hip = _hand_on_hip(42, missing=0.1)
+    assert count == 3 and hip < 2.0, (count, hip)
