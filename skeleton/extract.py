@@ -689,7 +689,7 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     adj = adjacency_sets(len(nodes), edges)
     tree = cKDTree(piece_points)
     best = None
-    for e, r, _, gaps, near in _end_gaps(adj, radii, node_of, points, tree):
+    for e, r, _, gaps, near in _end_gaps(adj, radii, node_of, points, tree, nodes):
         gap = float(gaps.min())
         axis, length = _end_axis(nodes, adj, radii, e)
         ahead = (piece_points[near].mean(0) - nodes[e]) @ axis > 0
@@ -836,7 +836,9 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         cos = _cos(axis, rim.mean(0) - piece_nodes[p])
         b0 = int(node_of[main[near[int(np.argmin(gaps))]]])
         inner = _inner_cos(piece_nodes, padj, piece_radii, p, rim.mean(0))
-        if not (gap < attach_factor * r and max(cos, inner) >= np.cos(LIMB_CONE)):
+        if gap < attach_factor * r and max(cos, inner) >= np.cos(LIMB_CONE):
+            b0 = _tip_end(nodes, adj, radii, b0, piece_nodes[p])
+        else:
             hit = main[tree.query(piece_nodes[p])[1]]
             readings = [(cos, b0, gap), (_cos(axis, points[hit] - piece_nodes[p]), int(node_of[hit]), gap)]
             ahead = _axis_hit(points[main], tree, piece_nodes[p], axis)
@@ -1460,19 +1462,37 @@ def _fragment(points: np.ndarray, normals: np.ndarray,
 
 
 def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points: np.ndarray,
-              tree: cKDTree) -> Iterator[tuple[int, float, np.ndarray, np.ndarray, np.ndarray]]:
+              tree: cKDTree, nodes: np.ndarray | None = None
+              ) -> Iterator[tuple[int, float, np.ndarray, np.ndarray, np.ndarray]]:
     """Per end node e of a skeleton (`adj`, `radii`; `labels` the node of each of its
     `points`): r, the larger radius of e and its neighbour nb, the rows of `points` of e and
-    nb, and the distance from each of them to the nearest point of the other part (`tree`)
-    with that point's index. Ends without points or radius are skipped."""
+    nb (with `nodes` (N, 3) mm given, of the nodes of e's tip, `_tip_nodes`), and the
+    distance from each of them to the nearest point of the other part (`tree`) with that
+    point's index. Ends without points or radius are skipped."""
     for e in [v for v in range(len(adj)) if len(adj[v]) == 1]:
         nb = next(iter(adj[e]))
         r = float(max(radii[e], radii[nb]))
-        own = np.nonzero((labels == e) | (labels == nb))[0]
+        tip = [e, nb] if nodes is None else _tip_nodes(nodes, adj, e, r)
+        own = np.nonzero(np.isin(labels, tip))[0]
         if len(own) == 0 or not r > 0:
             continue
         gaps, near = tree.query(points[own])
         yield e, r, own, gaps, near
+
+
+def _tip_nodes(nodes: np.ndarray, adj: list[set[int]], e: int, r: float) -> list[int]:
+    """The nodes of end e's tip: e and the nodes of its branch back to the first one at
+    least r (mm, the end's radius) from e along it, at least e's neighbour. Where the
+    branch's first edge is shorter than r, e and its neighbour are a part of the tip only:
+    a piece with no axis joined to the end (`attach_piece`), the limb's lost tip, adds an
+    edge shorter than its radius, and the end's points are then that piece's alone (the
+    crouch with 10 % missing, seed 75: the right ankle, 125 points 0.7 mm long, joined to
+    the shin's end; the right toes, 75 points, lay 25.9 mm from it but 18.6 mm from the
+    shin's end beside it and 25.0 mm from the left foot's end, whose continuation they
+    were taken for: the left foot's end lost, 14.5 % of the height)."""
+    path = walk_branch(adj, e, next(iter(adj[e])))
+    along = np.cumsum(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1))
+    return path[:2 + int(np.searchsorted(along, r))]
 
 
 def _stump(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, v: int,
@@ -1485,6 +1505,25 @@ def _stump(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, v: int,
             axis, length = _end_axis(nodes, adj, radii, e)
             return (length, e) if (tip - nodes[e]) @ axis > 0 else (0.0, -1)
     return 0.0, -1
+
+
+def _tip_end(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, b0: int, tip: np.ndarray) -> int:
+    """The end whose tip node b0 is part of, when `tip` (3,) mm, a piece's end node, lies
+    beyond that end on its axis; else b0. A node is part of an end's tip when it lies on
+    the end's branch no farther back than the node the axis is read from (`_end_axis`:
+    the first node ≈ 2 r back). `join_limb` joins a piece whose points face a limb's tip
+    there, to that end: joined at b0 beside it, the end stays a spur (hand on hip with
+    10 % missing, seed 100: the left foot, 314 points, cut off below the ankle, faced the
+    shin's points 15.6 mm away, nearest at a shin node 11.5 mm = 2.1 of its radii above
+    the shin's end, past `_snap`'s two; joined there, 5 ends and a fourth branch node)."""
+    for e in [v for v in range(len(adj)) if len(adj[v]) == 1]:
+        path = walk_branch(adj, e, next(iter(adj[e])))
+        reach = 2 * float(max(radii[e], radii[path[1]]))
+        along = np.cumsum(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1))
+        span = path[:2 + int(np.searchsorted(along, reach))]
+        if b0 in span and (tip - nodes[e]) @ _end_axis(nodes, adj, radii, e)[0] > 0:
+            return e
+    return b0
 
 
 def _first_reading(nodes: np.ndarray, adj: list[set[int]], deg: np.ndarray, radii: np.ndarray,
