@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from sim.figures import make_figure, sample_cloud
-from skeleton.extract import _faces_back, _far_rim, _folded_part, join_bent_ends, join_cut, run_extraction
+from skeleton.extract import (_faces_back, _far_rim, _folded_part, _tip_end, _tip_nodes, join_bent_ends, join_cut,
+                              run_extraction)
 
 from skeleton_shapes import capsule_union, end_gap
 
@@ -605,3 +606,58 @@ def test_a_one_node_fragment_joins_the_end_it_continues_across_a_cut_not_one_it_
         assert link is not None and link.main == 8 and link.piece == 0 and 9.0 < link.gap < 11.0
     else:
         assert link is None
+
+
+def test_a_foot_that_faces_the_shin_s_tip_joins_the_shin_s_end_not_the_node_above_it():
+    # Hand on hip, 10 % missing (seed 100): holes cut the left leg below the knee and below
+    # the ankle. The foot (314 points) faces the shin's points 15.6 mm away, nearest at a
+    # shin node 11.5 mm (2.1 of its radii) above the shin's end, on the end's tip (within
+    # the 2 r its axis is read over) and with the foot beyond the end on that axis
+    # (`_tip_end`). Joined at that node (main), the shin's end stayed a spur: 5 ends and a
+    # fourth branch node at the ankle; joined to the end, the figure's 4, 3 and the loop.
+    _assert_piece_joined("hand_on_hip", 100, 314, (4, 3, 1), ("l_foot_end",))
+
+
+def test_toes_beside_the_other_foot_join_the_ankle_fragment_joined_to_their_shin():
+    # Crouch, 10 % missing (seed 75): holes left the right ankle a 125-point fragment with
+    # no axis (0.7 mm long), joined to the shin's end as its tip, and the right toes a
+    # 75-point one. From the ankle fragment's two nodes, the new end's, the toes lay
+    # 25.9 mm away, from the left foot's end 25.0 mm, and they were taken for the left
+    # foot's continuation (its end lost: 14.5 % of the height off). The end's points are
+    # read over its tip (`_tip_nodes`, back to the first node its radius from it): with
+    # the shin's end node, 18.6 mm, and the toes join the right ankle.
+    fig, res = _holed("crouch", 75)
+    assert {125, 75} <= set(res.component_sizes) and len(res.skipped_points) == 0
+    assert _topology(res.skeleton) == (5, 2, 0)
+    for name in ("l_foot_end", "r_foot_end"):
+        assert end_gap(res.skeleton, fig, name) < 2.0, name
+
+
+def _straight_limb(first_edge: float):
+    """A path of 8 nodes along x (radii 5 mm): node 0 at the origin, nodes 1-6 every 10 mm
+    from `first_edge` on, node 7 the far end; returns nodes, adjacency, radii."""
+    from skeleton.simplification import adjacency_sets
+    x = np.concatenate([[0.0], first_edge + 10.0 * np.arange(7)])
+    nodes = np.stack([x, np.zeros(8), np.zeros(8)], axis=1) + OFFSET
+    edges = np.array([[i, i + 1] for i in range(7)])
+    return nodes, adjacency_sets(8, edges), np.full(8, 5.0)
+
+
+@pytest.mark.parametrize("first_edge, tip", [(10.0, [0, 1]), (0.7, [0, 1, 2]), (4.0, [0, 1, 2])])
+def test_an_end_s_tip_reaches_back_to_the_first_node_its_radius_from_it(first_edge, tip):
+    # Radius 5 mm: an end 10 mm from its neighbour has the two of them for its tip; one on
+    # top of its neighbour (0.7 mm, a fragment with no axis joined there) or 4 mm from it
+    # reaches on to the node 10 mm on from the neighbour, the first 5 mm or more back.
+    nodes, adj, _ = _straight_limb(first_edge)
+    assert _tip_nodes(nodes, adj, 0, 5.0) == tip
+
+
+@pytest.mark.parametrize("b0, tip, joined", [
+    (1, (-15.0, 3.0, 0.0), 0),     # b0 on end 0's tip (10 mm back, 2 r), the piece beyond it
+    (2, (-15.0, 3.0, 0.0), 2),     # b0 20 mm back, past the tip: the piece faces the limb's side
+    (1, (15.0, 20.0, 0.0), 1),     # the piece beside the limb, not beyond end 0
+    (6, (95.0, 0.0, 0.0), 7),      # the other end's tip
+])
+def test_a_piece_facing_an_end_s_tip_joins_that_end(b0, tip, joined):
+    nodes, adj, radii = _straight_limb(10.0)
+    assert _tip_end(nodes, adj, radii, b0, np.asarray(tip) + OFFSET) == joined
