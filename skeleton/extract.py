@@ -628,7 +628,8 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     at the edge of the hole. The piece is taken for the limb's continuation when its own
     skeleton is a path (so joining it adds no limb, end or cycle), its points lie on the far
     side of an end of the main skeleton (beyond it along the branch), and the gap between
-    them and the points of the end node and its neighbour is either below `attach_factor` ×
+    them and the points of the end's tip (the end node and its neighbour, on to the first
+    node r back, `_tip_nodes`) is either below `attach_factor` ×
     r (r the larger radius of the two), or shorter than the end's branch (end to the first
     node of valence ≠ 2) with the piece's nearest point within `ATTACH_CONE` of the
     branch's axis (from the node ≈ 2 r back to the end). The second case is a straight
@@ -790,7 +791,10 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     meet (an arm at the chest), an end the stump of the limb the piece continues at an
     angle (toes cut off in front of an ankle, where `attach_piece` looks only straight
     on); joining the node beside either would add a branch node and, for the end, a
-    short spurious branch.
+    short spurious branch. In the first case the node is also taken to an end whose tip
+    it is part of, when the piece lies beyond that end (`_tip_end`): the foot beyond the
+    shin's end, its nearest body point on a shin node farther than twice its radius from
+    that end.
 
     Measured (bench figures, 20k points, 10 % missing, seed 3: arms cut off at the
     shoulder and a forearm at the elbow, 863–2003 points): the joining ends lie 0.68–2.47 r
