@@ -97,6 +97,13 @@ LIMB_CONE = np.radians(60.0)
 #: way at random to the normals, neither along the surfaces nor across them.
 CUT_COS = 0.5
 
+#: Smallest mean |cosine| between the surface normals at the two sides of a gap and the way
+#: across it that reads two parts side by side (`attach_piece`, a piece with no axis behind
+#: an end): between the readings across cuts through one limb (0.04-0.53 measured, `join_cut`
+#: and hand on hip / crouch with 10 % missing) and those between a foot's toes and the other
+#: foot or the head (0.67-0.92).
+SIDE_COS = 0.6
+
 #: Largest ratio of the radii on the two sides of a cut that `join_cut` joins: one limb
 #: has about one cross-section on either side of a hole across it.
 CUT_RADII = 1.5
@@ -317,7 +324,8 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
         # the shoulder and its hand cut off at the wrist), so the others are tried again;
         # of the pieces that join, the one across the smallest gap goes first (`_next_link`).
         # Only when no piece joins that way is a cut read (`join_cut`).
-        while (found := _next_link(upts, node_of, nodes, edges, radii, pieces, simplification.attach_factor)
+        while (found := _next_link(upts, rings.normals, node_of, nodes, edges, radii, pieces,
+                                   simplification.attach_factor)
                or _next_cut(upts, rings.normals, node_of, nodes, edges, radii, pieces,
                             simplification.attach_factor)) is not None:
             c, link = found
@@ -466,8 +474,8 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     return nodes, kedges, radii, labels, cres
 
 
-def _next_link(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
-               radii: np.ndarray, pieces: dict, attach_factor: float) -> tuple[int, Link] | None:
+def _next_link(points: np.ndarray, normals: np.ndarray, node_of: np.ndarray, nodes: np.ndarray,
+               edges: np.ndarray, radii: np.ndarray, pieces: dict, attach_factor: float) -> tuple[int, Link] | None:
     """The piece to join next and where: of the links of the pieces (component → (its point
     ids, its skeleton as `_component` returns it)) as continuations of an end
     (`attach_piece`) or as limbs (`join_limb`), the one across the smallest gap (mm; ties
@@ -481,11 +489,12 @@ def _next_link(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges
     beside the left foot's end (24.4 mm, 89 degrees off) and were taken for its
     continuation (the left foot's end lost: 14.5 %); as a limb they join the right ankle's
     end, 10.6 mm away (end error 1.8 %). A piece with no axis (`join_blob`) is asked last,
-    only when neither offers a link for it."""
+    only when neither offers a link for it. `normals` (n, 3): unit normals of `points`."""
     best = None
     body = _body(points, node_of)
     for c, (ids, (pn, pe, pr, pl, _)) in pieces.items():
-        tip = attach_piece(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, attach_factor)
+        tip = attach_piece(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, attach_factor,
+                           normals, normals[ids])
         limb = join_limb(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, pr, attach_factor, body)
         blob = join_blob(node_of, nodes, edges, radii, points[ids], pn, pe, pr, attach_factor, body) \
             if tip is None and limb is None else None
@@ -597,17 +606,25 @@ def join_cut(points: np.ndarray, normals: np.ndarray, node_of: np.ndarray, nodes
 
 def _runs_along(points: np.ndarray, normals: np.ndarray, own: np.ndarray, gaps: np.ndarray, near: np.ndarray,
                 piece_points: np.ndarray, piece_normals: np.ndarray, reach: float) -> bool:
-    """Whether the gap between an end's points (rows `own` of `points`, mm, unit `normals`)
-    and a piece's (`piece_points`, mm, unit `piece_normals`; `gaps`, `near`: each own point's
-    distance to its nearest piece point and that point) is a cut across one limb: over the
-    pairs closer than `reach` mm, the mean |cosine| between the way across and the normals
-    at both sides is below `CUT_COS`."""
+    """Whether the gap between an end's points and a piece's is a cut across one limb: the
+    mean |cosine| of `_gap_cos` below `CUT_COS`."""
+    return _gap_cos(points, normals, own, gaps, near, piece_points, piece_normals, reach) < CUT_COS
+
+
+def _gap_cos(points: np.ndarray, normals: np.ndarray, own: np.ndarray, gaps: np.ndarray, near: np.ndarray,
+             piece_points: np.ndarray, piece_normals: np.ndarray, reach: float) -> float:
+    """Over the pairs of facing points of an end's points (rows `own` of `points`, mm, unit
+    `normals`) and a piece's (`piece_points`, mm, unit `piece_normals`; `gaps`, `near`: each
+    own point's distance to its nearest piece point and that point) closer than `reach` mm,
+    the mean |cosine| between the way across and the normals at both sides: low across a
+    cut through one limb (the rims' normals run across the gap), high between two parts
+    side by side (their normals along it)."""
     pair = gaps <= reach
     body, piece = own[pair], near[pair]
     way = piece_points[piece] - points[body]
     way /= np.maximum(np.linalg.norm(way, axis=1), 1e-12)[:, None]
     across = np.abs(np.concatenate([(normals[body] * way).sum(1), (piece_normals[piece] * way).sum(1)]))
-    return bool(across.mean() < CUT_COS)
+    return float(across.mean())
 
 
 def _body(points: np.ndarray, node_of: np.ndarray) -> tuple[np.ndarray, cKDTree]:
@@ -620,7 +637,8 @@ def _body(points: np.ndarray, node_of: np.ndarray) -> tuple[np.ndarray, cKDTree]
 def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
                  radii: np.ndarray, piece_points: np.ndarray, piece_labels: np.ndarray,
                  piece_nodes: np.ndarray, piece_edges: np.ndarray,
-                 attach_factor: float) -> Link | None:
+                 attach_factor: float, normals: np.ndarray | None = None,
+                 piece_normals: np.ndarray | None = None) -> Link | None:
     """Where a small piece of the cloud continues an end of the main skeleton across a hole.
 
     A hole in the scan can cut the tip off a limb (the toes of a foot, a shin and its foot):
@@ -690,11 +708,13 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     adj = adjacency_sets(len(nodes), edges)
     tree = cKDTree(piece_points)
     best = None
-    for e, r, _, gaps, near in _end_gaps(adj, radii, node_of, points, tree, nodes):
+    for e, r, own, gaps, near in _end_gaps(adj, radii, node_of, points, tree, nodes):
         gap = float(gaps.min())
         axis, length = _end_axis(nodes, adj, radii, e)
         ahead = (piece_points[near].mean(0) - nodes[e]) @ axis > 0
-        if not ahead and not (extent < r and gap < attach_factor * r):
+        if not ahead and not (extent < r and gap < attach_factor * r
+                              and (normals is None or _gap_cos(points, normals, own, gaps, near, piece_points,
+                                                               piece_normals, gap + r) < SIDE_COS)):
             continue
         if gap >= attach_factor * r:
             to_piece = piece_points[near[int(np.argmin(gaps))]] - nodes[e]
