@@ -661,3 +661,42 @@ def test_an_end_s_tip_reaches_back_to_the_first_node_its_radius_from_it(first_ed
 def test_a_piece_facing_an_end_s_tip_joins_that_end(b0, tip, joined):
     nodes, adj, radii = _straight_limb(10.0)
     assert _tip_end(nodes, adj, radii, b0, np.asarray(tip) + OFFSET) == joined
+
+
+def test_toes_beside_the_other_foot_s_end_are_not_taken_for_its_tip():
+    # Hand on hip, 10 % missing (seed 95): holes cut the left leg below the knee and across
+    # the foot; the left toes (95 points, 1.2 mm long: no axis) lay 23.9 mm (3.44 r) behind
+    # the right foot's end, beside it, and were taken for its tip (the right foot's end
+    # lost, 11.5 % of the height off). The gap to that end reads two parts side by side
+    # (mean |cosine| of the normals to the way across 0.70, `SIDE_COS`); to the left
+    # ankle's end, 24.4 mm in front of it, a cut (0.33), and `join_cut` joins them there.
+    fig, res = _holed("hand_on_hip", 95)
+    assert 95 in res.component_sizes and len(res.skipped_points) == 0
+    assert _topology(res.skeleton) == (4, 3, 1)
+    for name in ("l_foot_end", "r_foot_end"):
+        assert end_gap(res.skeleton, fig, name) < 2.0, name
+
+
+@pytest.mark.parametrize("read_normals, joined", [(True, False), (False, True)])
+def test_a_piece_with_no_axis_beside_an_end_behind_it_is_not_its_tip(read_normals, joined):
+    # A limb (a tube of radius 5 mm along x, nodes every 10 mm up to its end at x = 80) and
+    # a one-node piece beside it, behind the end (x 62-68, its axis 17 mm off the limb's:
+    # 7 mm = 1.4 r between the surfaces). Within `attach_factor` r, a piece with no axis
+    # is the end's tip on whatever side of it it lies, unless the normals at the two sides
+    # run along the way across (side by side, `SIDE_COS`): read, they refuse it.
+    from skeleton.extract import attach_piece
+
+    rng = np.random.default_rng(5)
+    points, normals = _tube(-5.0, 85.0, 5.0, 3000, rng)
+    nodes = np.stack([np.arange(0.0, 90.0, 10.0), np.zeros(9), np.zeros(9)], axis=1) + OFFSET
+    edges = np.array([[i, i + 1] for i in range(8)])
+    node_of = np.clip(np.rint((points[:, 0] - OFFSET[0]) / 10.0), 0, 8).astype(int)
+    piece_points, piece_normals = _tube(62.0, 68.0, 5.0, 200, rng, centre=(17.0, 0.0))
+    piece_node = np.array([[65.0, 17.0, 0.0]]) + OFFSET
+    link = attach_piece(points, node_of, nodes, edges, np.full(9, 5.0), piece_points, np.zeros(200, int),
+                        piece_node, np.zeros((0, 2), np.int64), 3.5,
+                        *((normals, piece_normals) if read_normals else ()))
+    if joined:
+        assert link is not None and link.main == 8 and 6.0 < link.gap < 8.0
+    else:
+        assert link is None
