@@ -685,7 +685,14 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     seeds 5, 9, 11, 13, 20), where `join_limb` already joined them, and a heel or toes
     behind the other foot's end but nearer an end of their own (rest seed 11; wave seed 14,
     23.8 mm behind the right foot's end, joined by `join_limb` to the left ankle's end
-    across 23.3 mm); on those the bench's figures are unchanged.
+    across 23.3 mm); on those the bench's figures are unchanged. Behind the end, such a
+    piece is refused where the gap reads two parts side by side, not a cut through one
+    limb (with `normals` given: `_gap_cos` at least `SIDE_COS` over the pairs within the
+    gap + r): hand on hip with 10 % missing, seed 95, the left toes (95 points, 1.2 mm
+    long) lay 23.9 mm = 3.44 r behind the right foot's end, beside it, and were taken for
+    its tip (0.70; the right foot's end lost, 11.5 % of the height off); to the left
+    ankle's end, 24.4 mm in front of it, the gap reads 0.33, and `join_cut` joins them
+    there. The crouch's toes behind their own ankle's end read 0.52 (seed 75).
 
     Parameters
     ----------
@@ -694,6 +701,8 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     piece_points : (m, 3) mm ; piece_labels : (m,) node of each point in the piece's skeleton
     piece_nodes : (M, 3) mm ; piece_edges : (F, 2), the piece's skeleton
     attach_factor : float, largest gap in units of the end's radius
+    normals : (n, 3) unit, of `points` ; piece_normals : (m, 3) unit, of `piece_points`;
+        None: the side-by-side reading is not made
 
     Returns
     -------
