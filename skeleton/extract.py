@@ -1505,7 +1505,7 @@ def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points
     for e in [v for v in range(len(adj)) if len(adj[v]) == 1]:
         nb = next(iter(adj[e]))
         r = float(max(radii[e], radii[nb]))
-        tip = [e, nb] if nodes is None else _tip_nodes(nodes, adj, e, r)
+        tip = [e, nb] if nodes is None else [nb, *_tip_nodes(nodes, adj, e, r)]
         own = np.nonzero(np.isin(labels, tip))[0]
         if len(own) == 0 or not r > 0:
             continue
@@ -1513,9 +1513,13 @@ def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points
         yield e, r, own, gaps, near
 
 
-def _tip_nodes(nodes: np.ndarray, adj: list[set[int]], e: int, r: float) -> list[int]:
+def _tip_nodes(nodes: np.ndarray, adj: list[set[int]], e: int, reach: float) -> list[int]:
     """The nodes of end e's tip: e and the nodes of its branch back to the first one at
-    least r (mm, the end's radius) from e along it, at least e's neighbour. Where the
+    least `reach` mm from e along it (`attach_piece`: the end's radius r), but for the
+    branch's last node, of valence ≠ 2: a junction is no part of the limb's tip (with it,
+    the head's tip, r = 16 mm over a 5 mm first edge, took in the chest's node and its
+    points at the shoulder: hand on hip with 10 % missing, seed 120, a 58-point piece of the
+    right upper arm was taken for the head's tip). Where the
     branch's first edge is shorter than r, e and its neighbour are a part of the tip only:
     a piece with no axis joined to the end (`attach_piece`), the limb's lost tip, adds an
     edge shorter than its radius, and the end's points are then that piece's alone (the
@@ -1525,7 +1529,7 @@ def _tip_nodes(nodes: np.ndarray, adj: list[set[int]], e: int, r: float) -> list
     were taken for: the left foot's end lost, 14.5 % of the height)."""
     path = walk_branch(adj, e, next(iter(adj[e])))
     along = np.cumsum(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1))
-    return path[:2 + int(np.searchsorted(along, r))]
+    return path[:min(2 + int(np.searchsorted(along, reach)), len(path) - 1)]
 
 
 def _stump(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, v: int,
@@ -1544,16 +1548,15 @@ def _tip_end(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, b0: int,
     """The end whose tip node b0 is part of, when `tip` (3,) mm, a piece's end node, lies
     beyond that end on its axis; else b0. A node is part of an end's tip when it lies on
     the end's branch no farther back than the node the axis is read from (`_end_axis`:
-    the first node ≈ 2 r back). `join_limb` joins a piece whose points face a limb's tip
+    the first node ≈ 2 r back), and is not the branch's junction (`_tip_nodes` over 2 r).
+    `join_limb` joins a piece whose points face a limb's tip
     there, to that end: joined at b0 beside it, the end stays a spur (hand on hip with
     10 % missing, seed 100: the left foot, 314 points, cut off below the ankle, faced the
     shin's points 15.6 mm away, nearest at a shin node 11.5 mm = 2.1 of its radii above
     the shin's end, past `_snap`'s two; joined there, 5 ends and a fourth branch node)."""
     for e in [v for v in range(len(adj)) if len(adj[v]) == 1]:
-        path = walk_branch(adj, e, next(iter(adj[e])))
-        reach = 2 * float(max(radii[e], radii[path[1]]))
-        along = np.cumsum(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1))
-        span = path[:2 + int(np.searchsorted(along, reach))]
+        nb = next(iter(adj[e]))
+        span = _tip_nodes(nodes, adj, e, 2 * float(max(radii[e], radii[nb])))
         if b0 in span and (tip - nodes[e]) @ _end_axis(nodes, adj, radii, e)[0] > 0:
             return e
     return b0
