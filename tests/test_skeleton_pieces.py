@@ -643,13 +643,15 @@ def _straight_limb(first_edge: float):
     return nodes, adjacency_sets(8, edges), np.full(8, 5.0)
 
 
-@pytest.mark.parametrize("first_edge, tip", [(10.0, [0, 1]), (0.7, [0, 1, 2]), (4.0, [0, 1, 2])])
-def test_an_end_s_tip_reaches_back_to_the_first_node_its_radius_from_it(first_edge, tip):
+@pytest.mark.parametrize("first_edge, reach, tip", [(10.0, 5.0, [0, 1]), (0.7, 5.0, [0, 1, 2]),
+                                                     (4.0, 5.0, [0, 1, 2]), (10.0, 200.0, [0, 1, 2, 3, 4, 5, 6])])
+def test_an_end_s_tip_reaches_back_to_the_first_node_its_radius_from_it(first_edge, reach, tip):
     # Radius 5 mm: an end 10 mm from its neighbour has the two of them for its tip; one on
     # top of its neighbour (0.7 mm, a fragment with no axis joined there) or 4 mm from it
     # reaches on to the node 10 mm on from the neighbour, the first 5 mm or more back.
+    # Past the whole branch, the tip stops before its last node (valence ≠ 2).
     nodes, adj, _ = _straight_limb(first_edge)
-    assert _tip_nodes(nodes, adj, 0, 5.0) == tip
+    assert _tip_nodes(nodes, adj, 0, reach) == tip
 
 
 @pytest.mark.parametrize("b0, tip, joined", [
