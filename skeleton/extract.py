@@ -1553,7 +1553,14 @@ def _tip_end(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, b0: int,
     there, to that end: joined at b0 beside it, the end stays a spur (hand on hip with
     10 % missing, seed 100: the left foot, 314 points, cut off below the ankle, faced the
     shin's points 15.6 mm away, nearest at a shin node 11.5 mm = 2.1 of its radii above
-    the shin's end, past `_snap`'s two; joined there, 5 ends and a fourth branch node)."""
+    the shin's end, past `_snap`'s two; joined there, 5 ends and a fourth branch node; the
+    crouch with 10 % missing, seed 103, the right toes the same way at the ankle: 6 ends
+    and a branch node at the ankle -> 5 and none there, its chest still lost into the
+    pelvis). With `_tip_nodes` and `SIDE_COS`, over the holes clouds of the bench's seeds
+    70-129 (420) and hand on hip's 1-225 (225; its s70-99 are the bench's): topology
+    401 -> 402 and 210 -> 211, structure 395 -> 397 and 207 -> 209, ends within 2 %
+    313 -> 315 and 183 -> 184; 4 clouds change (crouch s75, s103, hand on hip s95, s100),
+    no figure of any other; on seeds 1-3 in all conditions (63) none changes."""
     for e in [v for v in range(len(adj)) if len(adj[v]) == 1]:
         nb = next(iter(adj[e]))
         span = _tip_nodes(nodes, adj, e, 2 * float(max(radii[e], radii[nb])))
