@@ -97,6 +97,13 @@ LIMB_CONE = np.radians(60.0)
 #: way at random to the normals, neither along the surfaces nor across them.
 CUT_COS = 0.5
 
+#: Smallest mean |cosine| between the surface normals at the two sides of a gap and the way
+#: across it that reads two parts side by side (`attach_piece`, a piece with no axis behind
+#: an end): between the readings across cuts through one limb (0.04-0.53 measured, `join_cut`
+#: and hand on hip / crouch with 10 % missing) and those between a foot's toes and the other
+#: foot or the head (0.67-0.92).
+SIDE_COS = 0.6
+
 #: Largest ratio of the radii on the two sides of a cut that `join_cut` joins: one limb
 #: has about one cross-section on either side of a hole across it.
 CUT_RADII = 1.5
@@ -317,7 +324,8 @@ def run_extraction(points: np.ndarray, k: int | None = None, *, components: str 
         # the shoulder and its hand cut off at the wrist), so the others are tried again;
         # of the pieces that join, the one across the smallest gap goes first (`_next_link`).
         # Only when no piece joins that way is a cut read (`join_cut`).
-        while (found := _next_link(upts, node_of, nodes, edges, radii, pieces, simplification.attach_factor)
+        while (found := _next_link(upts, rings.normals, node_of, nodes, edges, radii, pieces,
+                                   simplification.attach_factor)
                or _next_cut(upts, rings.normals, node_of, nodes, edges, radii, pieces,
                             simplification.attach_factor)) is not None:
             c, link = found
@@ -466,8 +474,8 @@ def _component(upts: np.ndarray, rings, ids: np.ndarray, cparams: ContractionPar
     return nodes, kedges, radii, labels, cres
 
 
-def _next_link(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
-               radii: np.ndarray, pieces: dict, attach_factor: float) -> tuple[int, Link] | None:
+def _next_link(points: np.ndarray, normals: np.ndarray, node_of: np.ndarray, nodes: np.ndarray,
+               edges: np.ndarray, radii: np.ndarray, pieces: dict, attach_factor: float) -> tuple[int, Link] | None:
     """The piece to join next and where: of the links of the pieces (component → (its point
     ids, its skeleton as `_component` returns it)) as continuations of an end
     (`attach_piece`) or as limbs (`join_limb`), the one across the smallest gap (mm; ties
@@ -481,11 +489,12 @@ def _next_link(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges
     beside the left foot's end (24.4 mm, 89 degrees off) and were taken for its
     continuation (the left foot's end lost: 14.5 %); as a limb they join the right ankle's
     end, 10.6 mm away (end error 1.8 %). A piece with no axis (`join_blob`) is asked last,
-    only when neither offers a link for it."""
+    only when neither offers a link for it. `normals` (n, 3): unit normals of `points`."""
     best = None
     body = _body(points, node_of)
     for c, (ids, (pn, pe, pr, pl, _)) in pieces.items():
-        tip = attach_piece(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, attach_factor)
+        tip = attach_piece(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, attach_factor,
+                           normals, normals[ids])
         limb = join_limb(points, node_of, nodes, edges, radii, points[ids], pl, pn, pe, pr, attach_factor, body)
         blob = join_blob(node_of, nodes, edges, radii, points[ids], pn, pe, pr, attach_factor, body) \
             if tip is None and limb is None else None
@@ -597,17 +606,25 @@ def join_cut(points: np.ndarray, normals: np.ndarray, node_of: np.ndarray, nodes
 
 def _runs_along(points: np.ndarray, normals: np.ndarray, own: np.ndarray, gaps: np.ndarray, near: np.ndarray,
                 piece_points: np.ndarray, piece_normals: np.ndarray, reach: float) -> bool:
-    """Whether the gap between an end's points (rows `own` of `points`, mm, unit `normals`)
-    and a piece's (`piece_points`, mm, unit `piece_normals`; `gaps`, `near`: each own point's
-    distance to its nearest piece point and that point) is a cut across one limb: over the
-    pairs closer than `reach` mm, the mean |cosine| between the way across and the normals
-    at both sides is below `CUT_COS`."""
+    """Whether the gap between an end's points and a piece's is a cut across one limb: the
+    mean |cosine| of `_gap_cos` below `CUT_COS`."""
+    return _gap_cos(points, normals, own, gaps, near, piece_points, piece_normals, reach) < CUT_COS
+
+
+def _gap_cos(points: np.ndarray, normals: np.ndarray, own: np.ndarray, gaps: np.ndarray, near: np.ndarray,
+             piece_points: np.ndarray, piece_normals: np.ndarray, reach: float) -> float:
+    """Over the pairs of facing points of an end's points (rows `own` of `points`, mm, unit
+    `normals`) and a piece's (`piece_points`, mm, unit `piece_normals`; `gaps`, `near`: each
+    own point's distance to its nearest piece point and that point) closer than `reach` mm,
+    the mean |cosine| between the way across and the normals at both sides: low across a
+    cut through one limb (the rims' normals run across the gap), high between two parts
+    side by side (their normals along it)."""
     pair = gaps <= reach
     body, piece = own[pair], near[pair]
     way = piece_points[piece] - points[body]
     way /= np.maximum(np.linalg.norm(way, axis=1), 1e-12)[:, None]
     across = np.abs(np.concatenate([(normals[body] * way).sum(1), (piece_normals[piece] * way).sum(1)]))
-    return bool(across.mean() < CUT_COS)
+    return float(across.mean())
 
 
 def _body(points: np.ndarray, node_of: np.ndarray) -> tuple[np.ndarray, cKDTree]:
@@ -620,7 +637,8 @@ def _body(points: np.ndarray, node_of: np.ndarray) -> tuple[np.ndarray, cKDTree]
 def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges: np.ndarray,
                  radii: np.ndarray, piece_points: np.ndarray, piece_labels: np.ndarray,
                  piece_nodes: np.ndarray, piece_edges: np.ndarray,
-                 attach_factor: float) -> Link | None:
+                 attach_factor: float, normals: np.ndarray | None = None,
+                 piece_normals: np.ndarray | None = None) -> Link | None:
     """Where a small piece of the cloud continues an end of the main skeleton across a hole.
 
     A hole in the scan can cut the tip off a limb (the toes of a foot, a shin and its foot):
@@ -628,7 +646,8 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     at the edge of the hole. The piece is taken for the limb's continuation when its own
     skeleton is a path (so joining it adds no limb, end or cycle), its points lie on the far
     side of an end of the main skeleton (beyond it along the branch), and the gap between
-    them and the points of the end node and its neighbour is either below `attach_factor` ×
+    them and the points of the end's tip (the end node and its neighbour, on to the first
+    node r back, `_tip_nodes`) is either below `attach_factor` ×
     r (r the larger radius of the two), or shorter than the end's branch (end to the first
     node of valence ≠ 2) with the piece's nearest point within `ATTACH_CONE` of the
     branch's axis (from the node ≈ 2 r back to the end). The second case is a straight
@@ -666,7 +685,14 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     seeds 5, 9, 11, 13, 20), where `join_limb` already joined them, and a heel or toes
     behind the other foot's end but nearer an end of their own (rest seed 11; wave seed 14,
     23.8 mm behind the right foot's end, joined by `join_limb` to the left ankle's end
-    across 23.3 mm); on those the bench's figures are unchanged.
+    across 23.3 mm); on those the bench's figures are unchanged. Behind the end, such a
+    piece is refused where the gap reads two parts side by side, not a cut through one
+    limb (with `normals` given: `_gap_cos` at least `SIDE_COS` over the pairs within the
+    gap + r): hand on hip with 10 % missing, seed 95, the left toes (95 points, 1.2 mm
+    long) lay 23.9 mm = 3.44 r behind the right foot's end, beside it, and were taken for
+    its tip (0.70; the right foot's end lost, 11.5 % of the height off); to the left
+    ankle's end, 24.4 mm in front of it, the gap reads 0.33, and `join_cut` joins them
+    there. The crouch's toes behind their own ankle's end read 0.52 (seed 75).
 
     Parameters
     ----------
@@ -675,6 +701,8 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     piece_points : (m, 3) mm ; piece_labels : (m,) node of each point in the piece's skeleton
     piece_nodes : (M, 3) mm ; piece_edges : (F, 2), the piece's skeleton
     attach_factor : float, largest gap in units of the end's radius
+    normals : (n, 3) unit, of `points` ; piece_normals : (m, 3) unit, of `piece_points`;
+        None: the side-by-side reading is not made
 
     Returns
     -------
@@ -689,11 +717,13 @@ def attach_piece(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edg
     adj = adjacency_sets(len(nodes), edges)
     tree = cKDTree(piece_points)
     best = None
-    for e, r, _, gaps, near in _end_gaps(adj, radii, node_of, points, tree):
+    for e, r, own, gaps, near in _end_gaps(adj, radii, node_of, points, tree, nodes):
         gap = float(gaps.min())
         axis, length = _end_axis(nodes, adj, radii, e)
         ahead = (piece_points[near].mean(0) - nodes[e]) @ axis > 0
-        if not ahead and not (extent < r and gap < attach_factor * r):
+        if not ahead and not (extent < r and gap < attach_factor * r
+                              and (normals is None or _gap_cos(points, normals, own, gaps, near, piece_points,
+                                                               piece_normals, gap + r) < SIDE_COS)):
             continue
         if gap >= attach_factor * r:
             to_piece = piece_points[near[int(np.argmin(gaps))]] - nodes[e]
@@ -790,7 +820,10 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
     meet (an arm at the chest), an end the stump of the limb the piece continues at an
     angle (toes cut off in front of an ankle, where `attach_piece` looks only straight
     on); joining the node beside either would add a branch node and, for the end, a
-    short spurious branch.
+    short spurious branch. In the first case the node is also taken to an end whose tip
+    it is part of, when the piece lies beyond that end (`_tip_end`): the foot beyond the
+    shin's end, its nearest body point on a shin node farther than twice its radius from
+    that end.
 
     Measured (bench figures, 20k points, 10 % missing, seed 3: arms cut off at the
     shoulder and a forearm at the elbow, 863–2003 points): the joining ends lie 0.68–2.47 r
@@ -836,7 +869,9 @@ def join_limb(points: np.ndarray, node_of: np.ndarray, nodes: np.ndarray, edges:
         cos = _cos(axis, rim.mean(0) - piece_nodes[p])
         b0 = int(node_of[main[near[int(np.argmin(gaps))]]])
         inner = _inner_cos(piece_nodes, padj, piece_radii, p, rim.mean(0))
-        if not (gap < attach_factor * r and max(cos, inner) >= np.cos(LIMB_CONE)):
+        if gap < attach_factor * r and max(cos, inner) >= np.cos(LIMB_CONE):
+            b0 = _tip_end(nodes, adj, radii, b0, piece_nodes[p])
+        else:
             hit = main[tree.query(piece_nodes[p])[1]]
             readings = [(cos, b0, gap), (_cos(axis, points[hit] - piece_nodes[p]), int(node_of[hit]), gap)]
             ahead = _axis_hit(points[main], tree, piece_nodes[p], axis)
@@ -1460,19 +1495,41 @@ def _fragment(points: np.ndarray, normals: np.ndarray,
 
 
 def _end_gaps(adj: list[set[int]], radii: np.ndarray, labels: np.ndarray, points: np.ndarray,
-              tree: cKDTree) -> Iterator[tuple[int, float, np.ndarray, np.ndarray, np.ndarray]]:
+              tree: cKDTree, nodes: np.ndarray | None = None
+              ) -> Iterator[tuple[int, float, np.ndarray, np.ndarray, np.ndarray]]:
     """Per end node e of a skeleton (`adj`, `radii`; `labels` the node of each of its
     `points`): r, the larger radius of e and its neighbour nb, the rows of `points` of e and
-    nb, and the distance from each of them to the nearest point of the other part (`tree`)
-    with that point's index. Ends without points or radius are skipped."""
+    nb (with `nodes` (N, 3) mm given, of the nodes of e's tip, `_tip_nodes`), and the
+    distance from each of them to the nearest point of the other part (`tree`) with that
+    point's index. Ends without points or radius are skipped."""
     for e in [v for v in range(len(adj)) if len(adj[v]) == 1]:
         nb = next(iter(adj[e]))
         r = float(max(radii[e], radii[nb]))
-        own = np.nonzero((labels == e) | (labels == nb))[0]
+        tip = [e, nb] if nodes is None else [nb, *_tip_nodes(nodes, adj, e, r)]
+        own = np.nonzero(np.isin(labels, tip))[0]
         if len(own) == 0 or not r > 0:
             continue
         gaps, near = tree.query(points[own])
         yield e, r, own, gaps, near
+
+
+def _tip_nodes(nodes: np.ndarray, adj: list[set[int]], e: int, reach: float) -> list[int]:
+    """The nodes of end e's tip: e and the nodes of its branch back to the first one at
+    least `reach` mm from e along it (`attach_piece`: the end's radius r), but for the
+    branch's last node, of valence ≠ 2: a junction is no part of the limb's tip (with it,
+    the head's tip, r = 16 mm over a 5 mm first edge, took in the chest's node and its
+    points at the shoulder: hand on hip with 10 % missing, seed 120, a 58-point piece of the
+    right upper arm was taken for the head's tip). Where the
+    branch's first edge is shorter than r, e and its neighbour are a part of the tip only:
+    a piece with no axis joined to the end (`attach_piece`), the limb's lost tip, adds an
+    edge shorter than its radius, and the end's points are then that piece's alone (the
+    crouch with 10 % missing, seed 75: the right ankle, 125 points 0.7 mm long, joined to
+    the shin's end; the right toes, 75 points, lay 25.9 mm from it but 18.6 mm from the
+    shin's end beside it and 25.0 mm from the left foot's end, whose continuation they
+    were taken for: the left foot's end lost, 14.5 % of the height)."""
+    path = walk_branch(adj, e, next(iter(adj[e])))
+    along = np.cumsum(np.linalg.norm(np.diff(nodes[path], axis=0), axis=1))
+    return path[:min(2 + int(np.searchsorted(along, reach)), len(path) - 1)]
 
 
 def _stump(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, v: int,
@@ -1485,6 +1542,31 @@ def _stump(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, v: int,
             axis, length = _end_axis(nodes, adj, radii, e)
             return (length, e) if (tip - nodes[e]) @ axis > 0 else (0.0, -1)
     return 0.0, -1
+
+
+def _tip_end(nodes: np.ndarray, adj: list[set[int]], radii: np.ndarray, b0: int, tip: np.ndarray) -> int:
+    """The end whose tip node b0 is part of, when `tip` (3,) mm, a piece's end node, lies
+    beyond that end on its axis; else b0. A node is part of an end's tip when it lies on
+    the end's branch no farther back than the node the axis is read from (`_end_axis`:
+    the first node ≈ 2 r back), and is not the branch's junction (`_tip_nodes` over 2 r).
+    `join_limb` joins a piece whose points face a limb's tip
+    there, to that end: joined at b0 beside it, the end stays a spur (hand on hip with
+    10 % missing, seed 100: the left foot, 314 points, cut off below the ankle, faced the
+    shin's points 15.6 mm away, nearest at a shin node 11.5 mm = 2.1 of its radii above
+    the shin's end, past `_snap`'s two; joined there, 5 ends and a fourth branch node; the
+    crouch with 10 % missing, seed 103, the right toes the same way at the ankle: 6 ends
+    and a branch node at the ankle -> 5 and none there, its chest still lost into the
+    pelvis). With `_tip_nodes` and `SIDE_COS`, over the holes clouds of the bench's seeds
+    70-129 (420) and hand on hip's 1-225 (225; its s70-99 are the bench's): topology
+    401 -> 402 and 210 -> 211, structure 395 -> 397 and 207 -> 209, ends within 2 %
+    313 -> 315 and 183 -> 184; 4 clouds change (crouch s75, s103, hand on hip s95, s100),
+    no figure of any other; on seeds 1-3 in all conditions (63) none changes."""
+    for e in [v for v in range(len(adj)) if len(adj[v]) == 1]:
+        nb = next(iter(adj[e]))
+        span = _tip_nodes(nodes, adj, e, 2 * float(max(radii[e], radii[nb])))
+        if b0 in span and (tip - nodes[e]) @ _end_axis(nodes, adj, radii, e)[0] > 0:
+            return e
+    return b0
 
 
 def _first_reading(nodes: np.ndarray, adj: list[set[int]], deg: np.ndarray, radii: np.ndarray,
