@@ -53,7 +53,14 @@ the surface missing in patches. Both systems get the same points. Figures, per c
   (the hand-on-hip's left hip, beside the pelvis) has no junction ball of its own and no
   floor line. ``cases_meeting/junctions_within_2pct_of_truth_or_medial`` counts the cases
   whose every true branch joint has a branch node within 2 % of it or of that medial
-  junction: the misses it leaves are the extraction's, not the floor's;
+  junction: the misses it leaves are the extraction's, not the floor's. No other placement
+  tried does better (`bench/junction_placement.py`, session 15, seeds 1-30: cases with every
+  branch joint within 2 %, 424 of 630 today, 0-345 where the branch axes' meeting point
+  places the node, guarded or not, 424 at best with it only where there is no ball), and
+  the surface hardly records where those joints are: with the bones started at the medial
+  junction instead, the humanoid's mesh moves at most 1.04 mm (at the shoulders only), the
+  crouch's 0.99 mm, the quadruped's 0.86 mm at the hips and 0.33 mm on 26 of 32,810
+  vertices at the chest, against a 0.3 % noise of 0.55-1.06 mm (``--surface``);
 - end error: the same for the true end joints and the skeleton's ends (each end's own
   error is printed too, ``end/<joint>``);
 - end floor (``end_floor/<joint>``, printed where over 0.5 %): how far the cloud's tip of
@@ -106,7 +113,11 @@ same sampling), so its +1 there (holes s92) was a dev cloud: count those cases o
 hand on hip alone. Session 14 developed on 1-180 in both and held out 181-189 (189 cases:
 no case changed; topology and structure 184 of 189) and hand on hip 181-225 (135 clouds:
 topology and structure 128 -> 130, junctions within 2 % 117, ends 125, p95 135, no count
-worse). Validate on 190 and up (hand on hip alone: 226 and up).
+worse). Session 15 developed on 1-189 (hand on hip alone: 1-225) and held out 190-198
+without the hand on hip case (162 cases: topology 160 -> 160, structure 160 -> 160, ends
+within 2 % of the truth or the tip 159 -> 160) and hand on hip 226-270 (135 clouds:
+topology 129 -> 129, structure 127 -> 129). Validate on 199 and up (hand on hip alone: 271
+and up).
 """
 from __future__ import annotations
 
