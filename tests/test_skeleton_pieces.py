@@ -581,6 +581,17 @@ def _tube(x0: float, x1: float, radius: float, count: int, rng: np.random.Genera
     return points + OFFSET, normals
 
 
+def _tube_limb(rng: np.random.Generator):
+    """A limb: 3000 points (mm) with their normals on a tube of radius 5 mm along x from
+    x = -5 to 85, its skeleton nodes every 10 mm from 0 to its end at x = 80 (edges along
+    the path) and each point's nearest node; returns points, normals, nodes, edges, node_of."""
+    points, normals = _tube(-5.0, 85.0, 5.0, 3000, rng)
+    nodes = np.stack([np.arange(0.0, 90.0, 10.0), np.zeros(9), np.zeros(9)], axis=1) + OFFSET
+    edges = np.array([[i, i + 1] for i in range(8)])
+    node_of = np.clip(np.rint((points[:, 0] - OFFSET[0]) / 10.0), 0, 8).astype(int)
+    return points, normals, nodes, edges, node_of
+
+
 @pytest.mark.parametrize("beside, joined", [(False, True), (True, False)])
 def test_a_one_node_fragment_joins_the_end_it_continues_across_a_cut_not_one_it_lies_beside(beside, joined):
     # A limb (a tube of radius 5 mm along x, skeleton nodes every 10 mm up to its end at
@@ -589,11 +600,8 @@ def test_a_one_node_fragment_joins_the_end_it_continues_across_a_cut_not_one_it_
     # across the gap: `join_cut` joins it to the end), or beside the limb's end, facing it
     # (normals along the gap: left out). A one-node piece is a path for `join_cut`.
     rng = np.random.default_rng(3)
-    points, normals = _tube(-5.0, 85.0, 5.0, 3000, rng)
-    nodes = np.stack([np.arange(0.0, 90.0, 10.0), np.zeros(9), np.zeros(9)], axis=1) + OFFSET
-    edges = np.array([[i, i + 1] for i in range(8)])
+    points, normals, nodes, edges, node_of = _tube_limb(rng)
     radii = np.full(9, 5.0)
-    node_of = np.clip(np.rint((points[:, 0] - OFFSET[0]) / 10.0), 0, 8).astype(int)
     if beside:
         piece_points, piece_normals = _tube(77.0, 83.0, 5.0, 200, rng, centre=(0.0, 20.0))
         piece_node = np.array([[80.0, 0.0, 20.0]]) + OFFSET
@@ -689,10 +697,7 @@ def test_a_piece_with_no_axis_beside_an_end_behind_it_is_not_its_tip(read_normal
     from skeleton.extract import attach_piece
 
     rng = np.random.default_rng(5)
-    points, normals = _tube(-5.0, 85.0, 5.0, 3000, rng)
-    nodes = np.stack([np.arange(0.0, 90.0, 10.0), np.zeros(9), np.zeros(9)], axis=1) + OFFSET
-    edges = np.array([[i, i + 1] for i in range(8)])
-    node_of = np.clip(np.rint((points[:, 0] - OFFSET[0]) / 10.0), 0, 8).astype(int)
+    points, normals, nodes, edges, node_of = _tube_limb(rng)
     piece_points, piece_normals = _tube(62.0, 68.0, 5.0, 200, rng, centre=(17.0, 0.0))
     piece_node = np.array([[65.0, 17.0, 0.0]]) + OFFSET
     link = attach_piece(points, node_of, nodes, edges, np.full(9, 5.0), piece_points, np.zeros(200, int),
