@@ -373,7 +373,13 @@ def centre_joined_junctions(points: np.ndarray, node_of: np.ndarray, nodes: np.n
     branch was on no cycle, so its pair was judged without the handle's tests (hand on hip
     with 10 % missing, seed 9: a hole at the left shoulder cut the arm from the chest,
     `join_stumps` closed the loop again, and the hip stayed fused into the pelvis, 7.1 % of
-    the height off). Its new nodes get their radii (`_radii`) and are centred with the rest.
+    the height off). So it does when a join gave a body node a branch in a skeleton with a
+    cycle: a limb joined beside a junction on the cycle after the body's split is a branch
+    that split never saw (hand on hip with 10 % missing, seed 135: a hole cut the left leg
+    below the hip, the leg joined at the pelvis node, which held the hand, the spine and the
+    other leg; the hip stayed fused, two branch nodes, 6.56 % of the height off; now three,
+    1.70 %). On hand on hip's holes clouds, seeds 1–225, that is the only change. Its new
+    nodes get their radii (`_radii`) and are centred with the rest.
 
     Parameters
     ----------
@@ -387,7 +393,10 @@ def centre_joined_junctions(points: np.ndarray, node_of: np.ndarray, nodes: np.n
     """
     has = node_of >= 0
     held, labels = points[has], node_of[has]
-    if cycle_count(len(nodes), edges) > cycle_count(len(nodes), edges[:int(body_deg.sum()) // 2]):
+    body_edges = edges[:int(body_deg.sum()) // 2]
+    grown = np.bincount(edges.ravel(), minlength=len(nodes))[:len(body_deg)] > body_deg
+    if cycle_count(len(nodes), edges) > cycle_count(len(nodes), body_edges) or (
+            grown.any() and cycle_count(len(nodes), edges) > 0):
         labels, nodes, edges = split_junctions(held, labels, nodes, edges, radii)
         radii = np.concatenate([radii, _radii(held, labels, nodes, edges, len(nodes))[len(radii):]])
     deg = np.bincount(edges.ravel(), minlength=len(nodes))

@@ -675,3 +675,12 @@ def test_hip_is_split_off_a_centred_pelvis_node_whose_points_all_lie_nearer_to_i
     # split was dropped and the hip stayed fused (two branch nodes, 6.7 % off)
     count, hip = _hand_on_hip(42, missing=0.1)
     assert count == 3 and hip < 2.0, (count, hip)
+
+
+def test_hip_is_split_off_after_a_cut_leg_joins_the_pelvis_node_on_the_loop():
+    # hand on hip, 10 % missing, seed 135: a hole cut the left leg below the hip and the
+    # leg joined the pelvis node after the body's split, which held the hand, the spine and
+    # the other leg; no join closed a cycle, so the split did not run again and the hip
+    # stayed fused (two branch nodes, 6.56 % off: `extract.centre_joined_junctions`)
+    count, hip = _hand_on_hip(135, missing=0.1)
+    assert count == 3 and hip < 2.0, (count, hip)
