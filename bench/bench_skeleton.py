@@ -116,8 +116,10 @@ topology and structure 128 -> 130, junctions within 2 % 117, ends 125, p95 135, 
 worse). Session 15 developed on 1-189 (hand on hip alone: 1-225) and held out 190-198
 without the hand on hip case (162 cases: topology 160 -> 160, structure 160 -> 160, ends
 within 2 % of the truth or the tip 159 -> 160) and hand on hip 226-270 (135 clouds:
-topology 129 -> 129, structure 127 -> 129). Validate on 199 and up (hand on hip alone: 271
-and up).
+topology 129 -> 129, structure 127 -> 129); one more rule of that session (split_junctions
+rerun after a join on a looped skeleton) was held out of hand on hip 271-300 (90 clouds:
+topology 84 -> 85, holes s300) and the full bench's holes cases of 199-204 (36, no change).
+Validate on 205 and up (hand on hip alone: 301 and up).
 """
 from __future__ import annotations
 
