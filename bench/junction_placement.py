@@ -63,25 +63,14 @@ from bench_skeleton import CONDITIONS, POSES  # noqa: E402
 from sim.figures import make_figure, sample_cloud  # noqa: E402
 from sim.figures.surface import RoundCone, union_field  # noqa: E402
 from skeleton.extract import run_extraction  # noqa: E402
-from skeleton.junctions import _branch_axes, _climb_to_ball, _crossing, _depth, _off_axis, ball_centre  # noqa: E402
+from skeleton.junctions import (_branch_axes, _climb_to_ball, _crossing, _depth, _off_axis,  # noqa: E402
+                                ball_centre, lines_meet)
 from skeleton.simplification import adjacency_sets  # noqa: E402
 from skeleton_floors import dense_surface, medial_junctions, true_graph  # noqa: E402
 
 #: A placement: (tree of the cloud, nodes (N, 3) mm, adjacency, radii (N,) mm, branch node)
 #: → new position (3,) mm, or None to leave the node.
 Placement = Callable[[cKDTree, np.ndarray, list, np.ndarray, int], "np.ndarray | None"]
-
-
-def least_squares_point(axes: list, x: np.ndarray, hold: float) -> np.ndarray:
-    """Point (3,) mm nearest the lines `axes` ((first, centre, unit direction) each) in the
-    least-squares sense, held at `x` (3,) mm by `hold` × the number of lines."""
-    a = hold * len(axes) * np.eye(3)
-    rhs = hold * len(axes) * x
-    for _, c, d in axes:
-        proj = np.eye(3) - np.outer(d, d)
-        a += proj
-        rhs += proj @ c
-    return np.linalg.solve(a, rhs)
 
 
 def _span(lo: str, hi: str, tree: cKDTree, x: np.ndarray, r: float) -> tuple[float, float]:
@@ -101,7 +90,7 @@ def axes_meeting(lo: str, hi: str, guarded: bool, conditioned: float = 0.0) -> P
         if conditioned and np.linalg.eigvalsh(sum(np.eye(3) - np.outer(d, d) for _, _, d in axes))[0] \
                 < conditioned * len(axes):
             return None
-        p = least_squares_point(axes, x, 0.05 if guarded else 1e-3)
+        p = lines_meet(axes, x, 0.05 if guarded else 1e-3)
         if guarded and (np.linalg.norm(p - x) > r or _climb_to_ball(tree, p, r) is None):
             return None
         return p
@@ -118,7 +107,7 @@ def near_lines(q: float, nearest_only: bool) -> Placement:
             return None if not near else near[0][1] + ((x - near[0][1]) @ near[0][2]) * near[0][2]
         if len(near) < 2:
             return None
-        p = least_squares_point(near, x, 0.05)
+        p = lines_meet(near, x, 0.05)
         return p if np.linalg.norm(p - x) <= r and _climb_to_ball(tree, p, r) is not None else None
     return place
 
@@ -189,11 +178,10 @@ def cases(args: argparse.Namespace) -> None:
                     worst = 0.0
                     for j in true_branches:
                         joint = f"{body}/{pose}/{fig.joint_names[j]}"
-                        err = 100.0 if not len(at) else \
-                            float(100 * np.linalg.norm(at - fig.joints[j], axis=1).min() / fig.height_mm)
+                        dist = np.linalg.norm(at - fig.joints[j], axis=1)
+                        err = float(100 * dist.min() / fig.height_mm) if len(at) else 100.0
                         errors[(joint, name)].append(err)
-                        moved[(joint, name)] += int(len(at) > 0 and placed[int(np.argmin(
-                            np.linalg.norm(at - fig.joints[j], axis=1)))] is not None)
+                        moved[(joint, name)] += int(len(at) > 0 and placed[int(np.argmin(dist))] is not None)
                         row[f"{fig.joint_names[j]}/{name}"] = round(err, 3)
                         worst = max(worst, err)
                     meeting[name] += worst <= 2.0

@@ -393,10 +393,9 @@ def centre_joined_junctions(points: np.ndarray, node_of: np.ndarray, nodes: np.n
     """
     has = node_of >= 0
     held, labels = points[has], node_of[has]
-    body_edges = edges[:int(body_deg.sum()) // 2]
+    cycles = cycle_count(len(nodes), edges)
     grown = np.bincount(edges.ravel(), minlength=len(nodes))[:len(body_deg)] > body_deg
-    if cycle_count(len(nodes), edges) > cycle_count(len(nodes), body_edges) or (
-            grown.any() and cycle_count(len(nodes), edges) > 0):
+    if cycles > cycle_count(len(nodes), edges[:int(body_deg.sum()) // 2]) or (grown.any() and cycles > 0):
         labels, nodes, edges = split_junctions(held, labels, nodes, edges, radii)
         radii = np.concatenate([radii, _radii(held, labels, nodes, edges, len(nodes))[len(radii):]])
     deg = np.bincount(edges.ravel(), minlength=len(nodes))

@@ -67,23 +67,29 @@ def refine_junctions(nodes: np.ndarray, edges: np.ndarray, radii: np.ndarray,
     out = nodes.copy()
     tree = None if points is None else cKDTree(points)
     for b in [v for v in range(len(nodes)) if len(adj[v]) > 2]:
-        A = np.zeros((3, 3))
-        rhs = np.zeros(3)
         axes = _branch_axes(nodes, adj, b, near * radii[b], far * radii[b])
-        for _, c, d in axes:
-            proj = np.eye(3) - np.outer(d, d)
-            A += proj
-            rhs += proj @ c
-        lines = len(axes)
         # lines that are all nearly parallel (a spine and a leg) meet nowhere
         if any(_crossing(di, dj) for k, (_, _, di) in enumerate(axes) for (_, _, dj) in axes[k + 1:]):
-            x = np.linalg.solve(A + 0.05 * lines * np.eye(3), rhs + 0.05 * lines * nodes[b])
+            x = lines_meet(axes, nodes[b], 0.05)
             # nearly parallel branches (two legs) meet far away or nowhere, and lines can
             # meet outside the shape: keep the node
             if np.linalg.norm(x - nodes[b]) <= radii[b] and (
                     tree is None or _climb_to_ball(tree, x, float(radii[b]), rank) is not None):
                 out[b] = x
     return out
+
+
+def lines_meet(axes: list[tuple[int, np.ndarray, np.ndarray]], x: np.ndarray, hold: float) -> np.ndarray:
+    """The least-squares meeting point (3,) mm of the lines `axes` (`_branch_axes`: first
+    node, centre (3,) mm, unit direction (3,) each), held at `x` (3,) mm by `hold` × the
+    number of lines for the directions the lines leave free."""
+    A = np.zeros((3, 3))
+    rhs = np.zeros(3)
+    for _, c, d in axes:
+        proj = np.eye(3) - np.outer(d, d)
+        A += proj
+        rhs += proj @ c
+    return np.linalg.solve(A + hold * len(axes) * np.eye(3), rhs + hold * len(axes) * x)
 
 
 def _branch_axes(nodes: np.ndarray, adj: list[set[int]], b: int, lo: float,
